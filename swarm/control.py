@@ -1,0 +1,127 @@
+"""Minimum-energy abstract-state control and the per-robot constraint rows.
+
+Implements MATH.md sections 3 (minimum-energy law), 5 (feedback and the
+per-robot convergence row a_i) and 6 (pairwise safety rows).  All functions are
+pure and vectorised over robots; the same functions serve the agent processes
+(one robot, arrays of length 1) and the lockstep twin.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from swarm.abstraction import abstract_error, abstract_state, body_coordinates, in_guard_band
+
+__all__ = [
+    "commanded_zeta",
+    "min_energy_velocity_body",
+    "min_energy_velocities",
+    "convergence_rows",
+    "lyapunov",
+    "S_FLOOR",
+]
+
+#: Floor on the shape variables, so that a (nearly) collinear ensemble gives a
+#: large but finite velocity instead of a division by zero (MATH.md section 1,
+#: singularities: nu* contains 1/s2).
+S_FLOOR = 1e-6
+
+
+def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """Commanded body-frame abstract velocity zeta = Gamma^T K x~ (MATH.md (11), section 5).
+
+    Args:
+        x: (5,) current abstract state.
+        x_des: (5,) desired abstract state (normalised).
+        gains: (5, 5) symmetric positive-definite gain K.
+
+    Returns:
+        (5,) zeta = (xi1, xi2, xi3, sigma1, sigma2).  Inside the guard band near
+        s1 = s2 the rotation component xi3 is zero (MATH.md section 1, item 3).
+    """
+    w = np.asarray(gains, dtype=float) @ abstract_error(x_des, x)
+    c, s = math.cos(x[2]), math.sin(x[2])
+    zeta = np.array([c * w[0] + s * w[1], -s * w[0] + c * w[1], w[2], w[3], w[4]])
+    if in_guard_band(float(x[3]), float(x[4])):
+        zeta[2] = 0.0
+    return zeta
+
+
+def min_energy_velocity_body(p: np.ndarray, x: np.ndarray, zeta: np.ndarray) -> np.ndarray:
+    """Minimum-energy velocities nu_i* in the group frame B (MATH.md section 3, eq. (8)).
+
+    nu_i* = (xi1 + c1 xi3 y_i + sigma1 x_i / (2 s1),
+             xi2 + c1 xi3 x_i + sigma2 y_i / (2 s2)),   c1 = (s1 - s2)/(s1 + s2).
+
+    Args:
+        p: (M, 2) body coordinates p_i of the robots to evaluate.
+        x: (5,) abstract state of the whole group (gives s1, s2).
+        zeta: (5,) commanded body-frame abstract velocity.
+
+    Returns:
+        (M, 2) nu_i*.
+    """
+    s1, s2 = max(float(x[3]), S_FLOOR), max(float(x[4]), S_FLOOR)
+    c1 = (s1 - s2) / (s1 + s2)
+    out = np.empty_like(p, dtype=float)
+    out[:, 0] = zeta[0] + c1 * zeta[2] * p[:, 1] + zeta[3] * p[:, 0] / (2 * s1)
+    out[:, 1] = zeta[1] + c1 * zeta[2] * p[:, 0] + zeta[4] * p[:, 1] / (2 * s2)
+    return out
+
+
+def convergence_rows(p: np.ndarray, x: np.ndarray, zeta: np.ndarray, n: int) -> np.ndarray:
+    """Per-robot convergence rows a_i in the group frame (MATH.md section 5, (14)).
+
+    a_i = (xi1/N + kappa (xi3 y_i/(s1-s2) + 2 sigma1 x_i),
+           xi2/N + kappa (xi3 x_i/(s1-s2) + 2 sigma2 y_i)),  kappa = 1/(N-1),
+
+    so that x~^T K xdot = sum_i a_i . nu_i exactly.  The monotone condition for
+    robot i is a_i . nu_i >= 0.  Inside the guard band (s1 ~ s2) zeta[2] is
+    already 0 (see :func:`commanded_zeta`), so the 1/(s1-s2) term vanishes.
+
+    Args:
+        p: (M, 2) body coordinates of the robots to evaluate.
+        x: (5,) abstract state of the group.
+        zeta: (5,) commanded body-frame abstract velocity.
+        n: number of robots N in the group.
+
+    Returns:
+        (M, 2) rows a_i (body frame).  The inertial row is R(theta) a_i.
+    """
+    kappa = 1.0 / (n - 1)
+    gap = float(x[3]) - float(x[4])
+    rot_term = zeta[2] / gap if zeta[2] != 0.0 else 0.0
+    out = np.empty_like(p, dtype=float)
+    out[:, 0] = zeta[0] / n + kappa * (rot_term * p[:, 1] + 2 * zeta[3] * p[:, 0])
+    out[:, 1] = zeta[1] / n + kappa * (rot_term * p[:, 0] + 2 * zeta[4] * p[:, 1])
+    return out
+
+
+def _to_inertial(v: np.ndarray, theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.column_stack((c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]))
+
+
+def min_energy_velocities(q: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """Inertial minimum-energy velocities u* = J^T (J J^T)^-1 K x~ (MATH.md section 3, eq. (5)).
+
+    Args:
+        q: (N, 2) positions of the reference points.
+        x_des: (5,) desired abstract state (normalised to s1 >= s2 first).
+        gains: (5, 5) gain K.
+
+    Returns:
+        (N, 2) inertial velocities u_i* = R(theta) nu_i*.
+    """
+    q = np.asarray(q, dtype=float)
+    x = abstract_state(q)
+    zeta = commanded_zeta(x, np.asarray(x_des, dtype=float), gains)
+    return _to_inertial(min_energy_velocity_body(body_coordinates(q, x), x, zeta), x[2])
+
+
+def lyapunov(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> float:
+    """L = 1/2 x~^T K x~ with the angle error wrapped (MATH.md section 5)."""
+    e = abstract_error(x_des, x)
+    return 0.5 * float(e @ np.asarray(gains, dtype=float) @ e)

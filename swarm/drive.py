@@ -1,0 +1,104 @@
+"""Differential-drive robots driven through an off-axle point (MATH.md section 8).
+
+A robot has its axle centre c = (x, y) and heading psi; the ensemble controller
+steers the reference point P = c + l (cos psi, sin psi).  The map between the
+inertial velocity u of P and the wheel commands (v, omega) is exact for l > 0,
+and the (v, omega) box maps to a rectangle in u turned with the heading.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "reference_point",
+    "drive_to_velocity",
+    "velocity_to_drive",
+    "speed_set",
+    "saturate",
+    "integrate_unicycle",
+]
+
+
+def reference_point(pose: np.ndarray, offset: float) -> np.ndarray:
+    """P = c + l (cos psi, sin psi) (MATH.md section 8).
+
+    Args:
+        pose: (..., 3) axle poses (x, y, psi).
+        offset: l > 0 in metres.
+
+    Returns:
+        (..., 2) positions of the reference points.
+    """
+    pose = np.asarray(pose, dtype=float)
+    return pose[..., :2] + offset * np.stack((np.cos(pose[..., 2]), np.sin(pose[..., 2])), -1)
+
+
+def drive_to_velocity(v: float, omega: float, psi: float, offset: float) -> np.ndarray:
+    """Pdot = [[cos psi, -l sin psi], [sin psi, l cos psi]] (v, omega), shape (2,)."""
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([c * v - offset * s * omega, s * v + offset * c * omega])
+
+
+def velocity_to_drive(u: np.ndarray, psi: float, offset: float) -> tuple[float, float]:
+    """(v, omega) = [[cos psi, sin psi], [-sin psi / l, cos psi / l]] u (MATH.md section 8)."""
+    c, s = math.cos(psi), math.sin(psi)
+    return c * u[0] + s * u[1], (-s * u[0] + c * u[1]) / offset
+
+
+def speed_set(psi: float, v_max: float, omega_max: float, offset: float):
+    """The exact speed set U of P as two two-sided linear rows (MATH.md section 8).
+
+    |e . u| <= v_max and |n . u| <= l omega_max with e = (cos psi, sin psi),
+    n = (-sin psi, cos psi).
+
+    Returns:
+        (rows (2, 2), half_widths (2,)).
+    """
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, s], [-s, c]]), np.array([v_max, offset * omega_max])
+
+
+def saturate(v: float, omega: float, v_max: float, omega_max: float) -> tuple[float, float]:
+    """Scale v and omega together into the box (MATH.md section 8, last guard).
+
+    lambda = min(1, v_max/|v|, omega_max/|omega|) keeps the direction of Pdot.
+    The QP already returns a velocity inside U; this only removes round-off.
+    """
+    lam = 1.0
+    if abs(v) > v_max:
+        lam = v_max / abs(v)
+    if abs(omega) > omega_max:
+        lam = min(lam, omega_max / abs(omega))
+    return v * lam, omega * lam
+
+
+def integrate_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
+    """Exact unicycle motion over dt with constant (v, omega).
+
+    Args:
+        pose: (N, 3) axle poses (x, y, psi).
+        v: (N,) forward speeds (m/s).
+        omega: (N,) turn rates (rad/s).
+        dt: duration (s).
+
+    Returns:
+        (N, 3) new poses (psi not wrapped).
+    """
+    pose = np.asarray(pose, dtype=float)
+    psi = pose[:, 2]
+    dpsi = omega * dt
+    psi1 = psi + dpsi
+    straight = np.abs(dpsi) < 1e-9
+    # sin(psi1) - sin(psi) = 2 cos(psi + dpsi/2) sin(dpsi/2): exact and well conditioned.
+    half = 0.5 * dpsi
+    mid = psi + half
+    safe_w = np.where(straight, 1.0, omega)
+    chord = np.where(straight, v * dt, 2.0 * v / safe_w * np.sin(half))
+    out = np.empty_like(pose)
+    out[:, 0] = pose[:, 0] + chord * np.cos(mid)
+    out[:, 1] = pose[:, 1] + chord * np.sin(mid)
+    out[:, 2] = psi1
+    return out

@@ -1,0 +1,66 @@
+"""Default physical and control parameters: the one place for these numbers.
+
+Paper parameters (Sec. VII-B, DESIGN.md section 5): K = diag(1, 1, 0.8, 0.8, 0.8),
+r = 0.15 m, eps_s = 0.1 m, l = 0.1 m, v_max = 0.3 m/s, omega_max = 1 rad/s, so
+rho = r + l = 0.25 m and epsilon = 2 rho + eps_s = 0.6 m (MATH.md section 8).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RobotParams", "ControlParams", "PAPER_GAINS"]
+
+#: Diagonal of the paper's gain matrix K.
+PAPER_GAINS = (1.0, 1.0, 0.8, 0.8, 0.8)
+
+
+@dataclass(frozen=True, slots=True)
+class RobotParams:
+    """A differential-drive robot driven through the off-axle point P."""
+
+    radius_m: float = 0.15
+    offset_m: float = 0.1
+    safety_margin_m: float = 0.1
+    v_max_mps: float = 0.3
+    omega_max_radps: float = 1.0
+
+    @property
+    def rho(self) -> float:
+        """Radius of the disc about P that contains the robot: rho = r + l."""
+        return self.radius_m + self.offset_m
+
+    @property
+    def epsilon(self) -> float:
+        """Sensing/activation distance epsilon = 2 rho + eps_s."""
+        return 2 * self.rho + self.safety_margin_m
+
+    @property
+    def top_speed_mps(self) -> float:
+        """Largest speed of P: the corner of the speed rectangle."""
+        return float(np.hypot(self.v_max_mps, self.offset_m * self.omega_max_radps))
+
+
+@dataclass(frozen=True, slots=True)
+class ControlParams:
+    """Controller settings shared by the agents and the twin.
+
+    safety: "reciprocal" (each robot of a pair imposes (q_i - q_j).u_i >= 0, which
+    implies the paper's row (10) for the pair and always admits u = 0, MATH.md
+    section 6 note (a)) or "paper" ((q_i - q_j).u_i >= (q_i - q_j).u_j with the
+    neighbour's broadcast velocity, eq. (15), which can be infeasible and lets two
+    reactive robots chatter toward each other).
+    """
+
+    gains: tuple[float, ...] = PAPER_GAINS
+    safety: str = "reciprocal"
+    watchdog_s: float = 0.5
+    max_neighbours: int = 16
+    recovery_gain: float = 1.0
+    max_extrapolation_s: float = 1.0
+
+    def gain_matrix(self) -> np.ndarray:
+        """K as a (5, 5) array."""
+        return np.diag(np.asarray(self.gains, dtype=float))

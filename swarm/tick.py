@@ -1,0 +1,193 @@
+"""The control tick: one pure function shared by the agent processes and the twin.
+
+``control_tick(own pose, neighbour states with ages, abstract state, goal,
+parameters, solver) -> TickResult``.  The process around it only adds timing,
+I/O and state keeping (STYLE.md, "The control tick").
+
+Per tick (DESIGN.md section 2): minimum-energy velocity (MATH.md section 3),
+convergence row (section 5), pairwise safety rows for neighbours within the
+activation radius (section 6, note (b)), the QP with the exact speed set U
+(section 8), and the map to (v, omega) with a last saturation guard.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarm.control import commanded_zeta, convergence_rows, min_energy_velocity_body
+from swarm.drive import (
+    drive_to_velocity,
+    reference_point,
+    saturate,
+    speed_set,
+    velocity_to_drive,
+)
+from swarm.params import ControlParams, RobotParams
+from swarm.qp import QPReport, SafetyQP
+
+__all__ = ["Neighbours", "TickResult", "control_tick", "stop_tick", "safety_rows", "NO_NEIGHBOURS"]
+
+
+@dataclass(slots=True)
+class Neighbours:
+    """What a robot knows of the robots around it (latest message of each).
+
+    ids: (M,) robot ids; positions: (M, 2) reference points P as published;
+    velocities: (M, 2) inertial velocities u as published; ages: (M,) seconds
+    since each was sent; static: (M,) True for bodies that no longer move (a
+    dead or frozen robot, kept as an obstacle at its last known position).
+    """
+
+    ids: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    ages: np.ndarray
+    static: np.ndarray
+
+    @staticmethod
+    def empty() -> Neighbours:
+        return Neighbours(
+            np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0),
+            np.zeros(0, dtype=bool),
+        )
+
+
+NO_NEIGHBOURS = Neighbours.empty()
+
+
+@dataclass(slots=True)
+class TickResult:
+    """The command of one tick and what the solver did (the agent's report)."""
+
+    v: float
+    omega: float
+    u: np.ndarray  # (2,) inertial velocity of P that (v, omega) produces
+    u_star: np.ndarray  # (2,) unconstrained optimum, inertial
+    nu: np.ndarray  # (2,) u in the group frame
+    nu_star: np.ndarray  # (2,) nu* in the group frame (paper's Fig. 4, 5)
+    report: QPReport
+    neighbours_in_range: int
+    neighbour_age_s: float  # median age of the neighbour states in range, -1 if none
+    convergence_value: float  # a_i . u (>= 0 when the row held)
+    nu_star_violates: bool  # a_i . nu* < 0: Proposition 1 fails here (MATH.md 5)
+    mode: str  # "run" or the reason for stopping
+
+
+def safety_rows(
+    q: np.ndarray,
+    neighbours: Neighbours,
+    robot: RobotParams,
+    control: ControlParams,
+    dt: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pairwise safety rows n_j . u >= b_j for neighbours in range (MATH.md section 6).
+
+    The neighbour's position is extrapolated by its age (q_j + u_j * age, age
+    capped); a row is active within epsilon plus the distance the pair can close
+    in one tick (2 v_max dt, note (b)) plus what the neighbour may have moved
+    unseen (its top speed times its age).  In "reciprocal" mode b_j = 0 (note
+    (a)); in "paper" mode b_j = n_j . u_j.  Inside the required separation
+    2 rho (grown by the age margin) a recovery term k (D - d) pushes apart.
+
+    Args:
+        q: (2,) own reference point.
+        neighbours: states of the others.
+        robot, control: parameters.
+        dt: own control period (s).
+
+    Returns:
+        (normals (M', 2), bounds (M',), selected (M',) indices into
+        ``neighbours``) sorted by distance, closest first.
+    """
+    if neighbours.ids.shape[0] == 0:
+        return _NO_ROWS
+    age = np.minimum(np.maximum(neighbours.ages, 0.0), control.max_extrapolation_s)
+    moving = ~neighbours.static
+    qj = neighbours.positions + (neighbours.velocities * age[:, None]) * moving[:, None]
+    d = q - qj
+    dist = np.hypot(d[:, 0], d[:, 1])
+    top = robot.top_speed_mps
+    margin = top * age * moving
+    reach = robot.epsilon + 2.0 * top * dt + margin
+    sel = np.flatnonzero(dist <= reach)
+    if sel.size == 0:
+        return _NO_ROWS
+    sel = sel[np.argsort(dist[sel], kind="stable")]
+    dd = dist[sel]
+    safe = np.maximum(dd, 1e-9)
+    normals = d[sel] / safe[:, None]
+    normals[dd < 1e-9] = (1.0, 0.0)
+    bounds = control.recovery_gain * np.maximum(0.0, 2.0 * robot.rho + margin[sel] - dd)
+    if control.safety == "paper":
+        vel = neighbours.velocities[sel] * moving[sel, None]
+        bounds = bounds + np.einsum("ij,ij->i", normals, vel)
+    return normals, bounds, sel
+
+
+_NO_ROWS = (np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.int64))
+
+
+def control_tick(
+    pose: np.ndarray,
+    abstract: np.ndarray,
+    n_group: int,
+    goal: np.ndarray,
+    gains: np.ndarray,
+    neighbours: Neighbours,
+    robot: RobotParams,
+    control: ControlParams,
+    qp: SafetyQP,
+    dt: float,
+) -> TickResult:
+    """Compute one robot's command for one tick.
+
+    Args:
+        pose: (3,) own axle pose (x, y, psi).
+        abstract: (5,) latest abstract state of the robot's group.
+        n_group: number of robots in the group (N >= 3).
+        goal: (5,) desired abstract state of the group (normalised).
+        gains: (5, 5) K.
+        neighbours: latest states of the other robots (any subset).
+        robot, control: parameters.
+        qp: this robot's solver (reused every tick).
+        dt: own control period (s).
+
+    Returns:
+        The TickResult; ``v``/``omega`` are within the speed limits.
+    """
+    q = reference_point(pose, robot.offset_m)
+    psi = float(pose[2])
+    theta = float(abstract[2])
+    c, s = math.cos(theta), math.sin(theta)
+    zeta = commanded_zeta(abstract, goal, gains)
+    d = q - abstract[:2]
+    p = np.array([[c * d[0] + s * d[1], -s * d[0] + c * d[1]]])
+    nu_star = min_energy_velocity_body(p, abstract, zeta)[0]
+    a_body = convergence_rows(p, abstract, zeta, n_group)[0]
+    u_star = np.array([c * nu_star[0] - s * nu_star[1], s * nu_star[0] + c * nu_star[1]])
+    a_in = np.array([c * a_body[0] - s * a_body[1], s * a_body[0] + c * a_body[1]])
+    normals, bounds, sel = safety_rows(q, neighbours, robot, control, dt)
+    box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, robot.offset_m)
+    u_qp, report = qp.solve(u_star, a_in, normals, bounds, box_rows, box_half)
+    v, omega = velocity_to_drive(u_qp, psi, robot.offset_m)
+    v, omega = saturate(v, omega, robot.v_max_mps, robot.omega_max_radps)
+    u = drive_to_velocity(v, omega, psi, robot.offset_m)
+    nu = np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
+    return TickResult(
+        v, omega, u, u_star, nu, nu_star, report, int(normals.shape[0]),
+        float(np.median(neighbours.ages[sel])) if sel.size else -1.0,
+        float(a_in @ u), bool(a_in @ u_star < 0.0),
+        "run" if report.status != "fallback" else "fallback",
+    )
+
+
+_STOP_REPORT = QPReport("solved", True, False, False, 0, False, 0.0, 0.0, 0)
+
+
+def stop_tick(reason: str) -> TickResult:
+    """A stopped robot's tick (watchdog, no group yet): zero command, reason in ``mode``."""
+    z = np.zeros(2)
+    return TickResult(0.0, 0.0, z, z, z, z, _STOP_REPORT, 0, -1.0, 0.0, False, reason)
