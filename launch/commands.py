@@ -1,9 +1,176 @@
-"""Subcommands beyond ``sim``: the emulator's processes, recording and analysis."""
+"""Subcommands beyond ``sim``: the emulator's processes, recording and analysis.
+
+Each role can run alone (``swarm hub``, ``swarm agent --id I``, ``swarm
+observer``, ``swarm supervisor``) with ``--connect tcp/HOST:PORT`` and
+``--prefix``, so one swarm can span several machines; ``swarm launch`` starts
+them all on this one.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+
+from launch.cli import (
+    EXIT_FAIL,
+    EXIT_OK,
+    UsageError,
+    _int_at_least,
+    _positive_float,
+    resolve_scenario,
+    run_ok,
+    write_json,
+)
+from swarm.bus import DEFAULT_PORT
+
+
+def _net_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
+                   help=f"hub endpoint (default tcp/127.0.0.1:{DEFAULT_PORT}; repeatable)")
+    p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
+
+
+def _connect(args: argparse.Namespace) -> list[str]:
+    eps = args.connect or [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    for e in eps:
+        if not (e.startswith("tcp/") or e.startswith("udp/")) or ":" not in e:
+            raise UsageError(f"--connect must look like tcp/HOST:PORT (got {e!r})")
+    _check_prefix(args.prefix)
+    return eps
+
+
+def _check_prefix(prefix: str) -> None:
+    bad = set("*$?#") & set(prefix)
+    if not prefix or bad or prefix.startswith("/") or prefix.endswith("/"):
+        raise UsageError(f"--prefix must be a plain key expression such as 'swarm' (got {prefix!r})")
+
+
+def _scenario_passthrough(args: argparse.Namespace) -> list[str]:
+    """The scenario and its overrides, as arguments for a child process."""
+    sc = resolve_scenario(args)
+    out = [args.scenario, "-n", str(sc.robots), "--seed", str(sc.seed)]
+    if args.goal:
+        out += ["--goal", args.goal]
+    if args.rate:
+        out += ["--rate", args.rate]
+    if args.duration:
+        out += ["--duration", str(args.duration)]
+    return out
+
+
+# --- roles -----------------------------------------------------------------------------
+
+def cmd_hub(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from swarm.bus import run_hub
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if not 0 < args.port < 65536:
+        raise UsageError(f"--port must be in 1..65535 (got {args.port})")
+    print(f"hub listening on tcp/{args.host}:{args.port}", file=sys.stderr, flush=True)
+    run_hub(args.port, args.host, stop, connect=args.connect)
+    return EXIT_OK
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from agents.agent import AgentConfig, run_agent
+    from swarm.scenario import initial_poses, robot_rates
+
+    sc = resolve_scenario(args)
+    connect = _connect(args)
+    if not 0 <= args.id < sc.robots:
+        raise UsageError(f"--id must be in 0..{sc.robots - 1} for {sc.robots} robots "
+                         f"(got {args.id})")
+    rng = np.random.default_rng(sc.seed)
+    poses = initial_poses(sc, rng)
+    rates, phases = robot_rates(sc, rng)
+    cfg = AgentConfig(rid=args.id, pose=tuple(float(v) for v in poses[args.id]),
+                      rate_hz=float(rates[args.id]), phase=float(phases[args.id]),
+                      robot=sc.robot, control=sc.control, prefix=args.prefix,
+                      connect=tuple(connect))
+    run_agent(cfg)
+    return EXIT_OK
+
+
+def cmd_observer(args: argparse.Namespace) -> int:
+    from observer.observer import run_observer
+
+    sc = resolve_scenario(args)
+    run_observer(args.prefix, _connect(args), rate_hz=args.rate_hz or sc.observer_rate_hz,
+                 noise_m=sc.observer_noise_m, seed=sc.seed)
+    return EXIT_OK
+
+
+def cmd_supervisor(args: argparse.Namespace) -> int:
+    from observer.supervisor import run_supervisor
+
+    sc = resolve_scenario(args)
+    run_supervisor(sc, args.prefix, _connect(args), start_timeout_s=args.start_timeout)
+    return EXIT_OK
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from launch.launcher import LaunchOptions, run_launch
+    from launch.report import print_summary
+
+    sc = resolve_scenario(args)
+    _check_prefix(args.prefix)
+    if args.port is not None and not 0 < args.port < 65536:
+        raise UsageError(f"--port must be in 1..65535 (got {args.port})")
+    opts = LaunchOptions(scenario=sc, scenario_args=_scenario_passthrough(args), port=args.port,
+                         prefix=args.prefix, headless=args.headless,
+                         log_dir=None if args.logs is None else Path(args.logs))
+    summary = run_launch(opts)
+    write_json(args.json, summary)
+    print_summary(summary, title=f"swarm launch: {sc.name} ({sc.robots} robots, seed {sc.seed})")
+    return EXIT_OK if run_ok(summary) and not summary.get("crashed") else EXIT_FAIL
 
 
 def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Register the subcommands on the ``swarm`` parser."""
+    p = sub.add_parser("launch", parents=[common],
+                       help="run a scenario as N agent processes over Zenoh",
+                       description="Start a hub (Zenoh router on loopback), the observer, the "
+                                   "supervisor and one process per robot; show a live dashboard; "
+                                   "stop when converged (after a hold), at --duration or on "
+                                   "Ctrl-C; print and write the summary.")
+    p.add_argument("--port", type=int, help="hub port (default: a free port)")
+    p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
+    p.add_argument("--headless", action="store_true", help="no dashboard, a progress line")
+    p.add_argument("--logs", metavar="DIR", help="write each child's output to DIR")
+    p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("hub", help="run the Zenoh router that every process connects to")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help=f"port to listen on (default {DEFAULT_PORT})")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for other machines)")
+    p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
+                   help="another hub to connect to (repeatable)")
+    p.set_defaults(func=cmd_hub)
+
+    p = sub.add_parser("agent", parents=[common], help="run one robot process")
+    p.add_argument("--id", type=_int_at_least(0), required=True, help="robot id (0..N-1)")
+    _net_options(p)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("observer", parents=[common],
+                       help="run the observer (computes and publishes abstract states)")
+    p.add_argument("--rate-hz", type=_positive_float, help="observer rate (default: scenario)")
+    _net_options(p)
+    p.set_defaults(func=cmd_observer)
+
+    p = sub.add_parser("supervisor", parents=[common],
+                       help="run the supervisor (publishes goals)")
+    p.add_argument("--start-timeout", type=_positive_float, default=60.0,
+                   help="start even if not every robot is alive after this many seconds")
+    _net_options(p)
+    p.set_defaults(func=cmd_supervisor)
+

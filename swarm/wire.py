@@ -174,6 +174,12 @@ def _validate_robot_state(m: dict) -> None:
     _num(m, "age_neighbour_s", -1.0, 1e9)
     _int(m, "neighbours", 0, MAX_ID)
     _bool(m, "nu_star_violates")
+    for k in ("lat_abstract_ms", "lat_neighbour_ms"):  # optional: measured by agents
+        if k in m:
+            _num(m, k, -1.0, 1e9)
+    for k in ("missed", "invalid"):
+        if k in m:
+            _int(m, k)
     qp = m.get("qp")
     if not isinstance(qp, dict):
         raise WireError("qp: expected a map")
@@ -198,6 +204,8 @@ def _validate_abstract(m: dict) -> None:
     n = _int(m, "n", 3, MAX_ID)
     if len(_ids(m, "members")) != n:
         raise WireError("members: length must equal n")
+    if "lat_in_ms" in m:
+        _num(m, "lat_in_ms", -1.0, 1e9)
 
 
 def _validate_goal(m: dict) -> None:

@@ -1,0 +1,225 @@
+"""One robot as its own OS process (DESIGN.md section 2, "agent").
+
+The process owns the robot's emulated body (a unicycle integrated exactly
+between ticks), its clock (own rate and phase) and its state: the latest
+abstract state and goal of its group and the latest state of every other
+robot.  Each tick it calls :func:`swarm.tick.control_tick`, the same function
+as the twin, and publishes its state.  Zenoh callbacks only store what they
+receive; the loop sleeps until the next tick (never polls).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm.bus import Bus
+from swarm.drive import integrate_unicycle, reference_point
+from swarm.params import ControlParams, RobotParams
+from swarm.qp import SafetyQP
+from swarm.tick import Neighbours, control_tick, stop_tick
+from swarm.wire import keys, robot_state_msg
+
+__all__ = ["AgentConfig", "run_agent", "NeighbourTable"]
+
+
+@dataclass
+class AgentConfig:
+    rid: int
+    pose: tuple[float, float, float]
+    rate_hz: float
+    phase: float  # fraction of a period in [0, 1)
+    robot: RobotParams = field(default_factory=RobotParams)
+    control: ControlParams = field(default_factory=ControlParams)
+    prefix: str = "swarm"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    group: int = 0
+    stale_s: float = 1.0  # a neighbour silent for this long is treated as a static body
+
+
+class NeighbourTable:
+    """Latest state of every other robot, in preallocated arrays keyed by id.
+
+    Written by the subscriber callback (one slot per robot id), read by the
+    control loop; a lock keeps a row's fields consistent.
+    """
+
+    def __init__(self, own_id: int, capacity: int = 64) -> None:
+        self.own_id = own_id
+        self._slot: dict[int, int] = {}
+        self.ids = np.zeros(capacity, dtype=np.int64)
+        self.p = np.zeros((capacity, 2))
+        self.u = np.zeros((capacity, 2))
+        self.t_ns = np.zeros(capacity, dtype=np.int64)
+        self.dead = np.zeros(capacity, dtype=bool)
+        self.n = 0
+        self.lock = threading.Lock()
+
+    def _grow(self) -> None:
+        cap = self.ids.shape[0] * 2
+        for name in ("ids", "p", "u", "t_ns", "dead"):
+            old = getattr(self, name)
+            new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
+            new[: old.shape[0]] = old
+            setattr(self, name, new)
+
+    def update(self, rid: int, p: list[float], u: list[float], t_ns: int) -> None:
+        if rid == self.own_id:
+            return
+        with self.lock:
+            s = self._slot.get(rid)
+            if s is None:
+                if self.n >= self.ids.shape[0]:
+                    self._grow()
+                s = self.n
+                self._slot[rid] = s
+                self.ids[s] = rid
+                self.n += 1
+            elif t_ns <= self.t_ns[s]:
+                return  # out of order
+            self.p[s] = p
+            self.u[s] = u
+            self.t_ns[s] = t_ns
+            self.dead[s] = False
+
+    def mark_dead(self, rid: int) -> None:
+        """Liveliness lost: the body stays where it stopped, as a static obstacle."""
+        with self.lock:
+            s = self._slot.get(rid)
+            if s is not None:
+                self.dead[s] = True
+
+    def snapshot(self, now_ns: int, stale_s: float) -> Neighbours:
+        with self.lock:
+            n = self.n
+            ages = (now_ns - self.t_ns[:n]) * 1e-9
+            static = self.dead[:n] | (ages > stale_s)
+            return Neighbours(self.ids[:n].copy(), self.p[:n].copy(), self.u[:n].copy(),
+                              ages, static)
+
+
+class _Latest:
+    """The newest abstract state and goal of each group (from callbacks)."""
+
+    def __init__(self) -> None:
+        self.abstract: dict[int, tuple[np.ndarray, int, int]] = {}  # x, n, t_ns
+        self.goal: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}  # x, gains, t_ns
+        self.lat_abstract_ms: list[float] = []
+        self.lat_neighbour_ms: list[float] = []
+
+
+def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
+              duration_s: float | None = None) -> dict:
+    """Run one robot until ``stop`` is set (SIGINT/SIGTERM set it too).
+
+    Returns counters (ticks, missed ticks, invalid messages) when it ends.
+    """
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    robot, control = cfg.robot, cfg.control
+    period = 1.0 / cfg.rate_hz
+    table = NeighbourTable(cfg.rid)
+    latest = _Latest()
+    group = cfg.group
+    qp = SafetyQP(control.max_neighbours)
+    pose = np.array([cfg.pose], dtype=float)
+    cmd = (0.0, 0.0)
+    seq = 0
+    missed = 0
+    prefix = cfg.prefix
+
+    def on_state(key: str, m: dict, recv_ns: int) -> None:
+        table.update(m["id"], m["p"], m["u"], m["t_ns"])
+        if m["id"] != cfg.rid and len(latest.lat_neighbour_ms) < 10000:
+            latest.lat_neighbour_ms.append((recv_ns - m["t_ns"]) * 1e-6)
+
+    def on_abstract(key: str, m: dict, recv_ns: int) -> None:
+        g = m["group"]
+        old = latest.abstract.get(g)
+        if old is None or m["t_ns"] > old[2]:
+            latest.abstract[g] = (np.asarray(m["x"], dtype=float), m["n"], m["t_ns"])
+        if len(latest.lat_abstract_ms) < 10000:
+            latest.lat_abstract_ms.append((recv_ns - m["t_ns"]) * 1e-6)
+
+    def on_goal(key: str, m: dict, recv_ns: int) -> None:
+        old = latest.goal.get(m["group"])
+        if old is None or m["t_ns"] >= old[2]:
+            latest.goal[m["group"]] = (np.asarray(m["x"], dtype=float),
+                                       np.diag(np.asarray(m["gains"], dtype=float)), m["t_ns"])
+
+    def on_members(key: str, m: dict, recv_ns: int) -> None:
+        nonlocal group
+        if cfg.rid in m["members"]:
+            group = m["group"]
+
+    def on_alive(ident: str, alive: bool) -> None:
+        if not alive and ident.isdigit():
+            table.mark_dead(int(ident))
+
+    with Bus(prefix, connect=list(cfg.connect)) as bus:
+        bus.subscribe(f"{prefix}/robot/*/state", on_state, "robot_state")
+        bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract")
+        bus.subscribe(f"{prefix}/group/*/goal", on_goal, "goal")
+        bus.subscribe(f"{prefix}/group/*/members", on_members, "members")
+        bus.watch_alive("agent", on_alive)
+        bus.declare_alive("agent", cfg.rid)
+        state_key = keys.robot_state(prefix, cfg.rid)
+
+        t_start = time.monotonic()
+        next_tick = t_start + cfg.phase * period
+        last_tick_mono: float | None = None
+        end = None if duration_s is None else t_start + duration_s
+        while not stop.is_set():
+            wait = next_tick - time.monotonic()
+            if wait > 0 and stop.wait(wait):
+                break
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            # skip ticks we are too late for (a late tick is worse than a missed one)
+            late = now - next_tick
+            if late > period:
+                skipped = int(late // period)
+                missed += skipped
+                next_tick += skipped * period
+            next_tick += period
+            if last_tick_mono is not None:
+                pose = integrate_unicycle(pose, np.array([cmd[0]]), np.array([cmd[1]]),
+                                          now - last_tick_mono)
+            dt_actual = 0.0 if last_tick_mono is None else now - last_tick_mono
+            last_tick_mono = now
+            now_ns = time.time_ns()
+            ab = latest.abstract.get(group)
+            gl = latest.goal.get(group)
+            age_abs = -1.0 if ab is None else (now_ns - ab[2]) * 1e-9
+            if ab is None or gl is None:
+                res = stop_tick("no-group")
+            elif age_abs > control.watchdog_s or (now_ns - gl[2]) * 1e-9 > max(
+                    control.watchdog_s, 2.0):
+                res = stop_tick("watchdog")
+            else:
+                nb = table.snapshot(now_ns, cfg.stale_s)
+                res = control_tick(pose[0], ab[0], ab[1], gl[0], gl[1], nb, robot, control,
+                                   qp, period)
+            cmd = (res.v, res.omega)
+            seq += 1
+            q = reference_point(pose[0], robot.offset_m)
+            msg = robot_state_msg(cfg.rid, seq, now_ns, group, pose[0], q, res, period,
+                                  dt_actual, age_abs, res.neighbour_age_s)
+            la, ln = latest.lat_abstract_ms, latest.lat_neighbour_ms
+            msg["lat_abstract_ms"] = float(np.median(la)) if la else -1.0
+            msg["lat_neighbour_ms"] = float(np.median(ln)) if ln else -1.0
+            latest.lat_abstract_ms = []
+            latest.lat_neighbour_ms = []
+            msg["missed"] = missed
+            msg["invalid"] = bus.invalid.total
+            bus.put(state_key, msg)
+        return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,
+                "pose": [float(v) for v in pose[0]]}
+

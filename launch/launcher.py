@@ -1,0 +1,331 @@
+"""``swarm launch``: start the hub, observer, supervisor and N agents, watch, stop.
+
+Children are started with ``subprocess`` (fork + exec; the launcher opens its
+own Zenoh session only after they are started and never forks after that
+without exec).  Every child is ended by its PID on the way out: SIGTERM, then
+SIGKILL after a grace period.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from swarm.abstraction import abstract_error
+from swarm.bus import Bus, free_port, wait_for_port
+from swarm.scenario import Scenario
+from swarm.summary import SummaryBuilder
+
+__all__ = ["LaunchOptions", "Launcher", "run_launch"]
+
+
+@dataclass
+class LaunchOptions:
+    scenario: Scenario
+    scenario_args: list[str]  # scenario path and overrides, passed on to every child
+    port: int | None = None
+    prefix: str = "swarm"
+    headless: bool = False
+    start_timeout_s: float = 60.0
+    extra_agent_args: list[str] = field(default_factory=list)
+    log_dir: Path | None = None
+
+
+@dataclass
+class Child:
+    role: str
+    ident: str
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    log: object | None = None
+
+
+class Launcher:
+    """Owns the child processes of one launch."""
+
+    def __init__(self, opts: LaunchOptions) -> None:
+        self.opts = opts
+        self.port = opts.port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.children: list[Child] = []
+        self._stopping = False
+
+    # -- processes ------------------------------------------------------------------
+    def _cmd(self, *args: str) -> list[str]:
+        return [sys.executable, "-m", "launch.cli", *args]
+
+    def spawn(self, role: str, ident: str, args: list[str]) -> Child:
+        child = Child(role, ident, self._cmd(*args))
+        out = subprocess.DEVNULL
+        if self.opts.log_dir is not None:
+            self.opts.log_dir.mkdir(parents=True, exist_ok=True)
+            child.log = open(self.opts.log_dir / f"{role}-{ident}.log", "wb")  # noqa: SIM115
+            out = child.log
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        child.proc = subprocess.Popen(child.argv, stdin=subprocess.DEVNULL, stdout=out,
+                                      stderr=subprocess.STDOUT, env=env)
+        self.children.append(child)
+        return child
+
+    def start_all(self) -> None:
+        o = self.opts
+        common = ["--connect", self.endpoint, "--prefix", o.prefix]
+        self.spawn("hub", "0", ["hub", "--port", str(self.port)])
+        if not wait_for_port("127.0.0.1", self.port, 15.0):
+            raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
+        self.spawn("observer", "0", ["observer", *o.scenario_args, *common])
+        self.spawn("supervisor", "0", ["supervisor", *o.scenario_args, *common,
+                                       "--start-timeout", str(o.start_timeout_s)])
+        for i in range(o.scenario.robots):
+            self.spawn("agent", str(i), ["agent", *o.scenario_args, "--id", str(i), *common,
+                                         *o.extra_agent_args])
+
+    def agent_pids(self) -> list[int]:
+        return [c.proc.pid for c in self.children if c.role == "agent" and c.proc]
+
+    def dead_children(self) -> list[Child]:
+        return [c for c in self.children if c.proc is not None and c.proc.poll() is not None]
+
+    def stop_all(self, grace_s: float = 5.0) -> None:
+        """SIGTERM every child (agents first, hub last), then SIGKILL what remains."""
+        self._stopping = True
+        order = {"agent": 0, "supervisor": 1, "observer": 2, "recorder": 3, "hub": 4}
+        ordered = sorted(self.children, key=lambda c: order.get(c.role, 5))
+        for stage in sorted(set(order.get(c.role, 5) for c in ordered)):
+            group = [c for c in ordered if order.get(c.role, 5) == stage]
+            for c in group:
+                if c.proc is not None and c.proc.poll() is None:
+                    try:
+                        c.proc.send_signal(signal.SIGTERM)
+                    except ProcessLookupError:
+                        pass
+            end = time.monotonic() + grace_s
+            for c in group:
+                if c.proc is None:
+                    continue
+                try:
+                    c.proc.wait(timeout=max(0.05, end - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait(timeout=5)
+        for c in self.children:
+            if c.log is not None:
+                c.log.close()
+
+
+class _Monitor:
+    """What the launcher learns from the bus: a SummaryBuilder plus dashboard data."""
+
+    def __init__(self, sc: Scenario) -> None:
+        self.sc = sc
+        self.lock = threading.Lock()
+        self.builder: SummaryBuilder | None = None
+        self.pending: list[tuple[str, dict]] = []
+        self.robots: dict[int, dict] = {}
+        self.groups: dict[int, dict] = {}
+        self.goals: dict[int, list[float]] = {}
+        self.started = threading.Event()
+        self.t0_ns = 0
+        self.lat_abstract: list[float] = []
+        self.lat_neighbour: list[float] = []
+        self.lat_in: list[float] = []
+        self.missed: dict[int, int] = {}
+        self.agent_invalid: dict[int, int] = {}
+        self.alive: set[str] = set()
+
+    def on_message(self, key: str, m: dict, recv_ns: int) -> None:
+        from swarm.wire import kind_of_key
+
+        kind = kind_of_key(key)
+        with self.lock:
+            if kind == "event" and m.get("kind") == "start" and self.builder is None:
+                self.t0_ns = m["t_ns"]
+                self.builder = SummaryBuilder(self.sc.robot.rho, self.sc.tolerance,
+                                              self.sc.hold_s, self.t0_ns)
+                for k, pm in self.pending:
+                    if pm.get("t_ns", 0) >= self.t0_ns:
+                        self.builder.feed(k, pm)
+                self.pending.clear()
+                self.started.set()
+            if kind == "robot_state":
+                self.robots[m["id"]] = m
+                if m.get("lat_abstract_ms", -1) >= 0:
+                    self.lat_abstract.append(m["lat_abstract_ms"])
+                if m.get("lat_neighbour_ms", -1) >= 0:
+                    self.lat_neighbour.append(m["lat_neighbour_ms"])
+                self.missed[m["id"]] = m.get("missed", 0)
+                self.agent_invalid[m["id"]] = m.get("invalid", 0)
+            elif kind == "abstract":
+                self.groups[m["group"]] = m
+                if m.get("lat_in_ms", -1) >= 0:
+                    self.lat_in.append(m["lat_in_ms"])
+            elif kind == "goal":
+                self.goals[m["group"]] = m["x"]
+            if kind is None:
+                return
+            if self.builder is None:
+                if kind in ("goal", "event"):
+                    self.pending.append((kind, m))
+            elif m.get("t_ns", 0) >= self.t0_ns or kind == "event":
+                self.builder.feed(kind, m)
+
+    def on_alive(self, ident: str, up: bool) -> None:
+        with self.lock:
+            (self.alive.add if up else self.alive.discard)(ident)
+
+
+def _stat(v: list[float]) -> dict | None:
+    if not v:
+        return None
+    a = np.asarray(v)
+    return {"median": round(float(np.median(a)), 3), "p99": round(float(np.percentile(a, 99)), 3)}
+
+
+def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
+    from rich.console import Group
+    from rich.table import Table
+
+    gt = Table(title=f"{sc.name}: t = {elapsed:5.1f} s", title_justify="left")
+    for col in ("group", "n", "mu1", "mu2", "theta", "s1", "s2", "|err|"):
+        gt.add_column(col, justify="right")
+    with mon.lock:
+        groups = dict(mon.groups)
+        goals = dict(mon.goals)
+        robots = dict(mon.robots)
+    for g, m in sorted(groups.items()):
+        if g in goals:
+            e = abstract_error(np.asarray(goals[g]), np.asarray(m["x"]))
+            gt.add_row(str(g), str(m["n"]), *(f"{v:+.3f}" for v in e),
+                       f"{float(np.linalg.norm(e)):.3f}")
+    rt = Table(title="robots", title_justify="left")
+    for col in ("id", "rate Hz", "mode", "qp", "nbrs", "abs age ms"):
+        rt.add_column(col, justify="right")
+    now = time.time_ns()
+    for rid, m in sorted(robots.items())[:40]:
+        rate = 1.0 / m["dt_s"] if m["dt_s"] > 0 else 0.0
+        stale = (now - m["t_ns"]) * 1e-9 > 1.0
+        rt.add_row(str(rid), f"{rate:5.1f}", "silent" if stale else m["mode"],
+                   m["qp"]["status"], str(m["neighbours"]),
+                   f"{m['age_abstract_s'] * 1e3:5.0f}" if m["age_abstract_s"] >= 0 else "-")
+    if len(robots) > 40:
+        rt.caption = f"{len(robots) - 40} more robots not shown"
+    return Group(gt, rt)
+
+
+def run_launch(opts: LaunchOptions, console=None) -> dict:
+    """Run one launch to the end; returns the summary dict."""
+    from rich.console import Console
+    from rich.live import Live
+
+    sc = opts.scenario
+    console = console or Console(stderr=True)
+    stop = threading.Event()
+    prev = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            prev[sig] = signal.signal(sig, lambda *_: stop.set())
+    launcher = Launcher(opts)
+    mon = _Monitor(sc)
+    reason = "duration"
+    wall0 = time.monotonic()
+    try:
+        launcher.start_all()
+        with Bus(opts.prefix, connect=[launcher.endpoint]) as bus:
+            bus.subscribe(f"{opts.prefix}/**", mon.on_message)
+            bus.watch_alive("agent", mon.on_alive)
+            live = None
+            if not opts.headless:
+                live = Live(console=console, refresh_per_second=4, transient=False)
+                live.start()
+            try:
+                t_start_wait = time.monotonic()
+                failed = False
+                while not mon.started.is_set():
+                    if stop.wait(0.1):
+                        reason = "interrupted"
+                        failed = True
+                        break
+                    if launcher.dead_children():
+                        reason = "a process died during start-up"
+                        failed = True
+                        break
+                    if time.monotonic() - t_start_wait > opts.start_timeout_s + 15:
+                        reason = "start-up timed out"
+                        failed = True
+                        break
+                    if opts.headless:
+                        with mon.lock:
+                            n = len(mon.alive)
+                        console.print(f"starting: {n}/{sc.robots} agents alive", end="\r")
+                t_run = time.monotonic()
+                last_line = 0.0
+                while not failed:
+                    if stop.wait(0.25):
+                        reason = "interrupted"
+                        break
+                    elapsed = time.monotonic() - t_run
+                    with mon.lock:
+                        done = mon.builder is not None and mon.builder.converged()
+                    if done:
+                        reason = "converged"
+                        break
+                    if elapsed >= sc.duration_s:
+                        reason = "duration"
+                        break
+                    if live is not None:
+                        live.update(_dashboard(mon, sc, elapsed))
+                    elif time.monotonic() - last_line > 1.0:
+                        last_line = time.monotonic()
+                        with mon.lock:
+                            g = mon.groups.get(0)
+                            goal = mon.goals.get(0)
+                            n = len(mon.alive)
+                        txt = "waiting for the abstract state"
+                        if g is not None and goal is not None:
+                            e = abstract_error(np.asarray(goal), np.asarray(g["x"]))
+                            txt = f"|err| {float(np.linalg.norm(e)):.3f}"
+                        console.print(f"t={elapsed:6.1f} s  {n} agents  {txt}", highlight=False)
+            finally:
+                if live is not None:
+                    live.stop()
+            with mon.lock:
+                builder = mon.builder
+                summary = builder.summary() if builder is not None else {
+                    "robots": 0, "converged": False, "time_to_converge_s": None,
+                    "final_error": None, "min_separation_m": None, "collisions": 0,
+                    "qp": {}, "duration_s": 0.0}
+                summary["net_latency_ms"] = {
+                    "robot_to_observer": _stat(mon.lat_in),
+                    "observer_to_robot": _stat(mon.lat_abstract),
+                    "robot_to_robot": _stat(mon.lat_neighbour),
+                }
+                summary["missed_ticks"] = int(sum(mon.missed.values()))
+                summary["messages_invalid"] = int(sum(mon.agent_invalid.values())) + \
+                    bus.invalid.total
+    finally:
+        launcher.stop_all()
+        for sig, h in prev.items():
+            signal.signal(sig, h)
+    summary["processes"] = len(set(launcher.agent_pids()))
+    crashed = [f"{c.role}-{c.ident}" for c in launcher.children
+               if c.proc is not None and c.proc.returncode not in (0, -signal.SIGTERM, None)]
+    summary["crashed"] = crashed
+    summary["stopped_because"] = reason
+    summary["wall_time_s"] = round(time.monotonic() - wall0, 3)
+    summary["port"] = launcher.port
+    summary["seed"] = sc.seed
+    summary["scenario"] = sc.name
+    if summary.get("time_to_converge_s") is not None and not math.isfinite(
+            summary["time_to_converge_s"]):
+        summary["time_to_converge_s"] = None
+    return summary

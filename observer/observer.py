@@ -1,0 +1,99 @@
+"""The observer process: the paper's tracking system (DESIGN.md section 2).
+
+Keeps the newest state of each live robot (liveliness tokens), computes each
+group's abstract state at its own rate from its live, fresh members (never from
+fewer than 3) and publishes it.  It is the only source of the abstract state.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import numpy as np
+
+from swarm.abstraction import abstract_state
+from swarm.bus import Bus
+from swarm.wire import SCHEMA_VERSION, keys
+
+__all__ = ["run_observer"]
+
+
+def run_observer(
+    prefix: str,
+    connect: list[str],
+    rate_hz: float = 20.0,
+    noise_m: float = 0.0,
+    seed: int = 0,
+    stale_s: float = 1.0,
+    stop: threading.Event | None = None,
+) -> dict:
+    """Run until ``stop`` is set (or SIGINT/SIGTERM); returns counters."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    rng = np.random.default_rng([seed, 2])
+    lock = threading.Lock()
+    states: dict[int, tuple[list[float], int, int]] = {}  # id -> (p, group, t_ns)
+    dead: set[int] = set()
+    lat_in: list[float] = []
+    seqs: dict[int, int] = {}
+    published = 0
+
+    def on_state(key: str, m: dict, recv_ns: int) -> None:
+        rid = m["id"]
+        with lock:
+            old = states.get(rid)
+            if old is None or m["t_ns"] > old[2]:
+                states[rid] = (m["p"], m["group"], m["t_ns"])
+            if len(lat_in) < 100000:
+                lat_in.append((recv_ns - m["t_ns"]) * 1e-6)
+
+    def on_alive(ident: str, alive: bool) -> None:
+        if not ident.isdigit():
+            return
+        with lock:
+            if alive:
+                dead.discard(int(ident))
+            else:
+                dead.add(int(ident))
+
+    period = 1.0 / rate_hz
+    with Bus(prefix, connect=connect) as bus:
+        bus.subscribe(f"{prefix}/robot/*/state", on_state, "robot_state")
+        bus.watch_alive("agent", on_alive)
+        bus.declare_alive("observer", 0)
+        next_t = time.monotonic()
+        while not stop.is_set():
+            next_t += period
+            wait = next_t - time.monotonic()
+            if wait < -period:
+                next_t = time.monotonic()  # fell behind: do not burst
+            elif wait > 0 and stop.wait(wait):
+                break
+            now_ns = time.time_ns()
+            with lock:
+                groups: dict[int, list[tuple[int, list[float]]]] = {}
+                for rid, (p, g, t_ns) in states.items():
+                    if rid in dead or g < 0 or (now_ns - t_ns) * 1e-9 > stale_s:
+                        continue
+                    groups.setdefault(g, []).append((rid, p))
+                lat = float(np.median(lat_in)) if lat_in else -1.0
+                lat_in.clear()
+            for g, members in sorted(groups.items()):
+                if len(members) < 3:
+                    continue
+                members.sort()
+                pts = np.array([p for _, p in members])
+                if noise_m > 0:
+                    pts = pts + rng.normal(0.0, noise_m, pts.shape)
+                x = abstract_state(pts)
+                seqs[g] = seqs.get(g, 0) + 1
+                bus.put(keys.abstract(prefix, g), {
+                    "schema": SCHEMA_VERSION, "group": g, "seq": seqs[g], "t_ns": time.time_ns(),
+                    "x": [float(v) for v in x], "n": len(members),
+                    "members": [rid for rid, _ in members], "lat_in_ms": lat})
+                published += 1
+        return {"published": published, "invalid": bus.invalid.total}

@@ -1,0 +1,288 @@
+"""The one module that talks to Eclipse Zenoh (DESIGN.md sections 2, 4 and 9).
+
+Session configuration (a star: one router hub on loopback, every other
+process a client of it, multicast scouting off), key expressions under a
+prefix, and the codec (:mod:`swarm.wire`).  Every received payload is decoded
+and validated here; what fails is dropped and counted in ``Bus.invalid``, so a
+malformed message never reaches a callback, let alone the math.
+
+Callbacks run on Zenoh's threads: they only decode, validate and store.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from swarm.wire import DecodeCounter, WireError, decode, encode, kind_of_key
+
+__all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT"]
+
+DEFAULT_PORT = 7447
+_ENCODING = zenoh.Encoding("application/msgpack")
+_log = logging.getLogger("swarm.bus")
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``host`` right now (tests and launches pick their own)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for_port(host: str, port: int, deadline_s: float) -> bool:
+    """Poll a TCP connect until the hub listens or the deadline passes (startup only)."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def zenoh_config(
+    mode: str = "client",
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    lease_ms: int = 2000,
+) -> zenoh.Config:
+    """Build a Zenoh config for the star topology of DESIGN.md section 9.
+
+    Args:
+        mode: "router" for the hub, "client" for every other process.
+        listen: endpoints to listen on, e.g. ["tcp/127.0.0.1:7447"].
+        connect: endpoints to connect to.
+        lease_ms: the lease this process announces; a frozen process is seen as
+            gone after about this long (its socket-close is seen at once).
+    """
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    else:
+        conf.insert_json5("listen/endpoints", "[]")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+        conf.insert_json5("connect/timeout_ms", "10000")
+        conf.insert_json5("connect/retry", json.dumps(
+            {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+    conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    conf.insert_json5("transport/link/tx/keep_alive", "4")
+    return conf
+
+
+class Bus:
+    """A Zenoh session with the project's keys and codec.
+
+    Use as a context manager; every declared entity is undeclared when the
+    session closes.
+
+    Args:
+        prefix: key-expression prefix (several swarms can share one network).
+        connect: endpoints of the hub (clients).
+        listen: endpoints to listen on (the hub).
+        mode: "client" or "router".
+        lease_ms: see :func:`zenoh_config`.
+    """
+
+    def __init__(
+        self,
+        prefix: str = "swarm",
+        connect: list[str] | None = None,
+        listen: list[str] | None = None,
+        mode: str = "client",
+        lease_ms: int = 2000,
+    ) -> None:
+        self.prefix = prefix
+        self.invalid = DecodeCounter()
+        self.received = 0
+        self._conf = zenoh_config(mode, listen, connect, lease_ms)
+        self._session: zenoh.Session | None = None
+        self._keep: list[Any] = []  # tokens and subscribers must stay referenced
+        self._publishers: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    # -- lifecycle ------------------------------------------------------------------
+    def open(self) -> Bus:
+        self._session = zenoh.open(self._conf)
+        return self
+
+    def close(self) -> None:
+        if self._session is not None:
+            try:
+                for ent in self._keep:
+                    try:
+                        ent.undeclare()
+                    except Exception:  # already gone with the session
+                        pass
+                self._keep.clear()
+                self._publishers.clear()
+                self._session.close()
+            except Exception as exc:  # closing must never raise on the way out
+                _log.debug("close: %s", exc)
+            self._session = None
+
+    def __enter__(self) -> Bus:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("the bus is not open")
+        return self._session
+
+    def hub_connected(self) -> bool:
+        """True while this client has a router (the hub) connected."""
+        try:
+            return len(self.session.info.routers_zid()) > 0
+        except Exception:
+            return False
+
+    # -- publishing -----------------------------------------------------------------
+    def put(self, key: str, msg: dict) -> None:
+        """Publish a message dict on a key (never raises: a lost hub loses the message)."""
+        self.put_bytes(key, encode(msg))
+
+    def put_bytes(self, key: str, data: bytes) -> None:
+        pub = self._publishers.get(key)
+        try:
+            if pub is None:
+                pub = self.session.declare_publisher(key, encoding=_ENCODING)
+                self._publishers[key] = pub
+            pub.put(data)
+        except Exception as exc:
+            _log.debug("put %s: %s", key, exc)
+
+    # -- subscribing ----------------------------------------------------------------
+    def subscribe(
+        self,
+        key_expr: str,
+        callback: Callable[[str, dict, int], None],
+        kind: str | None = None,
+    ) -> None:
+        """Subscribe; ``callback(key, msg, recv_ns)`` gets only valid messages.
+
+        ``kind`` is the message kind to validate against; by default it is
+        taken from each sample's key (:func:`swarm.wire.kind_of_key`).
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            recv_ns = time.time_ns()
+            key = str(sample.key_expr)
+            k = kind or kind_of_key(key)
+            try:
+                if k is None:
+                    raise WireError("unknown key")
+                msg = decode(sample.payload.to_bytes(), k)
+            except WireError as err:
+                self.invalid.drop(k or "unknown", err)
+                return
+            except Exception as err:  # a payload that cannot even be read
+                self.invalid.drop(k or "unknown", err)
+                return
+            self.received += 1
+            try:
+                callback(key, msg, recv_ns)
+            except Exception:  # a bug in a handler must not kill Zenoh's thread
+                _log.exception("handler for %s failed", key)
+
+        self._keep.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes, int], None]) -> None:
+        """Subscribe to raw payloads (the recorder stores bytes as they came)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            recv_ns = time.time_ns()
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes(), recv_ns)
+            except Exception:
+                _log.exception("raw handler for %s failed", key_expr)
+
+        self._keep.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    # -- liveliness -----------------------------------------------------------------
+    def declare_alive(self, role: str, ident: int | str) -> None:
+        """Declare this process's liveliness token ``{prefix}/alive/{role}/{id}``."""
+        self._keep.append(
+            self.session.liveliness().declare_token(f"{self.prefix}/alive/{role}/{ident}"))
+
+    def watch_alive(self, role: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(ident, alive)`` for every token of ``role`` (present ones first)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            ident = str(sample.key_expr).rsplit("/", 1)[-1]
+            try:
+                callback(ident, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                _log.exception("liveliness handler failed")
+
+        self._keep.append(self.session.liveliness().declare_subscriber(
+            f"{self.prefix}/alive/{role}/*", on_sample, history=True))
+
+    # -- queries (auctions) ---------------------------------------------------------
+    def queryable(self, key: str, handler: Callable[[dict], dict | None]) -> None:
+        """Answer queries on ``key``: ``handler(request) -> reply`` (None: no reply)."""
+        import msgpack
+
+        def on_query(query: zenoh.Query) -> None:
+            with query:  # finalise every query, or the querier waits for its timeout
+                try:
+                    payload = query.payload
+                    req = msgpack.unpackb(payload.to_bytes(), raw=False,
+                                          strict_map_key=False) if payload is not None else {}
+                    if not isinstance(req, dict):
+                        raise WireError("query is not a map")
+                    rep = handler(req)
+                    if rep is not None:
+                        query.reply(key, encode(rep), encoding=_ENCODING)
+                except Exception as err:
+                    self.invalid.drop("query", err)
+
+        self._keep.append(self.session.declare_queryable(key, on_query))
+
+    def query(self, selector: str, request: dict, timeout_s: float) -> list[tuple[str, dict]]:
+        """Send a query to every matching queryable; collect valid map replies until the
+        timeout."""
+        import msgpack
+
+        replies = self.session.get(
+            selector, target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE, payload=encode(request),
+            encoding=_ENCODING, timeout=timeout_s)
+        out: list[tuple[str, dict]] = []
+        for reply in replies:
+            try:
+                if reply.ok is None:
+                    continue
+                m = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False,
+                                    strict_map_key=False)
+                if isinstance(m, dict):
+                    out.append((str(reply.ok.key_expr), m))
+                else:
+                    self.invalid.drop("bid", WireError("reply is not a map"))
+            except Exception as err:
+                self.invalid.drop("bid", err)
+        return out
+
+
+def run_hub(port: int, host: str = "127.0.0.1", stop: threading.Event | None = None,
+            extra_listen: list[str] | None = None, connect: list[str] | None = None) -> None:
+    """Run a Zenoh router on ``tcp/host:port`` until ``stop`` is set."""
+    listen = [f"tcp/{host}:{port}"] + list(extra_listen or [])
+    stop = stop or threading.Event()
+    with Bus(listen=listen, connect=connect, mode="router"):
+        while not stop.wait(0.5):
+            pass
