@@ -10,6 +10,7 @@ receive; the loop sleeps until the next tick (never polls).
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 import time
@@ -170,6 +171,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         bus.watch_alive("agent", on_alive)
         bus.declare_alive("agent", cfg.rid)
         state_key = keys.robot_state(prefix, cfg.rid)
+        pid = os.getpid()
 
         t_start = time.monotonic()
         next_tick = t_start + cfg.phase * period
@@ -218,6 +220,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             latest.lat_abstract_ms = []
             latest.lat_neighbour_ms = []
             msg["missed"] = missed
+            msg["pid"] = pid
             msg["invalid"] = bus.invalid.total
             bus.put(state_key, msg)
         return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,

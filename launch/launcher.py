@@ -142,6 +142,7 @@ class _Monitor:
         self.missed: dict[int, int] = {}
         self.agent_invalid: dict[int, int] = {}
         self.alive: set[str] = set()
+        self.pids: set[int] = set()
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
         from swarm.wire import kind_of_key
@@ -164,6 +165,8 @@ class _Monitor:
                 if m.get("lat_neighbour_ms", -1) >= 0:
                     self.lat_neighbour.append(m["lat_neighbour_ms"])
                 self.missed[m["id"]] = m.get("missed", 0)
+                if "pid" in m:
+                    self.pids.add(m["pid"])
                 self.agent_invalid[m["id"]] = m.get("invalid", 0)
             elif kind == "abstract":
                 self.groups[m["group"]] = m
@@ -310,13 +313,14 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     "robot_to_robot": _stat(mon.lat_neighbour),
                 }
                 summary["missed_ticks"] = int(sum(mon.missed.values()))
+                summary["processes"] = len(mon.pids)  # agent processes seen publishing
                 summary["messages_invalid"] = int(sum(mon.agent_invalid.values())) + \
                     bus.invalid.total
     finally:
         launcher.stop_all()
         for sig, h in prev.items():
             signal.signal(sig, h)
-    summary["processes"] = len(set(launcher.agent_pids()))
+    summary["agents_started"] = len(set(launcher.agent_pids()))
     crashed = [f"{c.role}-{c.ident}" for c in launcher.children
                if c.proc is not None and c.proc.returncode not in (0, -signal.SIGTERM, None)]
     summary["crashed"] = crashed

@@ -177,7 +177,7 @@ def _validate_robot_state(m: dict) -> None:
     for k in ("lat_abstract_ms", "lat_neighbour_ms"):  # optional: measured by agents
         if k in m:
             _num(m, k, -1.0, 1e9)
-    for k in ("missed", "invalid"):
+    for k in ("missed", "invalid", "pid"):
         if k in m:
             _int(m, k)
     qp = m.get("qp")

@@ -1,0 +1,98 @@
+"""The asynchronous emulator: N agent processes over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from helpers_proc import EXAMPLES, children_of, end_process, pid_running, swarm_cmd, wait_until
+from swarm.bus import free_port
+
+pytestmark = pytest.mark.slow
+
+
+def _launch(tmp_path, name: str, *extra: str, timeout: float = 240.0) -> tuple[int, dict]:
+    out = tmp_path / f"{name}-{time.monotonic_ns()}.json"
+    proc = subprocess.Popen(
+        swarm_cmd("launch", str(EXAMPLES / f"{name}.toml"), "--headless", "--json", str(out),
+                  "--port", str(free_port()), *extra),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        rc = proc.wait(timeout)
+    finally:
+        end_process(proc)
+    return rc, json.loads(out.read_text())
+
+
+def test_four_robots_converge_as_separate_processes(tmp_path):
+    rc, s = _launch(tmp_path, "paper-4-robots", "--duration", "60")
+    assert s["converged"], s
+    assert rc == 0
+    assert s["collisions"] == 0
+    assert s["min_separation_m"] >= 0.5
+    # every robot published from its own OS process
+    assert s["processes"] == 4
+    assert s["agents_started"] == 4
+    assert s["robots"] == 4
+    assert s["crashed"] == []
+    assert s["qp"]["ticks"] > 100
+
+
+def test_twenty_robots_converge_without_collision(tmp_path):
+    rc, s = _launch(tmp_path, "paper-20-robots", "--duration", "80")
+    assert s["converged"], s
+    assert rc == 0
+    assert s["collisions"] == 0
+    assert s["processes"] == 20
+    lo = s["achieved_rate_hz"]["min"]
+    hi = s["achieved_rate_hz"]["max"]
+    assert 7.0 <= lo < hi <= 16.0  # heterogeneous rates drawn from 8..15 Hz
+
+
+def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
+    outs = [tmp_path / "a.json", tmp_path / "b.json"]
+    procs = [subprocess.Popen(
+        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--json",
+                  str(o), "--port", str(free_port()), "--seed", str(seed), "--duration", "60"),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for o, seed in zip(outs, (1, 2))]
+    try:
+        for p in procs:
+            p.wait(240)
+    finally:
+        for p in procs:
+            end_process(p)
+    a, b = (json.loads(o.read_text()) for o in outs)
+    # same prefix, different hubs: each saw only its own four robots
+    assert a["robots"] == 4 and b["robots"] == 4
+    assert a["processes"] == 4 and b["processes"] == 4
+    assert a["converged"] and b["converged"]
+    assert a["port"] != b["port"]
+
+
+def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
+    proc = subprocess.Popen(
+        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless",
+                  "--port", str(free_port()), "--duration", "120", "--json",
+                  str(tmp_path / "s.json")),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    kids: list[int] = []
+    try:
+        # hub + observer + supervisor + 4 agents
+        assert wait_until(lambda: len(children_of(proc.pid)) >= 7, 60.0), children_of(proc.pid)
+        kids = children_of(proc.pid)
+        assert all(pid_running(k) for k in kids)
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(30) == 1  # interrupted: not converged
+        assert wait_until(lambda: not any(pid_running(k) for k in kids), 10.0)
+        s = json.loads((tmp_path / "s.json").read_text())
+        assert s["stopped_because"] == "interrupted"
+    finally:
+        end_process(proc)
+        for k in kids:
+            if pid_running(k):
+                os.kill(k, signal.SIGKILL)
