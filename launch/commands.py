@@ -43,7 +43,8 @@ def _connect(args: argparse.Namespace) -> list[str]:
 def _check_prefix(prefix: str) -> None:
     bad = set("*$?#") & set(prefix)
     if not prefix or bad or prefix.startswith("/") or prefix.endswith("/"):
-        raise UsageError(f"--prefix must be a plain key expression such as 'swarm' (got {prefix!r})")
+        raise UsageError(
+            f"--prefix must be a plain key expression such as 'swarm' (got {prefix!r})")
 
 
 def _scenario_passthrough(args: argparse.Namespace) -> list[str]:

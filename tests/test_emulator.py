@@ -9,8 +9,8 @@ import subprocess
 import time
 
 import pytest
-
 from helpers_proc import EXAMPLES, children_of, end_process, pid_running, swarm_cmd, wait_until
+
 from swarm.bus import free_port
 
 pytestmark = pytest.mark.slow
@@ -59,7 +59,8 @@ def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
     procs = [subprocess.Popen(
         swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--json",
                   str(o), "--port", str(free_port()), "--seed", str(seed), "--duration", "60"),
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for o, seed in zip(outs, (1, 2))]
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        for o, seed in zip(outs, (1, 2), strict=True)]
     try:
         for p in procs:
             p.wait(240)
