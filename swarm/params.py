@@ -7,6 +7,7 @@ rho = r + l = 0.25 m and epsilon = 2 rho + eps_s = 0.6 m (MATH.md section 8).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,7 +41,7 @@ class RobotParams:
     @property
     def top_speed_mps(self) -> float:
         """Largest speed of P: the corner of the speed rectangle."""
-        return float(np.hypot(self.v_max_mps, self.offset_m * self.omega_max_radps))
+        return math.hypot(self.v_max_mps, self.offset_m * self.omega_max_radps)
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,13 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarm.control import commanded_zeta, convergence_rows, min_energy_velocity_body
-from swarm.drive import (
-    drive_to_velocity,
-    reference_point,
-    saturate,
-    speed_set,
-    velocity_to_drive,
-)
+from swarm.drive import drive_to_velocity, saturate, speed_set, velocity_to_drive
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import QPReport, SafetyQP
 
@@ -104,26 +98,26 @@ def safety_rows(
     """
     if neighbours.ids.shape[0] == 0:
         return _NO_ROWS
-    age = np.minimum(np.maximum(neighbours.ages, 0.0), control.max_extrapolation_s)
-    moving = ~neighbours.static
-    qj = neighbours.positions + (neighbours.velocities * age[:, None]) * moving[:, None]
-    d = q - qj
+    # effective extrapolation time: the capped age for moving robots, 0 for static bodies
+    w = np.clip(neighbours.ages, 0.0, control.max_extrapolation_s)
+    w[neighbours.static] = 0.0
+    d = q - (neighbours.positions + neighbours.velocities * w[:, None])
     dist = np.hypot(d[:, 0], d[:, 1])
     top = robot.top_speed_mps
-    margin = top * age * moving
-    reach = robot.epsilon + 2.0 * top * dt + margin
-    sel = np.flatnonzero(dist <= reach)
+    margin = top * w
+    sel = np.flatnonzero(dist <= margin + (robot.epsilon + 2.0 * top * dt))
     if sel.size == 0:
         return _NO_ROWS
-    sel = sel[np.argsort(dist[sel], kind="stable")]
+    if sel.size > 1:
+        sel = sel[np.argsort(dist[sel], kind="stable")]
     dd = dist[sel]
-    safe = np.maximum(dd, 1e-9)
-    normals = d[sel] / safe[:, None]
+    normals = d[sel] / np.maximum(dd, 1e-9)[:, None]
     normals[dd < 1e-9] = (1.0, 0.0)
-    bounds = control.recovery_gain * np.maximum(0.0, 2.0 * robot.rho + margin[sel] - dd)
+    bounds = control.recovery_gain * np.maximum(0.0, (2.0 * robot.rho) + margin[sel] - dd)
     if control.safety == "paper":
-        vel = neighbours.velocities[sel] * moving[sel, None]
-        bounds = bounds + np.einsum("ij,ij->i", normals, vel)
+        vel = neighbours.velocities[sel]
+        vel[neighbours.static[sel]] = 0.0
+        bounds += vel[:, 0] * normals[:, 0] + vel[:, 1] * normals[:, 1]
     return normals, bounds, sel
 
 
@@ -158,8 +152,9 @@ def control_tick(
     Returns:
         The TickResult; ``v``/``omega`` are within the speed limits.
     """
-    q = reference_point(pose, robot.offset_m)
     psi = float(pose[2])
+    cpsi, spsi = math.cos(psi), math.sin(psi)
+    q = np.array([pose[0] + robot.offset_m * cpsi, pose[1] + robot.offset_m * spsi])
     theta = float(abstract[2])
     c, s = math.cos(theta), math.sin(theta)
     zeta = commanded_zeta(abstract, goal, gains)
@@ -178,10 +173,17 @@ def control_tick(
     nu = np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
     return TickResult(
         v, omega, u, u_star, nu, nu_star, report, int(normals.shape[0]),
-        float(np.median(neighbours.ages[sel])) if sel.size else -1.0,
+        _median(neighbours.ages[sel]) if sel.size else -1.0,
         float(a_in @ u), bool(a_in @ u_star < 0.0),
         "run" if report.status != "fallback" else "fallback",
     )
+
+
+def _median(a: np.ndarray) -> float:
+    """Median of a short array (np.median costs ~50 us of overhead per call)."""
+    b = np.sort(a)
+    k = b.shape[0]
+    return float(b[k // 2]) if k % 2 else 0.5 * float(b[k // 2 - 1] + b[k // 2])
 
 
 _STOP_REPORT = QPReport("solved", True, False, False, 0, False, 0.0, 0.0, 0)
