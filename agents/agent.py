@@ -10,6 +10,7 @@ receive; the loop sleeps until the next tick (never polls).
 
 from __future__ import annotations
 
+import heapq
 import os
 import signal
 import threading
@@ -40,6 +41,67 @@ class AgentConfig:
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     group: int = 0
     stale_s: float = 1.0  # a neighbour silent for this long is treated as a static body
+    latency_s: float = 0.0  # injected delay of outgoing state messages
+    jitter_s: float = 0.0  # +- uniform jitter on that delay
+    loss: float = 0.0  # probability that an outgoing state message is dropped
+    seed: int = 0
+
+
+class Outbox:
+    """Publishes this robot's state messages, with injected latency, jitter and loss.
+
+    Delayed messages wait in a heap for a sender thread (the control loop never
+    blocks on them); a message keeps its tick's ``t_ns``, so receivers see its true
+    age.  With no fault configured, ``send`` publishes at once.
+    """
+
+    def __init__(self, bus: Bus, latency_s: float, jitter_s: float, loss: float,
+                 rng: np.random.Generator) -> None:
+        self.bus = bus
+        self.latency_s, self.jitter_s, self.loss = latency_s, jitter_s, loss
+        self.rng = rng
+        self.lost = 0
+        self._heap: list[tuple[float, int, str, dict]] = []
+        self._n = 0
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if latency_s > 0 or jitter_s > 0:
+            self._thread = threading.Thread(target=self._run, name="outbox", daemon=True)
+            self._thread.start()
+
+    def send(self, key: str, msg: dict) -> None:
+        if self.loss > 0 and self.rng.random() < self.loss:
+            self.lost += 1
+            return
+        if self._thread is None:
+            self.bus.put(key, msg)
+            return
+        delay = self.latency_s + (self.rng.uniform(-self.jitter_s, self.jitter_s)
+                                  if self.jitter_s > 0 else 0.0)
+        with self._cond:
+            self._n += 1
+            heapq.heappush(self._heap, (time.monotonic() + max(0.0, delay), self._n, key, msg))
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._closed and (
+                        not self._heap or self._heap[0][0] > time.monotonic()):
+                    timeout = None if not self._heap else self._heap[0][0] - time.monotonic()
+                    self._cond.wait(timeout)
+                if self._closed:
+                    return
+                _, _, key, msg = heapq.heappop(self._heap)
+            self.bus.put(key, msg)
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(1.0)
 
 
 class NeighbourTable:
@@ -172,6 +234,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         bus.declare_alive("agent", cfg.rid)
         state_key = keys.robot_state(prefix, cfg.rid)
         pid = os.getpid()
+        outbox = Outbox(bus, cfg.latency_s, cfg.jitter_s, cfg.loss,
+                        np.random.default_rng([cfg.seed, cfg.rid, 7]))
 
         t_start = time.monotonic()
         next_tick = t_start + cfg.phase * period
@@ -222,7 +286,9 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             msg["missed"] = missed
             msg["pid"] = pid
             msg["invalid"] = bus.invalid.total
-            bus.put(state_key, msg)
+            msg["lost"] = outbox.lost
+            outbox.send(state_key, msg)
+        outbox.close()
         return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,
                 "pose": [float(v) for v in pose[0]]}
 

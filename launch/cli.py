@@ -13,6 +13,7 @@ import math
 import sys
 from pathlib import Path
 
+from launch.faults import FaultError
 from swarm.scenario import (
     EXAMPLES_DIR,
     Scenario,
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return EXIT_USAGE
         return int(args.func(args))
-    except (UsageError, ScenarioError) as exc:
+    except (UsageError, ScenarioError, FaultError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

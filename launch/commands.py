@@ -22,6 +22,7 @@ from launch.cli import (
     run_ok,
     write_json,
 )
+from launch.faults import parse_fault_args
 from swarm.bus import DEFAULT_PORT
 
 
@@ -29,6 +30,12 @@ def _net_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
                    help=f"hub endpoint (default tcp/127.0.0.1:{DEFAULT_PORT}; repeatable)")
     p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
+
+
+def _net_fault_options(p) -> None:
+    p.add_argument("--latency", metavar="MS[:JITTER]",
+                   help="delay every robot state message by MS +- JITTER ms")
+    p.add_argument("--loss", metavar="P", help="drop each robot state message with probability P")
 
 
 def _connect(args: argparse.Namespace) -> list[str]:
@@ -92,10 +99,12 @@ def cmd_agent(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(sc.seed)
     poses = initial_poses(sc, rng)
     rates, phases = robot_rates(sc, rng)
+    net = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss).default_net
     cfg = AgentConfig(rid=args.id, pose=tuple(float(v) for v in poses[args.id]),
                       rate_hz=float(rates[args.id]), phase=float(phases[args.id]),
                       robot=sc.robot, control=sc.control, prefix=args.prefix,
-                      connect=tuple(connect))
+                      connect=tuple(connect), latency_s=net.latency_ms / 1e3,
+                      jitter_s=net.jitter_ms / 1e3, loss=net.loss, seed=sc.seed)
     run_agent(cfg)
     return EXIT_OK
 
@@ -125,8 +134,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
     _check_prefix(args.prefix)
     if args.port is not None and not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
+    plan = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
+                            faults=args.fault, drops=args.drop, freezes=args.freeze,
+                            kill_observer=args.kill_observer, kill_hub=args.kill_hub)
     opts = LaunchOptions(scenario=sc, scenario_args=_scenario_passthrough(args), port=args.port,
-                         prefix=args.prefix, headless=args.headless,
+                         prefix=args.prefix, headless=args.headless, faults=plan,
                          log_dir=None if args.logs is None else Path(args.logs))
     summary = run_launch(opts)
     write_json(args.json, summary)
@@ -146,6 +158,18 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
     p.add_argument("--headless", action="store_true", help="no dashboard, a progress line")
     p.add_argument("--logs", metavar="DIR", help="write each child's output to DIR")
+    f = p.add_argument_group("fault injection (times in seconds after the start)")
+    _net_fault_options(f)
+    f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",
+                   help="network fault of one robot's state messages (repeatable)")
+    f.add_argument("--drop", action="append", metavar="ID@T|random:K@T",
+                   help="SIGKILL agent ID (or K robots drawn from the seed) at T (repeatable)")
+    f.add_argument("--freeze", action="append", metavar="ID@T",
+                   help="SIGSTOP agent ID at T: alive but silent (repeatable)")
+    f.add_argument("--kill-observer", action="append", metavar="T[:DOWN]",
+                   help="SIGKILL the observer at T, restart it DOWN s later")
+    f.add_argument("--kill-hub", action="append", metavar="T[:DOWN]",
+                   help="SIGKILL the hub at T, restart it DOWN s later")
     p.set_defaults(func=cmd_launch)
 
     p = sub.add_parser("hub", help="run the Zenoh router that every process connects to")
@@ -160,6 +184,7 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p = sub.add_parser("agent", parents=[common], help="run one robot process")
     p.add_argument("--id", type=_int_at_least(0), required=True, help="robot id (0..N-1)")
     _net_options(p)
+    _net_fault_options(p)
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("observer", parents=[common],

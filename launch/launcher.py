@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from launch.faults import FaultPlan, TimedFault
 from swarm.abstraction import abstract_error
 from swarm.bus import Bus, free_port, wait_for_port
 from swarm.scenario import Scenario
@@ -38,6 +39,7 @@ class LaunchOptions:
     start_timeout_s: float = 60.0
     extra_agent_args: list[str] = field(default_factory=list)
     log_dir: Path | None = None
+    faults: FaultPlan = field(default_factory=FaultPlan)
 
 
 @dataclass
@@ -47,6 +49,7 @@ class Child:
     argv: list[str]
     proc: subprocess.Popen | None = None
     log: object | None = None
+    killed_on_purpose: bool = False
 
 
 class Launcher:
@@ -88,7 +91,37 @@ class Launcher:
                                        "--start-timeout", str(o.start_timeout_s)])
         for i in range(o.scenario.robots):
             self.spawn("agent", str(i), ["agent", *o.scenario_args, "--id", str(i), *common,
+                                         *o.faults.net_for(i).agent_args(),
                                          *o.extra_agent_args])
+
+    def find(self, role: str, ident: str) -> Child | None:
+        """The newest child of that role and id."""
+        for c in reversed(self.children):
+            if c.role == role and c.ident == ident:
+                return c
+        return None
+
+    def signal_child(self, role: str, ident: str, sig: int) -> bool:
+        c = self.find(role, ident)
+        if c is None or c.proc is None or c.proc.poll() is not None:
+            return False
+        if sig in (signal.SIGKILL, signal.SIGSTOP):
+            c.killed_on_purpose = True
+        c.proc.send_signal(sig)
+        if sig == signal.SIGKILL:
+            c.proc.wait(5)
+        return True
+
+    def respawn(self, role: str, ident: str) -> Child | None:
+        """Start a child again with the same command line (observer or hub restart)."""
+        c = self.find(role, ident)
+        if c is None:
+            return None
+        args = c.argv[3:]  # drop "python -m launch.cli"
+        new = self.spawn(role, ident, args)
+        if role == "hub":
+            wait_for_port("127.0.0.1", self.port, 15.0)
+        return new
 
     def agent_pids(self) -> list[int]:
         return [c.proc.pid for c in self.children if c.role == "agent" and c.proc]
@@ -99,6 +132,12 @@ class Launcher:
     def stop_all(self, grace_s: float = 5.0) -> None:
         """SIGTERM every child (agents first, hub last), then SIGKILL what remains."""
         self._stopping = True
+        for c in self.children:  # a frozen (SIGSTOPped) child must run to handle SIGTERM
+            if c.proc is not None and c.proc.poll() is None:
+                try:
+                    c.proc.send_signal(signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
         order = {"agent": 0, "supervisor": 1, "observer": 2, "recorder": 3, "hub": 4}
         ordered = sorted(self.children, key=lambda c: order.get(c.role, 5))
         for stage in sorted(set(order.get(c.role, 5) for c in ordered)):
@@ -143,6 +182,10 @@ class _Monitor:
         self.agent_invalid: dict[int, int] = {}
         self.alive: set[str] = set()
         self.pids: set[int] = set()
+        self.lost: dict[int, int] = {}
+        self.drop_pending: dict[int, int] = {}  # robot id -> t_ns of its drop
+        self.drop_detected_s: dict[int, float] = {}
+        self.component_invalid: dict[str, int] = {}
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
         from swarm.wire import kind_of_key
@@ -167,13 +210,20 @@ class _Monitor:
                 self.missed[m["id"]] = m.get("missed", 0)
                 if "pid" in m:
                     self.pids.add(m["pid"])
+                self.lost[m["id"]] = m.get("lost", 0)
                 self.agent_invalid[m["id"]] = m.get("invalid", 0)
             elif kind == "abstract":
                 self.groups[m["group"]] = m
+                self.component_invalid["observer"] = m.get("invalid", 0)
+                for rid, t_drop in list(self.drop_pending.items()):
+                    if rid not in m["members"] and m["t_ns"] > t_drop:
+                        self.drop_detected_s[rid] = round((m["t_ns"] - t_drop) * 1e-9, 3)
+                        del self.drop_pending[rid]
                 if m.get("lat_in_ms", -1) >= 0:
                     self.lat_in.append(m["lat_in_ms"])
             elif kind == "goal":
                 self.goals[m["group"]] = m["x"]
+                self.component_invalid["supervisor"] = m.get("invalid", 0)
             if kind is None:
                 return
             if self.builder is None:
@@ -225,6 +275,32 @@ def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
     return Group(gt, rt)
 
 
+def _inject(f: TimedFault, launcher: Launcher, bus: Bus, mon: _Monitor, prefix: str,
+            console) -> None:
+    """Carry out one timed fault and publish it as an event (recorded like any message)."""
+    from swarm.wire import SCHEMA_VERSION, keys
+
+    ev = {"schema": SCHEMA_VERSION, "t_ns": time.time_ns(), "kind": f.action,
+          "text": f.describe()}
+    if f.target >= 0:
+        ev["robot"] = f.target
+    # publish before acting: after a hub kill nothing would get through
+    bus.put(keys.event(prefix, "fault"), ev)
+    if f.action == "drop":
+        with mon.lock:
+            mon.drop_pending[f.target] = ev["t_ns"]
+        launcher.signal_child("agent", str(f.target), signal.SIGKILL)
+    elif f.action == "freeze":
+        with mon.lock:
+            mon.drop_pending[f.target] = ev["t_ns"]
+        launcher.signal_child("agent", str(f.target), signal.SIGSTOP)
+    elif f.action in ("kill-observer", "kill-hub"):
+        launcher.signal_child(f.action[5:], "0", signal.SIGKILL)
+    elif f.action in ("restart-observer", "restart-hub"):
+        launcher.respawn(f.action[8:], "0")
+    console.print(f"fault: {f.describe()}", highlight=False)
+
+
 def run_launch(opts: LaunchOptions, console=None) -> dict:
     """Run one launch to the end; returns the summary dict."""
     from rich.console import Console
@@ -272,6 +348,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                         console.print(f"starting: {n}/{sc.robots} agents alive", end="\r")
                 t_run = time.monotonic()
                 last_line = 0.0
+                schedule = list(opts.faults.timed)
                 while not failed:
                     if stop.wait(0.25):
                         reason = "interrupted"
@@ -285,6 +362,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     if elapsed >= sc.duration_s:
                         reason = "duration"
                         break
+                    while schedule and schedule[0].t_s <= elapsed:
+                        _inject(schedule.pop(0), launcher, bus, mon, opts.prefix, console)
                     if live is not None:
                         live.update(_dashboard(mon, sc, elapsed))
                     elif time.monotonic() - last_line > 1.0:
@@ -315,14 +394,22 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 summary["missed_ticks"] = int(sum(mon.missed.values()))
                 summary["processes"] = len(mon.pids)  # agent processes seen publishing
                 summary["messages_invalid"] = int(sum(mon.agent_invalid.values())) + \
-                    bus.invalid.total
+                    int(sum(mon.component_invalid.values())) + bus.invalid.total
+                summary["messages_lost"] = int(sum(mon.lost.values()))
+                summary["faults"] = opts.faults.describe()
+                summary["dropped"] = opts.faults.dropped_ids
+                summary["frozen"] = sorted({f.target for f in opts.faults.timed
+                                            if f.action == "freeze"})
+                summary["drop_detected_s"] = {str(k): v for k, v in
+                                              sorted(mon.drop_detected_s.items())}
     finally:
         launcher.stop_all()
         for sig, h in prev.items():
             signal.signal(sig, h)
     summary["agents_started"] = len(set(launcher.agent_pids()))
     crashed = [f"{c.role}-{c.ident}" for c in launcher.children
-               if c.proc is not None and c.proc.returncode not in (0, -signal.SIGTERM, None)]
+               if c.proc is not None and not c.killed_on_purpose
+               and c.proc.returncode not in (0, -signal.SIGTERM, None)]
     summary["crashed"] = crashed
     summary["stopped_because"] = reason
     summary["wall_time_s"] = round(time.monotonic() - wall0, 3)

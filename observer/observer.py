@@ -94,6 +94,7 @@ def run_observer(
                 bus.put(keys.abstract(prefix, g), {
                     "schema": SCHEMA_VERSION, "group": g, "seq": seqs[g], "t_ns": time.time_ns(),
                     "x": [float(v) for v in x], "n": len(members),
-                    "members": [rid for rid, _ in members], "lat_in_ms": lat})
+                    "members": [rid for rid, _ in members], "lat_in_ms": lat,
+                    "invalid": bus.invalid.total})
                 published += 1
         return {"published": published, "invalid": bus.invalid.total}

@@ -74,7 +74,7 @@ def run_supervisor(
             bus.put(keys.goal(prefix, 0), {
                 "schema": SCHEMA_VERSION, "group": 0, "seq": seq, "t_ns": time.time_ns(),
                 "x": [float(v) for v in mission.current], "gains": list(sc.control.gains),
-                "index": mission.index, "final": mission.final})
+                "index": mission.index, "final": mission.final, "invalid": bus.invalid.total})
 
         publish_goal()
         next_pub = time.monotonic() + GOAL_PERIOD_S

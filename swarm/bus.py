@@ -186,7 +186,7 @@ class Bus:
             try:
                 if k is None:
                     raise WireError("unknown key")
-                msg = decode(sample.payload.to_bytes(), k)
+                msg = decode(sample.payload.to_bytes(), k, key)
             except WireError as err:
                 self.invalid.drop(k or "unknown", err)
                 return

@@ -126,7 +126,7 @@ class SummaryBuilder:
         self._p[s] = p
         self._u[s] = m["u"]
         self._t[s] = t_ns * 1e-9
-        self._alive[s] = rid not in self.dropped
+        self._alive[s] = True  # has a position: compared with every later state
         self.ticks[rid] = self.ticks.get(rid, 0) + 1
         self.first_t.setdefault(rid, t_ns)
         self.last_t[rid] = t_ns
@@ -196,7 +196,7 @@ class SummaryBuilder:
 
     def event(self, m: dict) -> None:
         self.events.append(m)
-        if m["kind"] == "drop" and isinstance(m.get("robot"), int):
+        if m["kind"] in ("drop", "freeze") and isinstance(m.get("robot"), int):
             self.dropped.add(m["robot"])
             s = self._slot.get(m["robot"])
             if s is not None:

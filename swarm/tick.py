@@ -173,10 +173,19 @@ def control_tick(
     nu = np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
     return TickResult(
         v, omega, u, u_star, nu, nu_star, report, int(normals.shape[0]),
-        _median(neighbours.ages[sel]) if sel.size else -1.0,
+        _live_age(neighbours, sel),
         float(a_in @ u), bool(a_in @ u_star < 0.0),
         "run" if report.status != "fallback" else "fallback",
     )
+
+
+def _live_age(neighbours: Neighbours, sel: np.ndarray) -> float:
+    """Median age of the moving neighbours in range (-1 if none): static bodies have no age
+    that matters."""
+    if sel.size == 0:
+        return -1.0
+    a = neighbours.ages[sel][~neighbours.static[sel]]
+    return _median(a) if a.size else -1.0
 
 
 def _median(a: np.ndarray) -> float:

@@ -177,7 +177,7 @@ def _validate_robot_state(m: dict) -> None:
     for k in ("lat_abstract_ms", "lat_neighbour_ms"):  # optional: measured by agents
         if k in m:
             _num(m, k, -1.0, 1e9)
-    for k in ("missed", "invalid", "pid"):
+    for k in ("missed", "invalid", "pid", "lost"):
         if k in m:
             _int(m, k)
     qp = m.get("qp")
@@ -206,6 +206,8 @@ def _validate_abstract(m: dict) -> None:
         raise WireError("members: length must equal n")
     if "lat_in_ms" in m:
         _num(m, "lat_in_ms", -1.0, 1e9)
+    if "invalid" in m:
+        _int(m, "invalid")
 
 
 def _validate_goal(m: dict) -> None:
@@ -220,6 +222,8 @@ def _validate_goal(m: dict) -> None:
         raise WireError("gains: must be > 0")
     _int(m, "index", 0, MAX_ID)
     _bool(m, "final")
+    if "invalid" in m:
+        _int(m, "invalid")
 
 
 def _validate_members(m: dict) -> None:
@@ -233,6 +237,8 @@ def _validate_event(m: dict) -> None:
     _int(m, "t_ns")
     _str(m, "kind")
     _str(m, "text", maxlen=1000)
+    if "robot" in m:
+        _int(m, "robot", 0, MAX_ID)
 
 
 def _validate_control(m: dict) -> None:
@@ -250,8 +256,12 @@ _VALIDATORS = {
 }
 
 
-def decode(data: bytes, kind: str) -> dict:
-    """Decode and validate one payload of ``kind``; raises WireError if it does not fit."""
+def decode(data: bytes, kind: str, key: str | None = None) -> dict:
+    """Decode and validate one payload of ``kind``; raises WireError if it does not fit.
+
+    With ``key``, the id in the key must match the payload's (a spoofed or
+    misrouted message is dropped): ``robot/{id}/state`` and ``group/{g}/...``.
+    """
     try:
         m = msgpack.unpackb(data, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several types on garbage
@@ -266,6 +276,12 @@ def decode(data: bytes, kind: str) -> dict:
         raise
     except Exception as exc:  # never let a hostile payload escape as another error type
         raise WireError(f"invalid ({exc.__class__.__name__})") from None
+    if key is not None:
+        parts = key.split("/")
+        if kind == "robot_state" and parts[-2] != str(m["id"]):
+            raise WireError(f"id {m['id']} does not match key {key}")
+        if kind in ("abstract", "goal", "members") and parts[-2] != str(m["group"]):
+            raise WireError(f"group {m['group']} does not match key {key}")
     return m
 
 

@@ -1,0 +1,166 @@
+"""Fault injection for ``swarm launch``: parsing and the timed schedule.
+
+Network faults (latency, jitter, loss) are applied by each agent to the state
+messages it publishes; process faults (drop, freeze, kill the observer or the
+hub) are carried out by the launcher at their time.  Every fault is published
+as an event (``{prefix}/event/fault``) and so recorded.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["NetFault", "TimedFault", "FaultPlan", "parse_fault_args", "FaultError"]
+
+
+class FaultError(ValueError):
+    """A fault option that cannot be understood (one line)."""
+
+
+@dataclass(frozen=True)
+class NetFault:
+    latency_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+
+    def agent_args(self) -> list[str]:
+        out: list[str] = []
+        if self.latency_ms or self.jitter_ms:
+            out += ["--latency", f"{self.latency_ms}:{self.jitter_ms}"]
+        if self.loss:
+            out += ["--loss", str(self.loss)]
+        return out
+
+    def describe(self) -> str:
+        parts = []
+        if self.latency_ms or self.jitter_ms:
+            parts.append(f"latency {self.latency_ms:g}+-{self.jitter_ms:g} ms")
+        if self.loss:
+            parts.append(f"loss {self.loss:.0%}")
+        return ", ".join(parts) or "none"
+
+
+@dataclass(frozen=True, order=True)
+class TimedFault:
+    t_s: float
+    action: str  # "drop", "freeze", "kill-observer", "restart-observer", "kill-hub", ...
+    target: int = -1  # robot id for drop/freeze
+
+    def describe(self) -> str:
+        who = f" robot {self.target}" if self.target >= 0 else ""
+        return f"{self.action}{who} at {self.t_s:g} s"
+
+
+@dataclass
+class FaultPlan:
+    default_net: NetFault = field(default_factory=NetFault)
+    per_robot: dict[int, NetFault] = field(default_factory=dict)
+    timed: list[TimedFault] = field(default_factory=list)
+
+    def net_for(self, rid: int) -> NetFault:
+        return self.per_robot.get(rid, self.default_net)
+
+    def describe(self) -> list[str]:
+        out = []
+        if self.default_net != NetFault():
+            out.append(f"all robots: {self.default_net.describe()}")
+        for rid, nf in sorted(self.per_robot.items()):
+            out.append(f"robot {rid}: {nf.describe()}")
+        out += [f.describe() for f in sorted(self.timed)]
+        return out
+
+    @property
+    def dropped_ids(self) -> list[int]:
+        return sorted({f.target for f in self.timed if f.action == "drop"})
+
+
+def _num(text: str, what: str, lo: float = 0.0, hi: float = math.inf) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise FaultError(f"{what}: expected a number, got {text!r}") from None
+    if not (lo <= v <= hi) or not math.isfinite(v):
+        raise FaultError(f"{what}: must be in [{lo:g}, {hi:g}], got {text!r}")
+    return v
+
+
+def _latency(text: str, what: str) -> tuple[float, float]:
+    lat, _, jit = text.partition(":")
+    return _num(lat, what, 0, 60000), _num(jit or "0", what, 0, 60000)
+
+
+def _robot(text: str, n: int, what: str) -> int:
+    if not text.isdigit() or int(text) >= n:
+        raise FaultError(f"{what}: robot id must be in 0..{n - 1}, got {text!r}")
+    return int(text)
+
+
+def parse_fault_args(
+    n: int,
+    seed: int,
+    latency: str | None = None,
+    loss: str | None = None,
+    faults: list[str] | None = None,
+    drops: list[str] | None = None,
+    freezes: list[str] | None = None,
+    kill_observer: list[str] | None = None,
+    kill_hub: list[str] | None = None,
+) -> FaultPlan:
+    """Turn the launch options into a FaultPlan (raises FaultError, one line)."""
+    plan = FaultPlan()
+    lat, jit = _latency(latency, "--latency") if latency else (0.0, 0.0)
+    los = _num(loss, "--loss", 0, 1) if loss else 0.0
+    plan.default_net = NetFault(lat, jit, los)
+    for spec in faults or []:
+        m = re.fullmatch(r"(\d+):(.+)", spec)
+        if not m:
+            raise FaultError(f"--fault must be ID:latency=MS[:JITTER],loss=P (got {spec!r})")
+        rid = _robot(m.group(1), n, "--fault")
+        vals = {"latency": (plan.default_net.latency_ms, plan.default_net.jitter_ms),
+                "loss": plan.default_net.loss}
+        for item in m.group(2).split(","):
+            k, _, v = item.partition("=")
+            if k == "latency":
+                vals["latency"] = _latency(v, "--fault latency")
+            elif k == "loss":
+                vals["loss"] = _num(v, "--fault loss", 0, 1)
+            else:
+                raise FaultError(f"--fault: unknown setting {k!r} (latency, loss)")
+        plan.per_robot[rid] = NetFault(vals["latency"][0], vals["latency"][1], vals["loss"])
+    rng = np.random.default_rng([seed, 5])
+    for spec in drops or []:
+        who, at, t = spec.partition("@")
+        if not at:
+            raise FaultError(f"--drop must be ID@T or random:K@T (got {spec!r})")
+        ts = _num(t, "--drop time")
+        if who.startswith("random:"):
+            k = int(_num(who[7:], "--drop random:K", 1, n - 3))
+            already = {f.target for f in plan.timed if f.action == "drop"}
+            pool = [i for i in range(n) if i not in already]
+            for rid in sorted(rng.choice(pool, size=k, replace=False).tolist()):
+                plan.timed.append(TimedFault(ts, "drop", int(rid)))
+        else:
+            plan.timed.append(TimedFault(ts, "drop", _robot(who, n, "--drop")))
+    for spec in freezes or []:
+        who, at, t = spec.partition("@")
+        if not at:
+            raise FaultError(f"--freeze must be ID@T (got {spec!r})")
+        plan.timed.append(TimedFault(_num(t, "--freeze time"), "freeze",
+                                     _robot(who, n, "--freeze")))
+    for name, specs in (("observer", kill_observer), ("hub", kill_hub)):
+        for spec in specs or []:
+            t, _, down = spec.partition(":")
+            ts = _num(t, f"--kill-{name} time")
+            plan.timed.append(TimedFault(ts, f"kill-{name}"))
+            if down:
+                plan.timed.append(TimedFault(ts + _num(down, f"--kill-{name} DOWN", 0),
+                                             f"restart-{name}"))
+    alive = n - len({f.target for f in plan.timed if f.action in ("drop", "freeze")})
+    if alive < 3:
+        raise FaultError(f"dropping and freezing leaves {alive} robots; at least 3 must stay")
+    plan.timed.sort()
+    return plan

@@ -1,0 +1,106 @@
+"""The recorder process: every message under the prefix to an MCAP file (DESIGN.md
+sections 2 and 8).
+
+The Zenoh callback only appends (key, bytes, receive time) to a deque, so it
+never slows a publisher; the main loop drains the deque into
+:class:`swarm.mcaplog.McapRecorder` (log time = receive time, publish time =
+the payload's ``t_ns``), ends a chunk about every second (a SIGKILL then loses
+about a second) and, on SIGINT/SIGTERM, closes the session, stores what is
+still queued and finishes the file with its summary and index.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from collections import deque
+
+import msgpack
+
+from swarm.bus import Bus
+from swarm.mcaplog import McapRecorder
+
+__all__ = ["run_recorder", "publish_time_of"]
+
+FLUSH_S = 1.0
+DRAIN_S = 0.1
+
+
+def publish_time_of(data: bytes, default: int) -> int:
+    """The sender's ``t_ns`` of a payload, or ``default`` if it has none (or is garbage)."""
+    try:
+        m = msgpack.unpackb(data, raw=False, strict_map_key=False)
+        t = m.get("t_ns") if isinstance(m, dict) else None
+    except Exception:  # hostile bytes are stored anyway, with the receive time
+        return default
+    if isinstance(t, int) and not isinstance(t, bool) and 0 <= t < 2**64:
+        return t
+    return default
+
+
+def run_recorder(
+    prefix: str,
+    connect: list[str],
+    path: str | os.PathLike,
+    metadata: dict[str, str] | None = None,
+    stop: threading.Event | None = None,
+    flush_s: float = FLUSH_S,
+) -> dict:
+    """Record ``{prefix}/**`` into ``path`` until ``stop`` is set (or SIGINT/SIGTERM).
+
+    The file appears once the subscriber is declared (the launcher waits for it),
+    then the liveliness token ``{prefix}/alive/recorder/0`` is declared.
+
+    Returns:
+        counters: messages written, per-kind counts are in the file; ``no_t_ns``
+        counts payloads stored with their receive time as publish time.
+    """
+    stop = stop or threading.Event()
+    prev = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            prev[sig] = signal.signal(sig, lambda *_: stop.set())
+    queue: deque[tuple[str, bytes, int]] = deque()
+    append = queue.append
+    stats = {"messages": 0, "no_t_ns": 0, "flushes": 0, "max_backlog": 0, "path": str(path)}
+
+    def on_sample(key: str, data: bytes, recv_ns: int) -> None:
+        append((key, data, recv_ns))
+
+    def drain(rec: McapRecorder) -> None:
+        n = len(queue)
+        stats["max_backlog"] = max(stats["max_backlog"], n)
+        pop = queue.popleft
+        write = rec.write_raw
+        for _ in range(n):
+            key, data, recv_ns = pop()
+            t = publish_time_of(data, -1)
+            if t < 0:
+                stats["no_t_ns"] += 1
+                t = recv_ns
+            write(key, data, recv_ns, t)
+        stats["messages"] += n
+
+    try:
+        with Bus(prefix, connect=connect) as bus:
+            bus.subscribe_raw(f"{prefix}/**", on_sample)
+            rec = McapRecorder(path, metadata=metadata)
+            try:
+                bus.declare_alive("recorder", 0)
+                next_flush = time.monotonic() + flush_s
+                while not stop.wait(DRAIN_S):
+                    drain(rec)
+                    if time.monotonic() >= next_flush:
+                        rec.flush(fsync=True)
+                        stats["flushes"] += 1
+                        next_flush = time.monotonic() + flush_s
+                bus.close()  # no more callbacks; then store what is still queued
+                drain(rec)
+            finally:
+                rec.close()
+    finally:
+        for sig, h in prev.items():
+            signal.signal(sig, h)
+    return stats
