@@ -37,7 +37,7 @@ def run_observer(
     rng = np.random.default_rng([seed, 2])
     lock = threading.Lock()
     states: dict[int, tuple[list[float], int, int]] = {}  # id -> (p, group, t_ns)
-    dead: set[int] = set()
+    alive: set[int] = set()  # robots holding a liveliness token
     lat_in: list[float] = []
     seqs: dict[int, int] = {}
     published = 0
@@ -51,14 +51,14 @@ def run_observer(
             if len(lat_in) < 100000:
                 lat_in.append((recv_ns - m["t_ns"]) * 1e-6)
 
-    def on_alive(ident: str, alive: bool) -> None:
+    def on_alive(ident: str, up: bool) -> None:
         if not ident.isdigit():
             return
         with lock:
-            if alive:
-                dead.discard(int(ident))
+            if up:
+                alive.add(int(ident))
             else:
-                dead.add(int(ident))
+                alive.discard(int(ident))
 
     period = 1.0 / rate_hz
     with Bus(prefix, connect=connect) as bus:
@@ -77,7 +77,9 @@ def run_observer(
             with lock:
                 groups: dict[int, list[tuple[int, list[float]]]] = {}
                 for rid, (p, g, t_ns) in states.items():
-                    if rid in dead or g < 0 or (now_ns - t_ns) * 1e-9 > stale_s:
+                    # only live robots (a token, DESIGN.md section 2) with a fresh state: a
+                    # spoofed id without a token, a dead or a frozen robot is left out
+                    if rid not in alive or g < 0 or (now_ns - t_ns) * 1e-9 > stale_s:
                         continue
                     groups.setdefault(g, []).append((rid, p))
                 lat = float(np.median(lat_in)) if lat_in else -1.0

@@ -545,3 +545,12 @@ def split_goals(x: np.ndarray, n: int, k: int = 2) -> np.ndarray:
     goals = np.tile(x, (k, 1))
     goals[:, :2] = x[:2] + offsets[:, None] * e
     return goals
+
+
+def stochastic_choice(probs: np.ndarray, seed: int, robot: int) -> int:
+    """One robot's draw of the stochastic split rule [ref. 20]: subgroup k with
+    probability probs[k], from a generator of its own (seed, robot), so the agent
+    process and the twin draw the same subgroup with no message exchanged."""
+    p = np.asarray(probs, dtype=float)
+    rng = np.random.default_rng([int(seed), int(robot), 11])
+    return int(rng.choice(p.size, p=p / p.sum()))

@@ -1,36 +1,51 @@
-"""The mission logic of the supervisor: which goal each group pursues.
+"""The mission logic of the supervisor: groups, their goals, splits and merges.
 
-Pure and shared by the supervisor process and the lockstep twin.
+Pure and shared by the supervisor process and the lockstep twin (DESIGN.md
+sections 2 and 7).  The shell feeds abstract states in and carries out what
+comes back: publish a goal, announce a membership, or run an auction for a
+split (over Zenoh queries in the supervisor, in process in the twin) and hand
+the result to :meth:`Mission.apply_split`.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from swarm.abstraction import abstract_error
-from swarm.scenario import Goal
+from swarm.scenario import Goal, Scenario
 from swarm.summary import error_within
 
-__all__ = ["GoalSequencer"]
+__all__ = ["GoalSequencer", "Mission", "GroupState", "SplitRequest", "split_potential",
+           "planned_goals"]
+
+#: Constants of the potential (17) used for the split test V(s) > V_max.
+SPLIT_BETA = 1.0
+SPLIT_GAMMA = 2.0
 
 
 class GoalSequencer:
-    """Steps through a list of goals (DESIGN.md section 2, supervisor).
+    """Steps through a list of goals.
 
     The next goal becomes active when the current one is reached (every error
-    component within tolerance) or, if it has ``after_s``, once that time has
-    passed, whichever comes first.
+    component within tolerance; intermediate goals use the tolerance times
+    ``waypoint_scale``, so that a group flows through a plan's waypoints instead of
+    stopping at each) or, if it has ``after_s``, once that time has passed.
 
     Args:
         goals: the sequence; the last one is final.
         tolerance: (position m, angle rad, shape m^2).
+        waypoint_scale: tolerance factor for the goals before the last.
     """
 
-    def __init__(self, goals: tuple[Goal, ...], tolerance: tuple[float, float, float]) -> None:
+    def __init__(self, goals: tuple[Goal, ...], tolerance: tuple[float, float, float],
+                 waypoint_scale: float = 1.0) -> None:
         if not goals:
             raise ValueError("at least one goal is needed")
         self.goals = goals
         self.tolerance = tolerance
+        self.waypoint_tolerance = tuple(t * waypoint_scale for t in tolerance)
         self.index = 0
 
     @property
@@ -42,16 +57,193 @@ class GoalSequencer:
     def final(self) -> bool:
         return self.index == len(self.goals) - 1
 
+    def reached(self, x: np.ndarray | None) -> bool:
+        """The active goal is reached (final tolerance for the last goal)."""
+        tol = self.tolerance if self.final else self.waypoint_tolerance
+        return x is not None and error_within(abstract_error(self.current, x), tol)
+
     def update(self, t_s: float, x: np.ndarray | None) -> bool:
         """Advance if due; returns True when the active goal changed."""
         changed = False
         while not self.final:
             nxt = self.goals[self.index + 1]
-            reached = x is not None and error_within(abstract_error(self.current, x),
-                                                     self.tolerance)
-            if reached or (nxt.after_s is not None and t_s >= nxt.after_s):
+            if self.reached(x) or (nxt.after_s is not None and t_s >= nxt.after_s):
                 self.index += 1
                 changed = True
             else:
                 break
         return changed
+
+
+def split_potential(x: np.ndarray, n: int, eps: float) -> float:
+    """V(s) of eq. (17) with r0 = N eps / 2 (MATH.md section 9), beta = 1, gamma = 2.
+
+    Splitting halves N, hence r0, which lowers V for the same shape: the paper's
+    reason for splitting when V(s) > V_max (Sec. VI).
+    """
+    from swarm.planning import potential
+
+    return float(potential(np.asarray(x[3:5], dtype=float), n, eps, SPLIT_BETA, SPLIT_GAMMA))
+
+
+def planned_goals(sc: Scenario, start: np.ndarray):
+    """Plan the scenario's [plan] from ``start`` (5,); returns (goals, PlanResult).
+
+    Raises ValueError with a one-line reason when no path exists.
+    """
+    from swarm.planning import Lattice, plan
+
+    p = sc.plan
+    assert p is not None
+    lattice = Lattice.regular(p.mu1, p.mu2, p.step, p.n_theta, list(p.s1), list(p.s2))
+    st = np.asarray(p.start if p.start is not None else start, dtype=float)
+    # the scenario writes regions as [xmin, ymin, xmax, ymax]; the planner takes
+    # (xmin, xmax, ymin, ymax)
+    bounds = None if p.bounds is None else (p.bounds[0], p.bounds[2], p.bounds[1], p.bounds[3])
+    res = plan(st, np.asarray(p.goal), list(sc.obstacles), lattice, sc.robots,
+               sc.robot.epsilon, p.alpha, p.beta, p.gamma, r0=p.r0, k_sigma=p.k_sigma,
+               rho=sc.robot.rho, bounds=bounds, potential_kind=p.potential)
+    if not res.found:
+        raise ValueError(f"no plan: {res.reason}")
+    goals = tuple(Goal(tuple(float(v) for v in w)) for w in res.waypoints[1:])
+    return goals, res
+
+
+@dataclass
+class GroupState:
+    gid: int
+    members: tuple[int, ...]
+    seq: GoalSequencer
+    retired: bool = False
+
+
+@dataclass
+class SplitRequest:
+    """The shell must assign ``members`` to ``len(capacities)`` subgroups."""
+
+    gid: int
+    members: tuple[int, ...]
+    capacities: np.ndarray
+    centres: np.ndarray  # (K, 2) centre of each subgroup's first goal
+    rule: str
+    eps: float
+
+
+@dataclass
+class Mission:
+    """Groups, goals, split and merge of one scenario.
+
+    Args:
+        sc: the scenario.
+        goals0: goals of the first group instead of the scenario's (a computed plan).
+    """
+
+    sc: Scenario
+    goals0: tuple[Goal, ...] | None = None
+    groups: dict[int, GroupState] = field(default_factory=dict)
+    split_done: bool = False
+    split_pending: bool = False
+    merge_done: bool = False
+    splits: int = 0
+    merges: int = 0
+
+    def __post_init__(self) -> None:
+        sc = self.sc
+        for gid, spec in enumerate(sc.group_specs()):
+            goals = self.goals0 if gid == 0 and self.goals0 is not None else spec.goals
+            self.groups[gid] = GroupState(gid, spec.robots, self._sequencer(goals))
+
+    def _sequencer(self, goals: tuple[Goal, ...]) -> GoalSequencer:
+        return GoalSequencer(goals, self.sc.tolerance, self.sc.waypoint_scale)
+
+    @property
+    def active(self) -> list[GroupState]:
+        return [g for g in self.groups.values() if not g.retired]
+
+    def group_of(self) -> dict[int, int]:
+        """Robot id -> its active group."""
+        return {r: g.gid for g in self.active for r in g.members}
+
+    def _new_gid(self) -> int:
+        return max(self.groups) + 1
+
+    def update(self, t_s: float, abstracts: dict[int, np.ndarray]):
+        """Advance the mission.
+
+        Args:
+            t_s: time since the start.
+            abstracts: latest abstract state (5,) of each group that has one.
+
+        Returns:
+            (changed goal group ids, membership changes [(gid, members)], split request
+            or None).  A membership change with no members retires that group.
+        """
+        changed: list[int] = []
+        members: list[tuple[int, tuple[int, ...]]] = []
+        for g in self.active:
+            if g.seq.update(t_s, abstracts.get(g.gid)):
+                changed.append(g.gid)
+        request = None
+        sp = self.sc.split
+        if sp is not None and not self.split_done and not self.split_pending:
+            for g in self.active:
+                if len(g.members) < 6:
+                    continue
+                due = sp.at_s is not None and t_s >= sp.at_s
+                if sp.v_max is not None:
+                    due = due or split_potential(g.seq.current, len(g.members),
+                                                 self.sc.robot.epsilon) > sp.v_max
+                if due:
+                    from swarm.auction import half_capacities
+
+                    centres = np.array([gl[0].x[:2] for gl in sp.goals])
+                    request = SplitRequest(g.gid, g.members, half_capacities(len(g.members)),
+                                           centres, sp.rule, sp.eps)
+                    self.split_pending = True
+                    break
+        mg = self.sc.merge
+        if mg is not None and not self.merge_done and len(self.active) > 1 and \
+                not self.split_pending:
+            due = mg.at_s is not None and t_s >= mg.at_s
+            if mg.after_goals and (sp is None or self.split_done):
+                due = due or all(g.seq.final and g.seq.reached(abstracts.get(g.gid))
+                                 for g in self.active)
+            if due:
+                members += self.merge()
+                changed.append(max(self.groups))
+        return changed, members, request
+
+    def apply_split(self, request: SplitRequest, parts: list[list[int]]):
+        """Create the subgroups of a split; returns membership changes [(gid, members)]."""
+        sp = self.sc.split
+        assert sp is not None
+        old = self.groups[request.gid]
+        old.retired = True
+        out: list[tuple[int, tuple[int, ...]]] = [(old.gid, ())]
+        for k, part in enumerate(parts):
+            gid = self._new_gid()
+            goals = sp.goals[k] if k < len(sp.goals) else old.seq.goals
+            self.groups[gid] = GroupState(gid, tuple(sorted(part)), self._sequencer(goals))
+            out.append((gid, tuple(sorted(part))))
+        self.split_done = True
+        self.split_pending = False
+        self.splits += 1
+        return out
+
+    def merge(self):
+        """Merge every active group into a new one with the merge goals."""
+        mg = self.sc.merge
+        assert mg is not None
+        act = self.active
+        union = tuple(sorted(r for g in act for r in g.members))
+        out: list[tuple[int, tuple[int, ...]]] = []
+        for g in act:
+            g.retired = True
+            out.append((g.gid, ()))
+        gid = self._new_gid()
+        goals = mg.goals or act[-1].seq.goals[-1:]
+        self.groups[gid] = GroupState(gid, union, self._sequencer(goals))
+        out.append((gid, union))
+        self.merge_done = True
+        self.merges += 1
+        return out

@@ -18,8 +18,9 @@ import numpy as np
 from swarm.abstraction import normalize_goal
 from swarm.params import PAPER_GAINS, ControlParams, RobotParams
 
-__all__ = ["ScenarioError", "Scenario", "Goal", "load_scenario", "parse_scenario",
-           "initial_poses", "robot_rates", "parse_goal", "EXAMPLES_DIR"]
+__all__ = ["ScenarioError", "Scenario", "Goal", "GroupSpec", "PlanSpec", "SplitSpec",
+           "MergeSpec", "load_scenario", "parse_scenario", "initial_poses", "robot_rates",
+           "parse_goal", "EXAMPLES_DIR"]
 
 EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
 
@@ -35,6 +36,57 @@ class Goal:
 
     x: tuple[float, float, float, float, float]
     after_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class GroupSpec:
+    """An initial group: its robots (ids), where they start and the goals it follows."""
+
+    robots: tuple[int, ...]
+    start_region: tuple[float, float, float, float]
+    goals: tuple[Goal, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class PlanSpec:
+    """[plan]: plan the group's goals through the obstacles (MATH.md section 9)."""
+
+    goal: tuple[float, float, float, float, float]
+    start: tuple[float, float, float, float, float] | None
+    mu1: tuple[float, float]
+    mu2: tuple[float, float]
+    step: float
+    n_theta: int
+    s1: tuple[float, ...]
+    s2: tuple[float, ...]
+    alpha: float
+    beta: float
+    gamma: float
+    r0: float | None
+    k_sigma: float
+    potential: str
+    bounds: tuple[float, float, float, float] | None
+
+
+@dataclass(frozen=True, slots=True)
+class SplitSpec:
+    """[split]: split a group in two (paper Sec. VI)."""
+
+    rule: str  # "auction" or "stochastic"
+    v_max: float | None  # split when V(s) of the active goal exceeds this
+    at_s: float | None  # or at this time
+    eps: float  # auction bid increment
+    round_timeout_s: float
+    goals: tuple[tuple[Goal, ...], ...]  # goals of each subgroup, in order
+
+
+@dataclass(frozen=True, slots=True)
+class MergeSpec:
+    """[merge]: merge every group into one (paper Sec. VI-C)."""
+
+    at_s: float | None  # at this time, or
+    after_goals: bool  # once every group has reached its last goal
+    goals: tuple[Goal, ...]
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,10 +112,25 @@ class Scenario:
     dt_s: float
     source: str = ""
     raw: dict = field(default_factory=dict, compare=False)
+    obstacles: tuple[np.ndarray, ...] = ()
+    groups: tuple[GroupSpec, ...] = ()
+    plan: PlanSpec | None = None
+    split: SplitSpec | None = None
+    merge: MergeSpec | None = None
+    waypoint_scale: float = 3.0
+
+    def group_specs(self) -> tuple[GroupSpec, ...]:
+        """The initial groups: the [[groups]] of the file, or one group of every robot."""
+        if self.groups:
+            return self.groups
+        return (GroupSpec(tuple(range(self.robots)), self.start_region, self.goals),)
 
     @property
     def final_goal(self) -> np.ndarray:
-        return np.array(self.goals[-1].x)
+        """(5,) the last goal of the mission (the merge's, if there is one)."""
+        if self.merge is not None and self.merge.goals:
+            return np.array(self.merge.goals[-1].x)
+        return np.array(self.group_specs()[-1].goals[-1].x)
 
     def with_overrides(
         self,
@@ -78,10 +145,16 @@ class Scenario:
         if robots is not None:
             if robots < 3:
                 raise ScenarioError(f"--robots must be >= 3 (got {robots})")
+            if sc.groups and robots != sc.robots:
+                raise ScenarioError(
+                    f"--robots: this scenario fixes its groups ({sc.robots} robots)")
             sc = replace(sc, robots=int(robots))
         if seed is not None:
             sc = replace(sc, seed=int(seed))
         if goal is not None:
+            if sc.groups or sc.plan or sc.split or sc.merge:
+                raise ScenarioError("--goal: this scenario's goals come from its groups, "
+                                    "plan, split or merge")
             sc = replace(sc, goals=(Goal(_check_goal(goal, "--goal")),))
         if duration_s is not None:
             if not (duration_s > 0 and math.isfinite(duration_s)):
@@ -100,6 +173,7 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     "": {
         "name": str, "description": str, "seed": int, "duration_s": _NUM, "dt_s": _NUM,
         "robots": dict, "control": dict, "observer": dict, "goals": list, "convergence": dict,
+        "obstacles": list, "groups": list, "plan": dict, "split": dict, "merge": dict,
     },
     "robots": {
         "count": int, "radius_m": _NUM, "offset_m": _NUM, "safety_margin_m": _NUM,
@@ -112,14 +186,24 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     },
     "observer": {"rate_hz": _NUM, "mode": str, "noise_m": _NUM},
     "goals": {"x": list, "after_s": _NUM},
-    "convergence": {"position_m": _NUM, "angle_rad": _NUM, "shape_m2": _NUM, "hold_s": _NUM},
+    "convergence": {"position_m": _NUM, "angle_rad": _NUM, "shape_m2": _NUM, "hold_s": _NUM,
+                    "waypoint_scale": _NUM},
+    "obstacles": {"vertices": list},
+    "groups": {"count": int, "start_region": list, "goals": list},
+    "plan": {"goal": list, "start": list, "mu1": list, "mu2": list, "step": _NUM,
+             "n_theta": int, "s1": list, "s2": list, "alpha": _NUM, "beta": _NUM,
+             "gamma": _NUM, "r0": _NUM, "k_sigma": _NUM, "potential": str, "bounds": list},
+    "split": {"rule": str, "v_max": _NUM, "at_s": _NUM, "eps": _NUM, "round_timeout_s": _NUM,
+              "goals": list},
+    "merge": {"at_s": _NUM, "after_goals": bool, "goals": list},
 }
 
 
 def _type_name(t: Any) -> str:
     if t is _NUM:
         return "a number"
-    return {str: "a string", int: "an integer", list: "a list", dict: "a table"}[t]
+    return {str: "a string", int: "an integer", list: "a list", dict: "a table",
+            bool: "true or false"}[t]
 
 
 def _check_table(table: dict, section: str) -> None:
@@ -131,7 +215,7 @@ def _check_table(table: dict, section: str) -> None:
                 f"unknown key '{key}' in {where} (allowed: {', '.join(sorted(allowed))})"
             )
         t = allowed[key]
-        ok = isinstance(value, t) and not isinstance(value, bool)
+        ok = isinstance(value, t) and (t is bool or not isinstance(value, bool))
         if t is _NUM and ok and not math.isfinite(float(value)):
             ok = False
         if not ok:
@@ -241,22 +325,41 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if mode not in ("published", "ideal"):
         raise ScenarioError(f"observer.mode must be 'published' or 'ideal' (got {mode!r})")
 
+    groups_raw = data.get("groups", [])
     goals_raw = data.get("goals")
-    if not goals_raw:
+    if not goals_raw and not groups_raw and "plan" not in data:
         raise ScenarioError("the scenario needs at least one [[goals]] entry with x = [5 numbers]")
-    goals = []
-    for k, g in enumerate(goals_raw):
-        if not isinstance(g, dict):
-            raise ScenarioError(f"goals[{k}] must be a table with x = [5 numbers]")
-        _check_table(g, "goals")
-        if "x" not in g:
-            raise ScenarioError(f"goals[{k}] needs x = [mu1, mu2, theta, s1, s2]")
-        after = g.get("after_s")
-        if after is not None:
-            after = _positive(after, f"goals[{k}].after_s", True)
-        goals.append(Goal(_check_goal(g["x"], f"goals[{k}].x"), after))
+    goals = _parse_goals(goals_raw, "goals") if goals_raw else ()
 
     spacing = rb.get("start_spacing_m", robot.epsilon)
+    obstacles = tuple(_parse_obstacle(o, k) for k, o in enumerate(data.get("obstacles", [])))
+    groups: list[GroupSpec] = []
+    first = 0
+    for k, g in enumerate(groups_raw):
+        where = f"groups[{k}]"
+        if not isinstance(g, dict):
+            raise ScenarioError(f"{where} must be a table")
+        _check_table(g, "groups")
+        cnt = g.get("count", 0)
+        if cnt < 1:
+            raise ScenarioError(f"{where}.count must be >= 1 (got {cnt})")
+        reg = _region(g.get("start_region"), f"{where}.start_region")
+        if "goals" not in g:
+            raise ScenarioError(f"{where} needs goals = [[mu1, mu2, theta, s1, s2], ...]")
+        groups.append(GroupSpec(tuple(range(first, first + cnt)), reg,
+                                _goal_list(g["goals"], f"{where}.goals")))
+        first += cnt
+    if groups:
+        if "count" in rb and rb["count"] != first:
+            raise ScenarioError(f"robots.count = {rb['count']} but the groups hold {first}")
+        count = first
+        if not goals:
+            goals = groups[-1].goals
+    plan = _parse_plan(data["plan"], goals) if "plan" in data else None
+    if plan is not None:
+        goals = (Goal(plan.goal),)
+    split = _parse_split(data["split"]) if "split" in data else None
+    merge = _parse_merge(data["merge"]) if "merge" in data else None
     return Scenario(
         name=data.get("name", Path(source).stem),
         description=data.get("description", ""),
@@ -283,6 +386,124 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         dt_s=_positive(data.get("dt_s", 0.001), "dt_s"),
         source=source,
         raw=data,
+        obstacles=obstacles,
+        groups=tuple(groups),
+        plan=plan,
+        split=split,
+        merge=merge,
+        waypoint_scale=_positive(cv.get("waypoint_scale", 3.0), "convergence.waypoint_scale"),
+    )
+
+
+def _parse_goals(raw: list, where: str) -> tuple[Goal, ...]:
+    """[[goals]] tables: x = [5 numbers], optional after_s."""
+    goals = []
+    for k, g in enumerate(raw):
+        if not isinstance(g, dict):
+            raise ScenarioError(f"{where}[{k}] must be a table with x = [5 numbers]")
+        _check_table(g, "goals")
+        if "x" not in g:
+            raise ScenarioError(f"{where}[{k}] needs x = [mu1, mu2, theta, s1, s2]")
+        after = g.get("after_s")
+        if after is not None:
+            after = _positive(after, f"{where}[{k}].after_s", True)
+        goals.append(Goal(_check_goal(g["x"], f"{where}[{k}].x"), after))
+    return tuple(goals)
+
+
+def _goal_list(raw: Any, where: str) -> tuple[Goal, ...]:
+    """A list of abstract states [[mu1, mu2, theta, s1, s2], ...] (compact goal form)."""
+    if not isinstance(raw, list) or not raw:
+        raise ScenarioError(f"{where} must be a non-empty list of [mu1, mu2, theta, s1, s2]")
+    return tuple(Goal(_check_goal(g if isinstance(g, list) else [g], f"{where}[{k}]"))
+                 for k, g in enumerate(raw))
+
+
+def _region(raw: Any, where: str) -> tuple[float, float, float, float]:
+    if raw is None:
+        raise ScenarioError(f"{where} is required: [xmin, ymin, xmax, ymax]")
+    r = _numbers(raw, 4, where)
+    if not (r[0] < r[2] and r[1] < r[3]):
+        raise ScenarioError(f"{where} must be [xmin, ymin, xmax, ymax] (got {list(r)})")
+    return r  # type: ignore[return-value]
+
+
+def _parse_obstacle(o: Any, k: int) -> np.ndarray:
+    where = f"obstacles[{k}]"
+    if not isinstance(o, dict):
+        raise ScenarioError(f"{where} must be a table with vertices = [[x, y], ...]")
+    _check_table(o, "obstacles")
+    v = o.get("vertices")
+    if not isinstance(v, list) or len(v) < 3:
+        raise ScenarioError(f"{where}.vertices must list at least 3 [x, y] points")
+    pts = np.array([_numbers(p if isinstance(p, list) else [p], 2, f"{where}.vertices")
+                    for p in v])
+    return pts
+
+
+def _parse_plan(p: dict, goals: tuple[Goal, ...]) -> PlanSpec:
+    _check_table(p, "plan")
+    if "goal" in p:
+        goal = _check_goal(p["goal"], "plan.goal")
+    elif goals:
+        goal = goals[-1].x
+    else:
+        raise ScenarioError("plan.goal is required (or a [[goals]] entry)")
+    start = _check_goal(p["start"], "plan.start") if "start" in p else None
+    s1 = tuple(_positive(v, "plan.s1") for v in p.get("s1", [0.25, 0.5, 1.0, 2.0]))
+    s2 = tuple(_positive(v, "plan.s2") for v in p.get("s2", list(s1)))
+    pot = p.get("potential", "reference")
+    if pot not in ("reference", "shifted"):
+        raise ScenarioError(f"plan.potential must be 'reference' or 'shifted' (got {pot!r})")
+    gamma = float(p.get("gamma", 2.0))
+    if gamma <= 1:
+        raise ScenarioError(f"plan.gamma must be > 1 (got {gamma})")
+    n_theta = p.get("n_theta", 8)
+    if n_theta < 1:
+        raise ScenarioError(f"plan.n_theta must be >= 1 (got {n_theta})")
+    bounds = _region(p["bounds"], "plan.bounds") if "bounds" in p else None
+    return PlanSpec(
+        goal=goal, start=start,
+        mu1=_numbers(p.get("mu1", [-5.0, 5.0]), 2, "plan.mu1"),  # type: ignore[arg-type]
+        mu2=_numbers(p.get("mu2", [-5.0, 5.0]), 2, "plan.mu2"),  # type: ignore[arg-type]
+        step=_positive(p.get("step", 0.5), "plan.step"), n_theta=n_theta, s1=s1, s2=s2,
+        alpha=_positive(p.get("alpha", 1.0), "plan.alpha"),
+        beta=_positive(p.get("beta", 1.0), "plan.beta"), gamma=gamma,
+        r0=_positive(p["r0"], "plan.r0") if "r0" in p else None,
+        k_sigma=_positive(p.get("k_sigma", 1.0), "plan.k_sigma"), potential=pot,
+        bounds=bounds,
+    )
+
+
+def _parse_split(p: dict) -> SplitSpec:
+    _check_table(p, "split")
+    rule = p.get("rule", "auction")
+    if rule not in ("auction", "stochastic"):
+        raise ScenarioError(f"split.rule must be 'auction' or 'stochastic' (got {rule!r})")
+    if "v_max" not in p and "at_s" not in p:
+        raise ScenarioError("[split] needs v_max (split when V(s) > v_max) or at_s")
+    goals_raw = p.get("goals")
+    if not isinstance(goals_raw, list) or len(goals_raw) != 2:
+        raise ScenarioError("split.goals must hold two goal lists, one per subgroup")
+    goals = tuple(_goal_list(g, f"split.goals[{k}]") for k, g in enumerate(goals_raw))
+    return SplitSpec(
+        rule=rule,
+        v_max=float(p["v_max"]) if "v_max" in p else None,
+        at_s=_positive(p["at_s"], "split.at_s", True) if "at_s" in p else None,
+        eps=_positive(p.get("eps", 0.01), "split.eps"),
+        round_timeout_s=_positive(p.get("round_timeout_s", 0.25), "split.round_timeout_s"),
+        goals=goals,
+    )
+
+
+def _parse_merge(p: dict) -> MergeSpec:
+    _check_table(p, "merge")
+    if "at_s" not in p and not p.get("after_goals", False):
+        raise ScenarioError("[merge] needs at_s or after_goals = true")
+    return MergeSpec(
+        at_s=_positive(p["at_s"], "merge.at_s", True) if "at_s" in p else None,
+        after_goals=bool(p.get("after_goals", False)),
+        goals=_goal_list(p["goals"], "merge.goals") if "goals" in p else (),
     )
 
 
@@ -319,46 +540,42 @@ def robot_rates(sc: Scenario, rng: np.random.Generator) -> tuple[np.ndarray, np.
 
 
 def initial_poses(sc: Scenario, rng: np.random.Generator) -> np.ndarray:
-    """Initial axle poses (N, 3) drawn without overlap in the start region.
+    """Initial axle poses (N, 3) drawn without overlap in the start regions.
 
     Reference points P are drawn uniformly with pairwise distance >= the start
-    spacing; the region is scaled by sqrt(N / N_region) about its centre so that
-    the density stays that of the scenario when ``-n`` changes N.  Headings are
-    uniform.  Raises ScenarioError if the region is too crowded.
+    spacing, each group in its own region (one group of every robot by default).
+    Without [[groups]] the region is scaled by sqrt(N / N_region) about its centre,
+    so that the density stays that of the scenario when ``-n`` changes N.  Headings
+    are uniform.  Raises ScenarioError if a region is too crowded.
     """
-    xmin, ymin, xmax, ymax = sc.start_region
-    scale = math.sqrt(sc.robots / sc.region_robots)
-    cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
-    hx, hy = (xmax - xmin) / 2 * scale, (ymax - ymin) / 2 * scale
     spacing = sc.start_spacing_m
     cell = spacing / math.sqrt(2)
     grid: dict[tuple[int, int], int] = {}
     pts = np.zeros((sc.robots, 2))
-    placed = 0
-    attempts = 0
-    limit = 2000 * sc.robots
-    while placed < sc.robots:
-        attempts += 1
-        if attempts > limit:
-            raise ScenarioError(
-                f"cannot place {sc.robots} robots {spacing} m apart in the start region "
-                f"{list(sc.start_region)}: make it larger or lower robots.start_spacing_m"
-            )
-        p = np.array([rng.uniform(cx - hx, cx + hx), rng.uniform(cy - hy, cy + hy)])
-        ci, cj = int(math.floor(p[0] / cell)), int(math.floor(p[1] / cell))
-        ok = True
-        for di in (-2, -1, 0, 1, 2):
-            for dj in (-2, -1, 0, 1, 2):
-                k = grid.get((ci + di, cj + dj))
-                if k is not None and math.dist(pts[k], p) < spacing:
-                    ok = False
+    for spec in sc.group_specs():
+        xmin, ymin, xmax, ymax = spec.start_region
+        scale = 1.0 if sc.groups else math.sqrt(sc.robots / sc.region_robots)
+        cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
+        hx, hy = (xmax - xmin) / 2 * scale, (ymax - ymin) / 2 * scale
+        attempts = 0
+        limit = 2000 * len(spec.robots)
+        for rid in spec.robots:
+            while True:
+                attempts += 1
+                if attempts > limit:
+                    raise ScenarioError(
+                        f"cannot place {len(spec.robots)} robots {spacing} m apart in the "
+                        f"start region {list(spec.start_region)}: make it larger or lower "
+                        f"robots.start_spacing_m")
+                p = np.array([rng.uniform(cx - hx, cx + hx), rng.uniform(cy - hy, cy + hy)])
+                ci, cj = int(math.floor(p[0] / cell)), int(math.floor(p[1] / cell))
+                if all(
+                    (k := grid.get((ci + di, cj + dj))) is None or math.dist(pts[k], p) >= spacing
+                    for di in (-2, -1, 0, 1, 2) for dj in (-2, -1, 0, 1, 2)
+                ):
+                    grid[(ci, cj)] = rid
+                    pts[rid] = p
                     break
-            if not ok:
-                break
-        if ok:
-            grid[(ci, cj)] = placed
-            pts[placed] = p
-            placed += 1
     psi = rng.uniform(-math.pi, math.pi, sc.robots)
     axle = pts - sc.robot.offset_m * np.column_stack((np.cos(psi), np.sin(psi)))
     return np.column_stack((axle, psi))

@@ -54,8 +54,13 @@ class SummaryBuilder:
     """
 
     def __init__(self, rho: float, tolerance: tuple[float, float, float], hold_s: float,
-                 t0_ns: int) -> None:
+                 t0_ns: int, walls: np.ndarray | None = None) -> None:
         self.rho = rho
+        self.walls = walls if walls is not None and walls.shape[0] else None
+        self.min_wall = math.inf
+        self.wall_contacts: set[int] = set()
+        self.splits: list[dict] = []
+        self.merges = 0
         self.tol = tolerance
         self.hold_ns = int(hold_s * 1e9)
         self.t0_ns = t0_ns
@@ -81,6 +86,7 @@ class SummaryBuilder:
         self.groups: dict[int, _Group] = {}
         self.events: list[dict] = []
         self.dropped: set[int] = set()
+        self._retired: set[int] = set()
 
     # -- feeding --------------------------------------------------------------------
     def _slot_of(self, rid: int) -> int:
@@ -123,6 +129,13 @@ class SummaryBuilder:
                     for j in close:
                         a, b = sorted((rid, ids[j]))
                         self.collision_pairs.add((a, b))
+        if self.walls is not None:
+            from swarm.tick import segment_distances
+
+            dw = float(segment_distances(np.asarray(p, dtype=float), self.walls)[0].min())
+            self.min_wall = min(self.min_wall, dw)
+            if dw < self.rho:
+                self.wall_contacts.add(rid)
         self._p[s] = p
         self._u[s] = m["u"]
         self._t[s] = t_ns * 1e-9
@@ -166,6 +179,8 @@ class SummaryBuilder:
         return ids
 
     def goal(self, m: dict) -> None:
+        if m["group"] in self._retired:
+            return
         g = self.groups.setdefault(m["group"], _Group())
         new = np.asarray(m["x"], dtype=float)
         if g.goal is None or not np.array_equal(g.goal, new) or g.final != m["final"]:
@@ -175,6 +190,8 @@ class SummaryBuilder:
         g.final = bool(m["final"])
 
     def abstract(self, m: dict) -> None:
+        if m["group"] in self._retired:
+            return
         g = self.groups.setdefault(m["group"], _Group())
         t_ns = m["t_ns"]
         self.t_last_ns = max(self.t_last_ns, t_ns)
@@ -194,8 +211,19 @@ class SummaryBuilder:
             g.streak_start_ns = None
             g.converged_at_ns = None
 
+    def members(self, m: dict) -> None:
+        """An empty membership retires a group (split or merged away)."""
+        if not m["members"]:
+            self.groups.pop(m["group"], None)
+            self._retired.add(m["group"])
+
     def event(self, m: dict) -> None:
         self.events.append(m)
+        if m["kind"] == "split":
+            self.splits.append({k: m[k] for k in ("rule", "rounds", "messages", "time_s")
+                                if k in m})
+        elif m["kind"] == "merge":
+            self.merges += 1
         if m["kind"] in ("drop", "freeze") and isinstance(m.get("robot"), int):
             self.dropped.add(m["robot"])
             s = self._slot.get(m["robot"])
@@ -213,6 +241,8 @@ class SummaryBuilder:
             self.goal(m)
         elif kind == "event":
             self.event(m)
+        elif kind == "members":
+            self.members(m)
 
     # -- results --------------------------------------------------------------------
     def converged(self) -> bool:
@@ -222,7 +252,7 @@ class SummaryBuilder:
 
     def main_group(self) -> _Group | None:
         gs = [self.groups[k] for k in sorted(self.groups) if self.groups[k].goal is not None]
-        return gs[0] if gs else None
+        return gs[-1] if gs else None  # the newest group (after a merge: the union)
 
     def summary(self) -> dict:
         conv = self.converged()
@@ -264,6 +294,12 @@ class SummaryBuilder:
                 "max": round(max(rates), 2)},
             "latency_ms": {"abstract": stats(self.age_abstract, 1e3),
                            "neighbour": stats(self.age_neighbour, 1e3)},
+            "splits": len(self.splits),
+            "merges": self.merges,
+            "auction": self.splits[-1] if self.splits else None,
+            "min_wall_clearance_m": None if math.isinf(self.min_wall) else round(
+                self.min_wall - self.rho, 4),
+            "wall_contacts": len(self.wall_contacts),
             "groups": {str(k): {"n": gr.n, "final": gr.final,
                                 "converged": gr.converged_at_ns is not None}
                        for k, gr in sorted(self.groups.items())},

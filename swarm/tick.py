@@ -124,6 +124,43 @@ def safety_rows(
 _NO_ROWS = (np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.int64))
 
 
+def obstacle_edges(polygons: list[np.ndarray] | tuple[np.ndarray, ...]) -> np.ndarray:
+    """Edges (E, 4) = (ax, ay, bx, by) of obstacle polygons, each (M, 2), closed."""
+    rows = [np.hstack((p, np.roll(p, -1, axis=0))) for p in polygons if len(p) >= 2]
+    return np.vstack(rows) if rows else np.zeros((0, 4))
+
+
+def segment_distances(q: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from a point (2,) to each segment (E, 4); returns (dist (E,), q - closest
+    (E, 2))."""
+    a = edges[:, :2]
+    ab = edges[:, 2:] - a
+    den = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+    t = np.clip(np.einsum("ij,ij->i", q - a, ab) / den, 0.0, 1.0)
+    d = q - (a + ab * t[:, None])
+    return np.hypot(d[:, 0], d[:, 1]), d
+
+
+def wall_rows(q: np.ndarray, edges: np.ndarray, robot: RobotParams, control: ControlParams,
+              dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Safety rows for static walls (obstacle edges), MATH.md section 6 with u_j = 0.
+
+    The robot's disc of radius rho about P must stay off the wall: a row
+    n . u >= k max(0, rho - d) for every edge within rho + eps_s + 2 v dt, n the unit
+    vector from the closest point of the edge to P.
+    """
+    if edges.shape[0] == 0:
+        return _NO_ROWS[0], _NO_ROWS[1]
+    dist, d = segment_distances(q, edges)
+    top = robot.top_speed_mps
+    sel = np.flatnonzero(dist <= robot.rho + robot.safety_margin_m + 2.0 * top * dt)
+    if sel.size == 0:
+        return _NO_ROWS[0], _NO_ROWS[1]
+    dd = dist[sel]
+    normals = d[sel] / np.maximum(dd, 1e-9)[:, None]
+    return normals, control.recovery_gain * np.maximum(0.0, robot.rho - dd)
+
+
 def control_tick(
     pose: np.ndarray,
     abstract: np.ndarray,
@@ -135,6 +172,7 @@ def control_tick(
     control: ControlParams,
     qp: SafetyQP,
     dt: float,
+    walls: np.ndarray | None = None,
 ) -> TickResult:
     """Compute one robot's command for one tick.
 
@@ -148,6 +186,7 @@ def control_tick(
         robot, control: parameters.
         qp: this robot's solver (reused every tick).
         dt: own control period (s).
+        walls: (E, 4) obstacle edges (:func:`obstacle_edges`), rows of their own.
 
     Returns:
         The TickResult; ``v``/``omega`` are within the speed limits.
@@ -165,6 +204,11 @@ def control_tick(
     u_star = np.array([c * nu_star[0] - s * nu_star[1], s * nu_star[0] + c * nu_star[1]])
     a_in = np.array([c * a_body[0] - s * a_body[1], s * a_body[0] + c * a_body[1]])
     normals, bounds, sel = safety_rows(q, neighbours, robot, control, dt)
+    n_rows = normals.shape[0]
+    if walls is not None and walls.shape[0]:
+        wn, wb = wall_rows(q, walls, robot, control, dt)
+        if wn.shape[0]:  # walls first: they are never dropped for lack of rows
+            normals, bounds = np.vstack((wn, normals)), np.concatenate((wb, bounds))
     box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, robot.offset_m)
     u_qp, report = qp.solve(u_star, a_in, normals, bounds, box_rows, box_half)
     v, omega = velocity_to_drive(u_qp, psi, robot.offset_m)
@@ -172,7 +216,7 @@ def control_tick(
     u = drive_to_velocity(v, omega, psi, robot.offset_m)
     nu = np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
     return TickResult(
-        v, omega, u, u_star, nu, nu_star, report, int(normals.shape[0]),
+        v, omega, u, u_star, nu, nu_star, report, n_rows,
         _live_age(neighbours, sel),
         float(a_in @ u), bool(a_in @ u_star < 0.0),
         "run" if report.status != "fallback" else "fallback",

@@ -24,14 +24,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.abstraction import abstract_state
+from swarm.auction import AuctionState, run_rounds, split_benefit, stochastic_choice
 from swarm.control import lyapunov
 from swarm.drive import integrate_unicycle, reference_point
-from swarm.mission import GoalSequencer
+from swarm.mission import Mission, SplitRequest, planned_goals
 from swarm.neighbors import adjacency, candidate_pairs
 from swarm.qp import SafetyQP
 from swarm.scenario import Scenario, initial_poses, robot_rates
 from swarm.summary import SummaryBuilder
-from swarm.tick import Neighbours, control_tick, stop_tick
+from swarm.tick import Neighbours, control_tick, obstacle_edges, stop_tick
 from swarm.wire import SCHEMA_VERSION, keys, robot_state_msg
 
 __all__ = ["run_twin", "TwinResult", "Sink"]
@@ -111,17 +112,25 @@ def run_twin(
     pub_p = np.zeros((n, 2))
     pub_u = np.zeros((n, 2))
     pub_t = np.full(n, -np.inf)
+    pub_group = np.full(n, -1, dtype=np.int64)
     has_pub = np.zeros(n, dtype=bool)
     seq = np.zeros(n, dtype=np.int64)
     solvers = [SafetyQP(control.max_neighbours) for _ in range(n)]
     all_ids = np.arange(n)
-    mission = GoalSequencer(sc.goals, sc.tolerance)
-    builder = SummaryBuilder(robot.rho, sc.tolerance, sc.hold_s, t0_ns)
-    abstract: np.ndarray | None = None
-    abs_n = 0
-    abs_t = -math.inf
-    abs_seq = 0
+    walls = obstacle_edges(sc.obstacles)
+    goals0 = None
+    if sc.plan is not None:
+        q0 = reference_point(poses, robot.offset_m)
+        goals0, _ = planned_goals(sc, abstract_state(q0))
+    mission = Mission(sc, goals0)
+    group_of = np.full(n, -1, dtype=np.int64)
+    for g in mission.active:
+        group_of[list(g.members)] = g.gid
+    builder = SummaryBuilder(robot.rho, sc.tolerance, sc.hold_s, t0_ns, walls)
+    abstracts: dict[int, tuple[np.ndarray, int, float]] = {}  # gid -> (x, n, t)
+    abs_seq: dict[int, int] = {}
     goal_seq = 0
+    members_seq = 0
     big = n > _SMALL_N
     max_period = float(period_steps.max() * dt)
     top = robot.top_speed_mps
@@ -144,15 +153,56 @@ def run_twin(
         if sink is not None:
             sink(key, msg)
 
-    def publish_goal(t_ns: int) -> None:
+    def publish_goal(gid: int, t_ns: int) -> None:
         nonlocal goal_seq
         goal_seq += 1
-        msg = {"schema": SCHEMA_VERSION, "group": 0, "seq": goal_seq, "t_ns": t_ns,
-               "x": [float(v) for v in mission.current], "gains": list(control.gains),
-               "index": mission.index, "final": mission.final}
-        emit(keys.goal(prefix, 0), msg, "goal")
+        sq = mission.groups[gid].seq
+        msg = {"schema": SCHEMA_VERSION, "group": gid, "seq": goal_seq, "t_ns": t_ns,
+               "x": [float(v) for v in sq.current], "gains": list(control.gains),
+               "index": sq.index, "final": sq.final}
+        emit(keys.goal(prefix, gid), msg, "goal")
 
-    publish_goal(t0_ns)
+    def publish_members(changes, t_ns: int) -> None:
+        nonlocal members_seq
+        for gid, mem in changes:
+            members_seq += 1
+            emit(keys.members(prefix, gid), {"schema": SCHEMA_VERSION, "group": gid,
+                                             "seq": members_seq, "t_ns": t_ns,
+                                             "members": list(mem)}, "members")
+            if mem:
+                group_of[list(mem)] = gid
+                publish_goal(gid, t_ns)
+            else:
+                abstracts.pop(gid, None)
+
+    def event(kind: str, t_ns: int, text: str, **extra) -> None:
+        emit(keys.event(prefix, kind), {"schema": SCHEMA_VERSION, "t_ns": t_ns, "kind": kind,
+                                        "text": text, **extra}, "event")
+
+    def run_split(req: SplitRequest, t_ns: int) -> None:
+        """The split in process: the same auction as the supervisor, or the stochastic
+        rule with each robot's own generator (as the agents draw it)."""
+        w0 = time.perf_counter()
+        mem = np.array(req.members)
+        if req.rule == "auction":
+            benefit = split_benefit(pub_p[mem], req.centres)
+            state = AuctionState.initial(req.capacities, len(mem))
+            run_rounds(state, benefit, req.eps)
+            assign = state.groups()
+            rounds, messages = state.rounds, 2 * state.rounds * len(mem)
+        else:
+            probs = req.capacities / req.capacities.sum()
+            assign = np.array([stochastic_choice(probs, sc.seed, int(r)) for r in mem])
+            rounds, messages = 0, 0
+        parts = [[int(r) for r in mem[assign == k]] for k in range(len(req.capacities))]
+        event("split", t_ns, f"group {req.gid} split by {req.rule} into "
+              f"{[len(p) for p in parts]}", rule=req.rule, rounds=rounds, messages=messages,
+              time_s=round(time.perf_counter() - w0, 6))
+        publish_members(mission.apply_split(req, parts), t_ns)
+
+    event("start", t0_ns, f"twin started with {n} robots", robots=n)
+    for g in mission.active:
+        publish_members([(g.gid, g.members)], t0_ns)
     step = 0
     while step <= end_step:
         k_next = min(int(next_tick.min()), obs_next, check_next, end_step + 1)
@@ -184,74 +234,94 @@ def run_twin(
             if step == obs_next:
                 obs_next += obs_steps
             src = q_true if ideal else pub_p
+            grp = group_of if ideal else pub_group
             ok = np.ones(n, dtype=bool) if ideal else has_pub
-            if ok.sum() >= 3:
-                pts = src[ok]
+            for g in mission.active:
+                sel = ok & (grp == g.gid)
+                cnt = int(sel.sum())
+                if cnt < 3:
+                    continue
+                pts = src[sel]
                 if sc.observer_noise_m > 0:
                     pts = pts + noise_rng.normal(0.0, sc.observer_noise_m, pts.shape)
-                abstract = abstract_state(pts)
-                abs_n = int(ok.sum())
-                abs_t = t
-                abs_seq += 1
-                emit(keys.abstract(prefix, 0), {
-                    "schema": SCHEMA_VERSION, "group": 0, "seq": abs_seq, "t_ns": t_ns,
-                    "x": [float(v) for v in abstract], "n": abs_n,
-                    "members": [int(i) for i in all_ids[ok]]}, "abstract")
-                if mission.update(t, abstract):
-                    publish_goal(t_ns)
+                x = abstract_state(pts)
+                abstracts[g.gid] = (x, cnt, t)
+                abs_seq[g.gid] = abs_seq.get(g.gid, 0) + 1
+                emit(keys.abstract(prefix, g.gid), {
+                    "schema": SCHEMA_VERSION, "group": g.gid, "seq": abs_seq[g.gid],
+                    "t_ns": t_ns, "x": [float(v) for v in x], "n": cnt,
+                    "members": [int(i) for i in all_ids[sel]]}, "abstract")
+            changed, mchanges, request = mission.update(
+                t, {gid: a[0] for gid, a in abstracts.items()})
+            for gid in changed:
+                if not mission.groups[gid].retired and gid not in {c[0] for c in mchanges}:
+                    publish_goal(gid, t_ns)
+            if mchanges:
+                event("merge", t_ns, "groups merged", groups=len(mchanges) - 1)
+                publish_members(mchanges, t_ns)
+            if request is not None:
+                run_split(request, t_ns)
 
         if ticking.size:
-            goal = mission.current
             results = []
             for i in ticking:
                 own_dt = period_steps[i] * dt
-                if abstract is None:
+                gid = int(group_of[i])
+                ab = abstracts.get(gid)
+                if ab is None or gid < 0:
                     res = stop_tick("no-group")
-                elif t - abs_t > control.watchdog_s:
+                elif t - ab[2] > control.watchdog_s:
                     res = stop_tick("watchdog")
                 else:
+                    gs = mission.groups[gid].seq
                     others = cand[i] if big else np.delete(all_ids, i)
                     others = others[has_pub[others]]
                     nb = Neighbours(others, pub_p[others], pub_u[others], t - pub_t[others],
                                     np.zeros(others.shape[0], dtype=bool))
-                    res = control_tick(poses[i], abstract, abs_n, goal, gains, nb, robot,
-                                       control, solvers[i], own_dt)
-                results.append(res)
-            for i, res in zip(ticking, results, strict=True):
+                    res = control_tick(poses[i], ab[0], ab[1], gs.current, gains, nb,
+                                       robot, control, solvers[i], own_dt, walls)
+                results.append((res, gid, ab))
+            for i, (res, gid, ab) in zip(ticking, results, strict=True):
                 cmd_v[i], cmd_w[i] = res.v, res.omega
                 pub_p[i] = q_true[i]
                 pub_u[i] = res.u
                 pub_t[i] = t
+                pub_group[i] = gid
                 has_pub[i] = True
                 seq[i] += 1
                 dts = (step - last_tick[i]) * dt if last_tick[i] >= 0 else 0.0
                 last_tick[i] = step
                 msg = robot_state_msg(
-                    int(i), int(seq[i]), t_ns, 0, poses[i], q_true[i], res,
-                    period_steps[i] * dt, dts,
-                    (t - abs_t) if abstract is not None else -1.0, res.neighbour_age_s)
+                    int(i), int(seq[i]), t_ns, gid, poses[i], q_true[i], res,
+                    period_steps[i] * dt, dts, (t - ab[2]) if ab is not None else -1.0,
+                    res.neighbour_age_s)
                 emit(keys.robot_state(prefix, int(i)), msg, "robot_state")
             next_tick[ticking] += period_steps[ticking]
             robot_ticks += ticking.size
-            if trace:
+            if trace and len(mission.active) == 1:
+                g0 = mission.active[0]
                 x_true = abstract_state(q_true)
                 tr_t.append(t)
                 tr_x.append(x_true)
-                tr_L.append(lyapunov(x_true, mission.current, gains))
-                tr_relaxed.append(any(r.report.convergence_relaxed for r in results))
+                tr_L.append(lyapunov(x_true, g0.seq.current, gains))
+                tr_relaxed.append(any(r[0].report.convergence_relaxed for r in results))
 
         if progress is not None and t >= next_progress:
             next_progress += 1.0
             g = builder.main_group()
             progress(t, {"error": None if g is None or not g.error_trace
                          else g.error_trace[-1][1]})
-        if stop_when_converged and builder.converged():
+        if stop_when_converged and builder.converged() and not mission.split_pending and (
+                sc.merge is None or mission.merge_done) and (
+                sc.split is None or mission.split_done):
             break
 
     summary = builder.summary()
     summary["min_separation_true_m"] = None if math.isinf(min_true) else round(min_true, 4)
     summary["collisions_true"] = len(true_collisions)
     summary["robot_ticks"] = robot_ticks
+    summary["splits"] = mission.splits
+    summary["merges"] = mission.merges
     summary["wall_time_s"] = round(time.perf_counter() - wall0, 3)
     summary["seed"] = sc.seed
     summary["scenario"] = sc.name

@@ -1,0 +1,77 @@
+"""Fault table: scenario x fault x seed through the emulator (``swarm launch``).
+
+Prints converged, time to converge, closest approach, collisions, messages lost and
+the time to detect a dead robot, for each fault of the reliability targets:
+
+    python bench/bench_faults.py [--seeds 1 2] [--scenarios paper-20-robots ...]
+
+Each cell is one real launch (about 30-60 s), so the full table takes a while.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+FAULTS = {
+    "none": [],
+    "latency 50+-20 ms, loss 5%": ["--latency", "50:20", "--loss", "0.05"],
+    "25% dropped at 6 s": ["--drop", "random:{q}@6"],
+    "one frozen at 5 s": ["--freeze", "1@5"],
+    "observer killed 2 s": ["--kill-observer", "6:2"],
+    "hub killed 2 s": ["--kill-hub", "6:2"],
+}
+
+
+def run(scenario: str, fault: list[str], seed: int, robots: int) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "s.json"
+        args = [a.replace("{q}", str(max(1, robots // 4))) for a in fault]
+        cmd = [sys.executable, "-m", "launch.cli", "launch", scenario, "--headless", "--seed",
+               str(seed), "--json", str(out), "--duration", "120", *args]
+        t0 = time.monotonic()
+        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=400,
+                       cwd=ROOT)
+        s = json.loads(out.read_text())
+        s["_wall"] = time.monotonic() - t0
+        return s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--scenarios", nargs="+", default=["paper-4-robots", "paper-20-robots"])
+    ap.add_argument("--faults", nargs="+", default=list(FAULTS), choices=list(FAULTS))
+    args = ap.parse_args()
+    head = (f"{'scenario':16} {'fault':28} {'seed':>4} {'conv':>5} {'t_conv':>7} "
+            f"{'min sep':>8} {'coll':>4} {'lost':>5} {'invalid':>7} {'detect':>7}")
+    print(head)
+    print("-" * len(head))
+    bad = 0
+    for sc in args.scenarios:
+        robots = 4 if "4-robots" in sc else 20
+        for name in args.faults:
+            if name.startswith("25%") and robots < 8:
+                continue  # dropping a quarter of 4 robots leaves too few for the abstraction
+            for seed in args.seeds:
+                s = run(sc, FAULTS[name], seed, robots)
+                det = max(s["drop_detected_s"].values()) if s.get("drop_detected_s") else None
+                t = s["time_to_converge_s"]
+                print(f"{sc:16} {name:28} {seed:>4} {'yes' if s['converged'] else 'NO':>5} "
+                      f"{'-' if t is None else f'{t:.1f}':>7} {s['min_separation_m']:>8.3f} "
+                      f"{s['collisions']:>4} {s.get('messages_lost', 0):>5} "
+                      f"{s.get('messages_invalid', 0):>7} "
+                      f"{'-' if det is None else f'{det:.3f}':>7}", flush=True)
+                bad += (not s["converged"]) or s["collisions"] > 0 or bool(s.get("crashed"))
+    print(f"\n{bad} failing cells (not converged, collision or crash)")
+
+
+if __name__ == "__main__":
+    main()
