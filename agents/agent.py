@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarm.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.bus import Bus
 from swarm.drive import integrate_unicycle, reference_point
 from swarm.params import ControlParams, RobotParams
@@ -45,6 +46,7 @@ class AgentConfig:
     jitter_s: float = 0.0  # +- uniform jitter on that delay
     loss: float = 0.0  # probability that an outgoing state message is dropped
     seed: int = 0
+    walls: np.ndarray | None = None  # (E, 4) obstacle edges: safety rows of their own
 
 
 class Outbox:
@@ -216,10 +218,51 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             latest.goal[m["group"]] = (np.asarray(m["x"], dtype=float),
                                        np.diag(np.asarray(m["gains"], dtype=float)), m["t_ns"])
 
+    member_t = [0]
+
     def on_members(key: str, m: dict, recv_ns: int) -> None:
         nonlocal group
-        if cfg.rid in m["members"]:
+        if cfg.rid in m["members"] and m["t_ns"] >= member_t[0]:
             group = m["group"]
+            member_t[0] = m["t_ns"]
+
+    def on_event(key: str, m: dict, recv_ns: int) -> None:
+        # the stochastic split rule: the robot draws its own subgroup, no reply
+        nonlocal group
+        mem = m.get("members")
+        if m["kind"] == "split-rule" and isinstance(mem, list) and cfg.rid in mem and \
+                m.get("group") == group:
+            probs, new = m.get("probs"), m.get("new_groups")
+            if isinstance(probs, list) and isinstance(new, list) and len(probs) == len(new) \
+                    and all(isinstance(g, int) for g in new):
+                group = new[stochastic_choice(np.asarray(probs, dtype=float), cfg.seed,
+                                              cfg.rid)]
+                member_t[0] = m["t_ns"]
+
+    own_p = [np.zeros(2)]
+
+    def on_bid(req: dict) -> dict | None:
+        """One auction round (DESIGN.md section 7): bid for the best slot, or hold."""
+        members = req.get("members")
+        if not isinstance(members, list) or cfg.rid not in members:
+            return None
+        rep = {"schema": 1, "id": cfg.rid, "auction": req.get("auction"),
+               "round": req.get("round"), "slot": -1, "bid": 0.0}
+        unassigned = req.get("unassigned")
+        if not isinstance(unassigned, list) or cfg.rid not in unassigned:
+            return rep  # holding a slot: answer, so the supervisor knows we are here
+        centres = np.asarray(req["centres"], dtype=float)
+        slot_group = np.asarray(req["slot_group"], dtype=np.int64)
+        prices = np.asarray(req["prices"], dtype=float)
+        eps = float(req["eps"])
+        if centres.ndim != 2 or centres.shape[1] != 2 or prices.shape != slot_group.shape or \
+                not (np.isfinite(centres).all() and np.isfinite(prices).all() and eps > 0) or \
+                slot_group.min(initial=0) < 0 or slot_group.max(initial=0) >= len(centres):
+            raise ValueError("malformed auction round")
+        benefit = split_benefit(own_p[0][None, :], centres)[0]
+        slot, price = bid(slot_values(benefit, slot_group), prices, eps)
+        rep["slot"], rep["bid"] = int(slot), float(price)
+        return rep
 
     def on_alive(ident: str, alive: bool) -> None:
         if not alive and ident.isdigit():
@@ -230,7 +273,9 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract")
         bus.subscribe(f"{prefix}/group/*/goal", on_goal, "goal")
         bus.subscribe(f"{prefix}/group/*/members", on_members, "members")
+        bus.subscribe(f"{prefix}/event/*", on_event, "event")
         bus.watch_alive("agent", on_alive)
+        bus.queryable(keys.robot_bid(prefix, cfg.rid), on_bid)
         bus.declare_alive("agent", cfg.rid)
         state_key = keys.robot_state(prefix, cfg.rid)
         pid = os.getpid()
@@ -272,10 +317,11 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             else:
                 nb = table.snapshot(now_ns, cfg.stale_s)
                 res = control_tick(pose[0], ab[0], ab[1], gl[0], gl[1], nb, robot, control,
-                                   qp, period)
+                                   qp, period, cfg.walls)
             cmd = (res.v, res.omega)
             seq += 1
             q = reference_point(pose[0], robot.offset_m)
+            own_p[0] = q
             msg = robot_state_msg(cfg.rid, seq, now_ns, group, pose[0], q, res, period,
                                   dt_actual, age_abs, res.neighbour_age_s)
             la, ln = latest.lat_abstract_ms, latest.lat_neighbour_ms

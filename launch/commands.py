@@ -90,6 +90,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     from agents.agent import AgentConfig, run_agent
     from swarm.scenario import initial_poses, robot_rates
+    from swarm.tick import obstacle_edges
 
     sc = resolve_scenario(args)
     connect = _connect(args)
@@ -104,7 +105,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
                       rate_hz=float(rates[args.id]), phase=float(phases[args.id]),
                       robot=sc.robot, control=sc.control, prefix=args.prefix,
                       connect=tuple(connect), latency_s=net.latency_ms / 1e3,
-                      jitter_s=net.jitter_ms / 1e3, loss=net.loss, seed=sc.seed)
+                      jitter_s=net.jitter_ms / 1e3, loss=net.loss, seed=sc.seed,
+                      walls=obstacle_edges(sc.obstacles),
+                      group=next(g for g, spec in enumerate(sc.group_specs())
+                                 if args.id in spec.robots))
     run_agent(cfg)
     return EXIT_OK
 
@@ -137,9 +141,12 @@ def cmd_launch(args: argparse.Namespace) -> int:
     plan = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
                             faults=args.fault, drops=args.drop, freezes=args.freeze,
                             kill_observer=args.kill_observer, kill_hub=args.kill_hub)
+    from launch.logs_cli import launch_record_path
+
+    record = launch_record_path(args.record, args.no_record, sc.name)
     opts = LaunchOptions(scenario=sc, scenario_args=_scenario_passthrough(args), port=args.port,
                          prefix=args.prefix, headless=args.headless, faults=plan,
-                         log_dir=None if args.logs is None else Path(args.logs))
+                         log_dir=None if args.logs is None else Path(args.logs), record=record)
     summary = run_launch(opts)
     write_json(args.json, summary)
     print_summary(summary, title=f"swarm launch: {sc.name} ({sc.robots} robots, seed {sc.seed})")
@@ -158,6 +165,10 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
     p.add_argument("--headless", action="store_true", help="no dashboard, a progress line")
     p.add_argument("--logs", metavar="DIR", help="write each child's output to DIR")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="record every message to FILE.mcap "
+                        "(default: runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap)")
+    p.add_argument("--no-record", action="store_true", help="do not record")
     f = p.add_argument_group("fault injection (times in seconds after the start)")
     _net_fault_options(f)
     f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",
@@ -200,3 +211,6 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     _net_options(p)
     p.set_defaults(func=cmd_supervisor)
 
+    from launch.logs_cli import add_log_subcommands
+
+    add_log_subcommands(sub, common)

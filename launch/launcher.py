@@ -25,6 +25,7 @@ from swarm.abstraction import abstract_error
 from swarm.bus import Bus, free_port, wait_for_port
 from swarm.scenario import Scenario
 from swarm.summary import SummaryBuilder
+from swarm.tick import obstacle_edges
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]
 
@@ -40,6 +41,7 @@ class LaunchOptions:
     extra_agent_args: list[str] = field(default_factory=list)
     log_dir: Path | None = None
     faults: FaultPlan = field(default_factory=FaultPlan)
+    record: str | None = None  # MCAP file the recorder writes (None: no recorder)
 
 
 @dataclass
@@ -86,6 +88,11 @@ class Launcher:
         self.spawn("hub", "0", ["hub", "--port", str(self.port)])
         if not wait_for_port("127.0.0.1", self.port, 15.0):
             raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
+        if o.record:
+            from launch.logs_cli import recorder_args, wait_for_recorder
+
+            rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common))
+            wait_for_recorder(rec.proc, o.record, 15.0)
         self.spawn("observer", "0", ["observer", *o.scenario_args, *common])
         self.spawn("supervisor", "0", ["supervisor", *o.scenario_args, *common,
                                        "--start-timeout", str(o.start_timeout_s)])
@@ -195,7 +202,8 @@ class _Monitor:
             if kind == "event" and m.get("kind") == "start" and self.builder is None:
                 self.t0_ns = m["t_ns"]
                 self.builder = SummaryBuilder(self.sc.robot.rho, self.sc.tolerance,
-                                              self.sc.hold_s, self.t0_ns)
+                                              self.sc.hold_s, self.t0_ns,
+                                              obstacle_edges(self.sc.obstacles))
                 for k, pm in self.pending:
                     if pm.get("t_ns", 0) >= self.t0_ns:
                         self.builder.feed(k, pm)
@@ -227,7 +235,7 @@ class _Monitor:
             if kind is None:
                 return
             if self.builder is None:
-                if kind in ("goal", "event"):
+                if kind in ("goal", "event", "members"):
                     self.pending.append((kind, m))
             elif m.get("t_ns", 0) >= self.t0_ns or kind == "event":
                 self.builder.feed(kind, m)
@@ -412,6 +420,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                and c.proc.returncode not in (0, -signal.SIGTERM, None)]
     summary["crashed"] = crashed
     summary["stopped_because"] = reason
+    if opts.record:
+        summary["record"] = opts.record
     summary["wall_time_s"] = round(time.monotonic() - wall0, 3)
     summary["port"] = launcher.port
     summary["seed"] = sc.seed

@@ -28,8 +28,26 @@ FLUSH_S = 1.0
 DRAIN_S = 0.1
 
 
+_T_NS_KEY = b"\xa4t_ns"  # the msgpack fixstr "t_ns"
+
+
 def publish_time_of(data: bytes, default: int) -> int:
-    """The sender's ``t_ns`` of a payload, or ``default`` if it has none (or is garbage)."""
+    """The sender's ``t_ns`` of a payload, or ``default`` if it has none (or is garbage).
+
+    Reads just the key: the msgpack encoding of "t_ns" is found in the bytes and the
+    integer after it read (1 us instead of 7 us for decoding a robot state); a
+    payload where that does not work is unpacked in full.
+    """
+    i = data.find(_T_NS_KEY)
+    if i >= 0 and i + 5 < len(data):
+        j = i + 5
+        b = data[j]
+        if b == 0xCF and j + 9 <= len(data):  # uint64, what time.time_ns() packs to
+            return int.from_bytes(data[j + 1:j + 9], "big")
+        if b == 0xCE and j + 5 <= len(data):  # uint32
+            return int.from_bytes(data[j + 1:j + 5], "big")
+        if b < 0x80:  # positive fixint (a twin clock at 0)
+            return b
     try:
         m = msgpack.unpackb(data, raw=False, strict_map_key=False)
         t = m.get("t_ns") if isinstance(m, dict) else None

@@ -1,9 +1,12 @@
-"""The supervisor process: the mission (DESIGN.md section 2).
+"""The supervisor process: the mission (DESIGN.md sections 2 and 7).
 
 Waits until the expected robots are alive (or a start timeout), announces the
-start, then publishes each group's goal: periodically, so that late joiners and
-restarted processes get it, and at once when it changes (a goal list is
-followed with :class:`swarm.mission.GoalSequencer`, the twin's logic).
+start, then runs :class:`swarm.mission.Mission` (the twin's logic) on the
+abstract states it receives: it publishes each group's goal (periodically, so
+that late joiners and restarted processes get it, and at once when it
+changes), announces memberships, splits a group by a market auction run as
+rounds of Zenoh queries to the robots' bid queryables (or by the stochastic
+rule) and merges groups.
 """
 
 from __future__ import annotations
@@ -14,14 +17,71 @@ import time
 
 import numpy as np
 
+from swarm.abstraction import abstract_state
+from swarm.auction import AuctionState, stochastic_choice
 from swarm.bus import Bus
-from swarm.mission import GoalSequencer
-from swarm.scenario import Scenario
+from swarm.drive import reference_point
+from swarm.mission import Mission, SplitRequest, planned_goals
+from swarm.scenario import Scenario, initial_poses
 from swarm.wire import SCHEMA_VERSION, keys
 
-__all__ = ["run_supervisor"]
+__all__ = ["run_supervisor", "run_auction"]
 
 GOAL_PERIOD_S = 0.2
+MAX_ROUNDS = 500
+
+
+def run_auction(bus: Bus, prefix: str, req: SplitRequest, round_timeout_s: float,
+                auction_id: int) -> tuple[list[list[int]], dict]:
+    """The market auction of DESIGN.md section 7 over Zenoh queries.
+
+    Each round is one ``get`` on every robot's bid queryable carrying the prices; the
+    unassigned robots answer with a bid for their best slot, the others with a hold.
+    A member that does not answer within the round deadline is out: its slot is
+    freed and the capacities shrink (:meth:`AuctionState.remove_bidder`).
+
+    Returns:
+        (robot ids of each subgroup, stats {rounds, messages, time_s, out}).
+    """
+    t0 = time.perf_counter()
+    members = list(req.members)
+    index = {rid: i for i, rid in enumerate(members)}
+    state = AuctionState.initial(req.capacities, len(members))
+    messages = 0
+    out: list[int] = []
+    while not state.done() and state.rounds < MAX_ROUNDS:
+        active = [members[i] for i in np.flatnonzero(state.active)]
+        request = {"schema": SCHEMA_VERSION, "auction": auction_id, "round": state.rounds,
+                   "group": req.gid, "members": active,
+                   "unassigned": [members[i] for i in state.unassigned()],
+                   "centres": req.centres.tolist(), "slot_group": state.slot_group.tolist(),
+                   "prices": state.prices.tolist(), "eps": req.eps}
+        replies = bus.query(f"{prefix}/robot/*/bid", request, round_timeout_s)
+        messages += 1 + len(replies)
+        answered: set[int] = set()
+        bids: dict[int, tuple[int, float]] = {}
+        for _, rep in replies:
+            rid = rep.get("id")
+            if rep.get("auction") != auction_id or rep.get("round") != state.rounds or \
+                    not isinstance(rid, int) or rid not in index:
+                continue
+            answered.add(rid)
+            slot, price = rep.get("slot"), rep.get("bid")
+            if isinstance(slot, int) and 0 <= slot < state.prices.size and \
+                    isinstance(price, (int, float)) and np.isfinite(price):
+                bids[index[rid]] = (slot, float(price))
+        for rid in active:
+            if rid not in answered:  # silent within the deadline: out of the auction
+                state.remove_bidder(index[rid])
+                out.append(rid)
+        if state.active.sum() == 0:
+            break
+        state.resolve({i: b for i, b in bids.items() if state.active[i]})  # counts a round
+    groups = state.groups()
+    parts = [[members[i] for i in np.flatnonzero(groups == k)]
+             for k in range(len(req.capacities))]
+    return parts, {"rounds": state.rounds, "messages": messages,
+                   "time_s": round(time.perf_counter() - t0, 4), "out": out}
 
 
 def run_supervisor(
@@ -40,8 +100,12 @@ def run_supervisor(
     expected = sc.robots if expected_robots is None else expected_robots
     alive: set[str] = set()
     lock = threading.Lock()
-    latest_x: dict[int, list[float]] = {}
-    mission = GoalSequencer(sc.goals, sc.tolerance)
+    latest_x: dict[int, np.ndarray] = {}
+    goals0 = None
+    if sc.plan is not None:
+        poses = initial_poses(sc, np.random.default_rng(sc.seed))
+        goals0, _ = planned_goals(sc, abstract_state(reference_point(poses, sc.robot.offset_m)))
+    mission = Mission(sc, goals0)
     seq = 0
 
     def on_alive(ident: str, up: bool) -> None:
@@ -49,13 +113,15 @@ def run_supervisor(
             (alive.add if up else alive.discard)(ident)
 
     def on_abstract(key: str, m: dict, recv_ns: int) -> None:
-        latest_x[m["group"]] = m["x"]
+        with lock:
+            latest_x[m["group"]] = np.asarray(m["x"], dtype=float)
 
     with Bus(prefix, connect=connect) as bus:
         bus.watch_alive("agent", on_alive)
         bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract")
         bus.declare_alive("supervisor", 0)
         t_wait = time.monotonic()
+        n_alive = 0
         while not stop.is_set():
             with lock:
                 n_alive = len(alive)
@@ -63,24 +129,66 @@ def run_supervisor(
                 break
             stop.wait(0.05)
         t0 = time.monotonic()
-        bus.put(keys.event(prefix, "start"), {
-            "schema": SCHEMA_VERSION, "t_ns": time.time_ns(), "kind": "start",
-            "text": f"mission started with {n_alive} of {expected} robots alive",
-            "robots": n_alive})
 
-        def publish_goal() -> None:
+        def event(kind: str, text: str, **extra) -> None:
+            bus.put(keys.event(prefix, kind), {"schema": SCHEMA_VERSION, "t_ns": time.time_ns(),
+                                               "kind": kind, "text": text, **extra})
+
+        def publish_goals(gids) -> None:
             nonlocal seq
-            seq += 1
-            bus.put(keys.goal(prefix, 0), {
-                "schema": SCHEMA_VERSION, "group": 0, "seq": seq, "t_ns": time.time_ns(),
-                "x": [float(v) for v in mission.current], "gains": list(sc.control.gains),
-                "index": mission.index, "final": mission.final, "invalid": bus.invalid.total})
+            for gid in gids:
+                g = mission.groups[gid]
+                if g.retired:
+                    continue
+                seq += 1
+                bus.put(keys.goal(prefix, gid), {
+                    "schema": SCHEMA_VERSION, "group": gid, "seq": seq, "t_ns": time.time_ns(),
+                    "x": [float(v) for v in g.seq.current], "gains": list(sc.control.gains),
+                    "index": g.seq.index, "final": mission.is_final(gid),
+                    "invalid": bus.invalid.total})
 
-        publish_goal()
+        def publish_members(changes) -> None:
+            nonlocal seq
+            for gid, mem in changes:
+                seq += 1
+                bus.put(keys.members(prefix, gid), {
+                    "schema": SCHEMA_VERSION, "group": gid, "seq": seq, "t_ns": time.time_ns(),
+                    "members": list(mem)})
+                if not mem:
+                    with lock:
+                        latest_x.pop(gid, None)
+            publish_goals([gid for gid, mem in changes if mem])
+
+        event("start", f"mission started with {n_alive} of {expected} robots alive",
+              robots=n_alive)
+        publish_members([(g.gid, g.members) for g in mission.active])
         next_pub = time.monotonic() + GOAL_PERIOD_S
+        auctions = 0
         while not stop.wait(max(0.0, next_pub - time.monotonic())):
             next_pub += GOAL_PERIOD_S
-            x = latest_x.get(0)
-            mission.update(time.monotonic() - t0, None if x is None else np.asarray(x))
-            publish_goal()
+            with lock:
+                xs = dict(latest_x)
+            changed, mchanges, request = mission.update(time.monotonic() - t0, xs)
+            if mchanges:
+                event("merge", "groups merged", groups=len(mchanges) - 1)
+                publish_members(mchanges)
+            if request is not None:
+                auctions += 1
+                if request.rule == "auction":
+                    parts, stats = run_auction(bus, prefix, request,
+                                               sc.split.round_timeout_s, auctions)
+                else:
+                    probs = request.capacities / request.capacities.sum()
+                    new_ids = [max(mission.groups) + 1 + k for k in range(len(probs))]
+                    event("split-rule", "stochastic split: each robot draws its subgroup",
+                          group=request.gid, probs=probs.tolist(), new_groups=new_ids,
+                          members=list(request.members))
+                    choice = {r: stochastic_choice(probs, sc.seed, r) for r in request.members}
+                    parts = [[r for r in request.members if choice[r] == k]
+                             for k in range(len(probs))]
+                    stats = {"rounds": 0, "messages": 1, "time_s": 0.0, "out": []}
+                event("split", f"group {request.gid} split by {request.rule} into "
+                      f"{[len(p) for p in parts]}", rule=request.rule, **stats)
+                publish_members(mission.apply_split(request, parts))
+            publish_goals([g.gid for g in mission.active])
         return {"goals_published": seq, "invalid": bus.invalid.total}

@@ -160,6 +160,14 @@ class Mission:
     def active(self) -> list[GroupState]:
         return [g for g in self.groups.values() if not g.retired]
 
+    def is_final(self, gid: int) -> bool:
+        """The group pursues the last goal of the whole mission (no split or merge to
+        come): what the goal messages call ``final``."""
+        sc = self.sc
+        return self.groups[gid].seq.final and not (
+            sc.split is not None and not self.split_done) and not (
+            sc.merge is not None and not self.merge_done)
+
     def group_of(self) -> dict[int, int]:
         """Robot id -> its active group."""
         return {r: g.gid for g in self.active for r in g.members}

@@ -159,7 +159,7 @@ def run_twin(
         sq = mission.groups[gid].seq
         msg = {"schema": SCHEMA_VERSION, "group": gid, "seq": goal_seq, "t_ns": t_ns,
                "x": [float(v) for v in sq.current], "gains": list(control.gains),
-               "index": sq.index, "final": sq.final}
+               "index": sq.index, "final": mission.is_final(gid)}
         emit(keys.goal(prefix, gid), msg, "goal")
 
     def publish_members(changes, t_ns: int) -> None:
@@ -311,9 +311,7 @@ def run_twin(
             g = builder.main_group()
             progress(t, {"error": None if g is None or not g.error_trace
                          else g.error_trace[-1][1]})
-        if stop_when_converged and builder.converged() and not mission.split_pending and (
-                sc.merge is None or mission.merge_done) and (
-                sc.split is None or mission.split_done):
+        if stop_when_converged and builder.converged():
             break
 
     summary = builder.summary()

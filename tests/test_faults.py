@@ -14,8 +14,8 @@ import time
 import msgpack
 import numpy as np
 import pytest
-
 from helpers_proc import EXAMPLES, end_process, swarm_cmd, wait_until
+
 from launch.faults import FaultError, parse_fault_args
 from swarm.bus import Bus, free_port, wait_for_port
 from swarm.wire import SCHEMA_VERSION, encode

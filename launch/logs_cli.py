@@ -1,0 +1,464 @@
+"""Subcommands for logs: ``swarm record``, ``replay``, ``analyze``, ``recover``, ``export``.
+
+Bad input (a missing, empty, non-MCAP, corrupt or truncated file) gives one line
+on stderr and exit status 2 (:class:`launch.cli.UsageError`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from launch.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, UsageError, _positive_float, write_json
+
+__all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cmd_recover",
+           "cmd_export", "default_recovered_path"]
+
+
+def _one_line_errors(cmd):
+    """Report UsageError/LogError as one line and exit status 2 here, not in
+    launch.cli.main: under ``python -m launch.cli`` (how the launcher starts children)
+    that module runs as __main__, whose UsageError is another class than the one
+    imported from launch.cli, so main would not catch it."""
+
+    @functools.wraps(cmd)
+    def run(args: argparse.Namespace) -> int:
+        from swarm.mcaplog import LogError
+
+        try:
+            return cmd(args)
+        except (UsageError, LogError) as exc:
+            print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+            return EXIT_USAGE
+
+    return run
+
+
+def _log_error(exc: Exception) -> UsageError:
+    return UsageError(" ".join(str(exc).split()))
+
+
+def default_recovered_path(path: str) -> str:
+    """FILE.mcap -> FILE.recovered.mcap"""
+    p = Path(path)
+    stem = p.name[:-5] if p.name.endswith(".mcap") else p.name
+    return str(p.with_name(f"{stem}.recovered.mcap"))
+
+
+def _stop_event() -> tuple[threading.Event, dict]:
+    stop = threading.Event()
+    prev = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            prev[sig] = signal.signal(sig, lambda *_: stop.set())
+    return stop, prev
+
+
+def _restore(prev: dict) -> None:
+    for sig, h in prev.items():
+        signal.signal(sig, h)
+
+
+# --- record ----------------------------------------------------------------------------
+
+@_one_line_errors
+def cmd_record(args: argparse.Namespace) -> int:
+    from launch.commands import _connect
+    from observer.recorder import run_recorder
+    from swarm.mcaplog import run_metadata
+
+    connect = _connect(args)
+    md = run_metadata(None, sys.argv, "record", prefix=args.prefix)
+    if args.metadata:
+        try:
+            extra = json.loads(args.metadata)
+        except ValueError:
+            raise UsageError("--metadata must be a JSON object of strings") from None
+        if not isinstance(extra, dict):
+            raise UsageError("--metadata must be a JSON object of strings")
+        md.update({str(k): str(v) for k, v in extra.items()})
+    if Path(args.file).is_dir():
+        raise UsageError(f"cannot write {args.file}: is a directory")
+    if not args.quiet:
+        print(f"recording {args.prefix}/** from {', '.join(connect)} to {args.file}",
+              file=sys.stderr, flush=True)
+    try:
+        stats = run_recorder(args.prefix, connect, args.file, metadata=md)
+    except OSError as exc:
+        raise UsageError(f"cannot write {args.file}: {exc.strerror or exc}") from None
+    if not args.quiet:
+        print(f"recorded {stats['messages']} messages to {args.file}", file=sys.stderr)
+    return EXIT_OK
+
+
+def launch_record_path(record: str | None, no_record: bool, scenario_name: str) -> str | None:
+    """The file ``swarm launch`` records into (None: --no-record), created empty now:
+    the recorder's first write (header and metadata, after its subscriber is declared)
+    is what the launcher waits for.  The default name is
+    ``runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap`` (``-2``, ``-3``... if taken)."""
+    if no_record:
+        if record:
+            raise UsageError("give --record FILE or --no-record, not both")
+        return None
+    try:
+        if record:
+            p = Path(record)
+            if p.is_dir():
+                raise UsageError(f"cannot write {record}: is a directory")
+            p.parent.mkdir(parents=True, exist_ok=True)
+            with open(p, "wb"):
+                pass
+            return str(p)
+        Path("runs").mkdir(exist_ok=True)
+        stem = f"runs/{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        for k in range(1, 1000):
+            name = f"{stem}.mcap" if k == 1 else f"{stem}-{k}.mcap"
+            try:
+                with open(name, "xb"):  # exclusive: two launches never share a file
+                    return name
+            except FileExistsError:
+                continue
+        raise UsageError(f"cannot find a free file name like {stem}.mcap")
+    except OSError as exc:
+        raise UsageError(f"cannot write {record or 'runs/'}: {exc.strerror}") from None
+
+
+def recorder_args(path: str, scenario, prefix: str, net: list[str]) -> list[str]:
+    """Arguments of ``swarm record`` for the launcher (``net``: --connect/--prefix)."""
+    from swarm.mcaplog import run_metadata
+
+    md = run_metadata(scenario, sys.argv, "launch", prefix=prefix)
+    return ["record", path, *net, "--quiet", "--metadata", json.dumps(md)]
+
+
+def wait_for_recorder(proc: subprocess.Popen, path: str, deadline_s: float = 15.0) -> bool:
+    """Wait until the recorder has written its header (its subscriber is declared by
+    then); False at the deadline.  Raises RuntimeError if the recorder exits."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the recorder exited with status {proc.returncode} "
+                               f"before recording to {path}")
+        try:
+            if Path(path).stat().st_size > 0:
+                return True
+        except OSError:
+            pass
+        time.sleep(0.05)
+    return False
+
+
+# --- replay ----------------------------------------------------------------------------
+
+def _replay_prefix(raw, recorded: str | None) -> str | None:
+    """The prefix the log was recorded under (metadata, else read off the keys)."""
+    if recorded:
+        return recorded
+    from swarm.wire import kind_of_key
+
+    for topic in raw.topics:
+        kind = kind_of_key(topic)
+        if kind is None:
+            continue
+        strip = 3 if kind in ("robot_state", "abstract", "goal", "members") else 2
+        return "/".join(topic.split("/")[:-strip])
+    return None
+
+
+def _replay_dashboard(groups: dict, goals: dict, robots: dict, t_log: float, sent: int):
+    import numpy as np
+    from rich.console import Group
+    from rich.table import Table
+
+    from swarm.abstraction import abstract_error
+
+    gt = Table(title=f"replay: t = {t_log:6.1f} s, {sent} messages", title_justify="left")
+    for col in ("group", "n", "mu1", "mu2", "theta", "s1", "s2", "|err|"):
+        gt.add_column(col, justify="right")
+    for g, m in sorted(groups.items()):
+        x = m["x"]
+        err = "-"
+        if g in goals:
+            e = abstract_error(np.asarray(goals[g]), np.asarray(x))
+            err = f"{float(np.linalg.norm(e)):.3f}"
+        gt.add_row(str(g), str(m["n"]), *(f"{v:+.3f}" for v in x), err)
+    rt = Table(title="robots", title_justify="left")
+    for col in ("id", "x", "y", "v", "omega", "mode", "qp"):
+        rt.add_column(col, justify="right")
+    for rid, m in sorted(robots.items())[:30]:
+        rt.add_row(str(rid), f"{m['p'][0]:+.2f}", f"{m['p'][1]:+.2f}", f"{m['v_mps']:+.2f}",
+                   f"{m['omega_radps']:+.2f}", m["mode"], m["qp"]["status"])
+    if len(robots) > 30:
+        rt.caption = f"{len(robots) - 30} more robots not shown"
+    return Group(gt, rt)
+
+
+@_one_line_errors
+def cmd_replay(args: argparse.Namespace) -> int:
+    from collections import Counter
+
+    from launch.commands import _check_prefix, _connect
+    from swarm.bus import Bus, free_port, wait_for_port
+    from swarm.mcaplog import LogError, read_raw
+    from swarm.wire import decode
+
+    if args.port is not None and args.connect:
+        raise UsageError("give --port (start a hub) or --connect (use one), not both")
+    if args.port is not None and not 0 <= args.port < 65536:
+        raise UsageError(f"--port must be in 1..65535 (got {args.port})")
+    _check_prefix(args.prefix)
+    try:
+        raw = read_raw(args.file, allow_truncated=args.truncated)
+    except LogError as exc:
+        raise _log_error(exc) from None
+    if len(raw) == 0:
+        raise UsageError(f"{args.file}: no messages to replay")
+    old = _replay_prefix(raw, raw.info.get("prefix"))
+    new = args.prefix
+    topics = list(raw.topics)
+    if old is not None and old != new:
+        topics = [new + t[len(old):] if t.startswith(old + "/") else t for t in topics]
+    order = raw.order()
+    hub = None
+    stop, prev = _stop_event()
+    counts: Counter[str] = Counter()
+    sent = 0
+    wall0 = time.monotonic()
+    live = None
+    try:
+        if args.port is not None:
+            port = args.port or free_port()
+            hub = subprocess.Popen([sys.executable, "-m", "launch.cli", "hub", "--port",
+                                    str(port)], stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            if not wait_for_port("127.0.0.1", port, 15.0):
+                raise UsageError(f"the hub did not listen on port {port} within 15 s")
+            connect = [f"tcp/127.0.0.1:{port}"]
+        else:
+            connect = _connect(args)
+        print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
+              f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
+        with Bus(new, connect=connect) as bus:
+            stop.wait(args.wait)  # let subscribers of a fresh hub be matched
+            if args.dashboard:
+                from rich.console import Console
+                from rich.live import Live
+
+                live = Live(console=Console(stderr=True), refresh_per_second=4)
+                live.start()
+            groups: dict = {}
+            goals: dict = {}
+            robots: dict = {}
+            t_first = int(raw.log_time[order[0]])
+            lt = raw.log_time[order].tolist()
+            ch = raw.channel[order].tolist()
+            kinds = raw.kinds
+            data = raw.data
+            start = time.monotonic()
+            next_draw = 0.0
+            for i, c, t in zip(order.tolist(), ch, lt, strict=True):
+                due = (t - t_first) * 1e-9 / args.speed
+                wait = due - (time.monotonic() - start)
+                if wait > 0.001 and stop.wait(wait):
+                    break
+                if stop.is_set():
+                    break
+                bus.put_bytes(topics[c], data[i])
+                sent += 1
+                kind = kinds[c]
+                counts[kind or "unknown"] += 1
+                if live is not None and kind in ("abstract", "goal", "robot_state"):
+                    try:
+                        m = decode(data[i], kind)
+                    except Exception:
+                        m = None
+                    if m is not None:
+                        if kind == "abstract":
+                            groups[m["group"]] = m
+                        elif kind == "goal":
+                            goals[m["group"]] = m["x"]
+                        else:
+                            robots[m["id"]] = m
+                    now = time.monotonic()
+                    if now >= next_draw:
+                        next_draw = now + 0.25
+                        live.update(_replay_dashboard(groups, goals, robots,
+                                                      (t - t_first) * 1e-9, sent))
+            if live is not None:
+                live.update(_replay_dashboard(groups, goals, robots,
+                                              (lt[-1] - t_first) * 1e-9, sent))
+            time.sleep(0.2)  # let the last messages leave before the session closes
+    finally:
+        if live is not None:
+            live.stop()
+        if hub is not None:
+            hub.terminate()
+            try:
+                hub.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                hub.kill()
+                hub.wait(timeout=5)
+        _restore(prev)
+    from launch.report import print_summary
+
+    span = (int(raw.log_time.max()) - int(raw.log_time.min())) * 1e-9
+    summary = {"file": args.file, "messages_replayed": sent, "messages_in_log": len(order),
+               "by_kind": dict(sorted(counts.items())), "log_span_s": round(span, 3),
+               "speed": args.speed, "wall_time_s": round(time.monotonic() - wall0, 3),
+               "interrupted": stop.is_set()}
+    print_summary(summary, title=f"swarm replay: {args.file}")
+    return EXIT_OK if sent == len(order) else EXIT_FAIL
+
+
+# --- analyze, recover, export ------------------------------------------------------------
+
+class _ProgressBar:
+    """A rich progress bar on stderr for mcaplog's progress(stage, done, total), started
+    on the first report (so an unreadable file gives its one error line and nothing
+    else)."""
+
+    _NAMES = {"read": "reading chunks", "decode": "decoding + summary"}
+
+    def __init__(self) -> None:
+        self.bar = None
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if self.bar is None:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+            self.bar = Progress(TextColumn("{task.description}"), BarColumn(),
+                                MofNCompleteColumn(), console=Console(stderr=True),
+                                transient=True)
+            self.bar.start()
+        if stage not in self.tasks:
+            self.tasks[stage] = self.bar.add_task(self._NAMES.get(stage, stage), total=total)
+        self.bar.update(self.tasks[stage], completed=done, total=total)
+
+    def stop(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+@_one_line_errors
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from launch.report import print_summary
+    from swarm.analysis import analyze, draw_figures
+    from swarm.mcaplog import LogError
+
+    bar = _ProgressBar()
+    try:
+        summary, traces = analyze(args.file, progress=None if args.quiet else bar,
+                                  allow_truncated=args.truncated)
+    except LogError as exc:
+        raise _log_error(exc) from None
+    finally:
+        bar.stop()
+    if args.plots:
+        try:
+            files = draw_figures(traces, args.plots)
+        except OSError as exc:
+            raise UsageError(f"cannot write figures to {args.plots}: {exc.strerror}") from None
+        summary["figures"] = [str(f) for f in files]
+    write_json(args.json, summary)
+    print_summary(summary, title=f"swarm analyze: {args.file}")
+    return EXIT_OK
+
+
+@_one_line_errors
+def cmd_recover(args: argparse.Namespace) -> int:
+    from swarm.mcaplog import LogError, is_truncated, recover
+
+    out = args.out or default_recovered_path(args.file)
+    try:
+        truncated = is_truncated(args.file)
+        n = recover(args.file, out)
+    except LogError as exc:
+        raise _log_error(exc) from None
+    except OSError as exc:
+        raise UsageError(f"cannot write {out}: {exc.strerror}") from None
+    state = "truncated" if truncated else "complete"
+    print(f"recovered {n} messages from {args.file} ({state}) into {out}")
+    return EXIT_OK
+
+
+@_one_line_errors
+def cmd_export(args: argparse.Namespace) -> int:
+    from swarm.mcaplog import LogError, export_json
+
+    try:
+        n = export_json(args.file, args.out, allow_truncated=args.truncated)
+    except LogError as exc:
+        raise _log_error(exc) from None
+    except OSError as exc:
+        raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
+    print(f"exported {n} messages of {args.file} as JSON channels into {args.out}")
+    return EXIT_OK
+
+
+def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Register record, replay, analyze, recover and export on the ``swarm`` parser."""
+    from launch.commands import _net_options
+
+    p = sub.add_parser("record", help="record every message under the prefix to an MCAP file",
+                       description="Subscribe to PREFIX/** on the hub and write every message "
+                                   "(bytes as they came) to FILE.mcap until Ctrl-C/SIGTERM.")
+    p.add_argument("file", metavar="FILE.mcap")
+    _net_options(p)
+    p.add_argument("--metadata", metavar="JSON",
+                   help="extra entries for the log's metadata record (a JSON object)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("replay", help="republish a log with its recorded timing",
+                       description="Republish every message of FILE.mcap with its recorded "
+                                   "timing (scaled by --speed) to a hub.")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--speed", type=_positive_float, default=1.0,
+                   help="time scale: 2 replays twice as fast (default 1)")
+    p.add_argument("--port", type=int,
+                   help="start a hub on this port (0: a free one) and replay into it")
+    _net_options(p)
+    p.add_argument("--dashboard", action="store_true",
+                   help="show the replayed abstract states and robots")
+    p.add_argument("--wait", type=float, default=0.5, metavar="SECONDS",
+                   help="wait this long after connecting before the first message (0.5)")
+    p.add_argument("--truncated", action="store_true",
+                   help="replay the complete chunks of a truncated file")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("analyze", help="summary and figures of a run from its log",
+                       description="Compute the run summary (as swarm launch/sim print it) "
+                                   "from FILE.mcap alone; --plots draws the paper's figures.")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--json", metavar="PATH", help="write the summary as JSON to PATH")
+    p.add_argument("--plots", metavar="DIR", help="write the figures (PNG) into DIR")
+    p.add_argument("--truncated", action="store_true",
+                   help="analyze the complete chunks of a truncated file")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("recover", help="rewrite the complete chunks of a truncated log",
+                       description="Rewrite every complete chunk of FILE.mcap (a recorder that "
+                                   "was killed) into a valid, indexed OUT.mcap "
+                                   "(default FILE.recovered.mcap).")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("out", metavar="OUT.mcap", nargs="?")
+    p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("export", help="copy a log with JSON channels (for Foxglove)",
+                       description="Write a copy of FILE.mcap whose channels are JSON-encoded "
+                                   "with JSON Schema, which Foxglove can open.")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("out", metavar="OUT.mcap")
+    p.add_argument("--truncated", action="store_true",
+                   help="export the complete chunks of a truncated file")
+    p.set_defaults(func=cmd_export)

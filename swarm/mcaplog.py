@@ -1,0 +1,656 @@
+"""MCAP recording and reading of the wire messages (DESIGN.md section 8).
+
+Layout of a log: one channel per key expression (topic = key), the msgpack
+bytes stored as they came (``message_encoding`` "msgpack"), one schema record
+per message kind holding that kind's JSON Schema (:data:`swarm.wire.JSON_SCHEMAS`,
+schema encoding "jsonschema"), ``log_time`` = receive time and ``publish_time``
+= the sender's ``t_ns``, and a metadata record named "swarm" (scenario, seed,
+command line, versions, rho and tolerances for the analysis).  Chunks are zstd,
+about 1 MiB; :meth:`McapRecorder.flush` ends the chunk in progress so that a
+killed recorder loses only what came after the last flush, and
+:func:`recover` rewrites the complete chunks of a truncated file into a valid,
+indexed one.  The lockstep twin writes the same layout, so one analysis serves
+both.
+
+Pure: no Zenoh.  Reading is a bulk read in file order (``log_time_order=False``,
+several times faster than the time-ordered read) followed by a stable numpy
+sort on log time.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import shlex
+import struct
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+from mcap.reader import SeekingReader
+from mcap.records import Chunk, Message, Metadata
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from swarm.wire import JSON_SCHEMAS, SCHEMA_VERSION, WireError, decode, encode, kind_of_key
+
+__all__ = [
+    "LogError", "McapRecorder", "run_metadata", "RawLog", "LogMessages", "read_raw",
+    "read_messages", "read_metadata", "is_truncated", "recover", "export_json",
+    "METADATA_NAME", "MESSAGE_ENCODING", "UNKNOWN_SCHEMA",
+]
+
+METADATA_NAME = "swarm"
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+#: The schema of keys whose kind swarm.wire does not know: any msgpack map.
+UNKNOWN_SCHEMA: dict = {"type": "object"}
+
+_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER_OPCODE = 0x02
+_FOOTER_LEN = 20  # summary_start u64, summary_offset_start u64, summary_crc u32
+_FOOTER_RECORD = 1 + 8 + _FOOTER_LEN
+_PROGRESS_EVERY = 4096
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}
+
+#: progress(stage, done, total): stage "read" (messages read from chunks) or
+#: "decode" (messages decoded), called every few thousand messages and at the end.
+Progress = Callable[[str, int, int], None]
+
+
+class LogError(ValueError):
+    """A log that cannot be read as asked (missing, not MCAP, corrupt, truncated).
+
+    The message is one line naming the file and the problem."""
+
+
+# --- writing -------------------------------------------------------------------------
+
+def _schema_text(kind: str | None) -> bytes:
+    schema = JSON_SCHEMAS.get(kind, UNKNOWN_SCHEMA) if kind else UNKNOWN_SCHEMA
+    return json.dumps(schema, separators=(",", ":")).encode()
+
+
+def _version(dist: str) -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def run_metadata(sc: Any | None, argv: Iterable[str], mode: str, prefix: str = "swarm",
+                 extra: dict[str, Any] | None = None) -> dict[str, str]:
+    """The "swarm" metadata record of a log (every value a str).
+
+    Args:
+        sc: the :class:`swarm.scenario.Scenario` of the run (None: unknown, e.g. a
+            stand-alone ``swarm record``).
+        argv: the command line that started the run.
+        mode: "sim" (lockstep twin), "launch" (emulator) or "record".
+        prefix: key-expression prefix of the recorded keys.
+        extra: more entries (converted with str()).
+    """
+    md: dict[str, str] = {
+        "mode": mode,
+        "prefix": prefix,
+        "command": shlex.join(str(a) for a in argv),
+        "schema_version": str(SCHEMA_VERSION),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "host": platform.node(),
+        "python": platform.python_version(),
+    }
+    for name, dist in (("swarm", "swarm-shapes"), ("numpy", "numpy"), ("piqp", "piqp"),
+                       ("zenoh", "eclipse-zenoh"), ("mcap", "mcap"), ("msgpack", "msgpack")):
+        md[f"version_{name}"] = _version(dist)
+    if sc is not None:
+        md.update({
+            "scenario": str(sc.name),
+            "scenario_source": str(getattr(sc, "source", "")),
+            "seed": str(sc.seed),
+            "robots": str(sc.robots),
+            "duration_s": repr(float(sc.duration_s)),
+            "rho_m": repr(float(sc.robot.rho)),
+            "tolerance": json.dumps([float(v) for v in sc.tolerance]),
+            "hold_s": repr(float(sc.hold_s)),
+            "goals": json.dumps([list(g.x) for g in sc.goals]),
+        })
+    for k, v in (extra or {}).items():
+        md[str(k)] = str(v)
+    return md
+
+
+class McapRecorder:
+    """Writes wire messages to an MCAP file; thread-safe (Zenoh callbacks write from
+    several threads).
+
+    Args:
+        path: the file to write (its directory is created; an existing file is replaced).
+        metadata: the "swarm" metadata record (str -> str), e.g. :func:`run_metadata`.
+        chunk_size: bytes of uncompressed messages per chunk.
+        compression: "zstd", "lz4" or "none".
+    """
+
+    def __init__(self, path: str | os.PathLike, metadata: dict[str, str] | None = None,
+                 chunk_size: int = 1 << 20, compression: str = "zstd") -> None:
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._file, chunk_size=chunk_size,
+                              compression=_COMPRESSION[compression])
+        self._writer.start(profile="", library=f"swarm-shapes {_version('swarm-shapes')}, "
+                                               f"mcap-python {_version('mcap')}")
+        self._schemas: dict[str | None, int] = {}
+        self._channels: dict[str, int] = {}
+        self.counts: Counter[str] = Counter()
+        self.messages = 0
+        self.closed = False
+        if metadata:
+            bad = [k for k, v in metadata.items() if not isinstance(k, str)
+                   or not isinstance(v, str)]
+            if bad:
+                raise TypeError(f"metadata values must be str (not {bad[:3]})")
+            self._writer.add_metadata(METADATA_NAME, dict(metadata))
+        # the header and metadata are on disk before the first message
+        self._writer.flush()
+
+    def _channel(self, key: str) -> int:
+        kind = kind_of_key(key)
+        sid = self._schemas.get(kind)
+        if sid is None:
+            sid = self._writer.register_schema(
+                name=f"swarm.{kind}" if kind else "swarm.unknown",
+                encoding=SCHEMA_ENCODING, data=_schema_text(kind))
+            self._schemas[kind] = sid
+        cid = self._writer.register_channel(
+            topic=key, message_encoding=MESSAGE_ENCODING, schema_id=sid,
+            metadata={"kind": kind or ""})
+        self._channels[key] = cid
+        return cid
+
+    def write_raw(self, key: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """Store one payload as it came (log time: receive; publish time: sender's)."""
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"{self.path}: the recorder is closed")
+            cid = self._channels.get(key)
+            if cid is None:
+                cid = self._channel(key)
+            self._writer.add_message(cid, log_time_ns, data, publish_time_ns)
+            self.counts[key] += 1
+            self.messages += 1
+
+    def write_message(self, key: str, msg: dict) -> None:
+        """Encode and store a message dict with log = publish time = ``msg["t_ns"]``
+        (the lockstep twin's sink)."""
+        t = int(msg["t_ns"])
+        self.write_raw(key, encode(msg), t, t)
+
+    def flush(self, fsync: bool = False) -> None:
+        """End the chunk in progress and push everything written so far to the file,
+        so a killed process loses nothing before this call (``fsync``: to the disk too)."""
+        with self._lock:
+            if self.closed:
+                return
+            self._writer.flush()
+        if fsync:
+            try:
+                os.fsync(self._file.fileno())
+            except (OSError, ValueError):
+                pass
+
+    def close(self) -> None:
+        """Write the last chunk, the summary and the indexes, and close the file."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --- reading -------------------------------------------------------------------------
+
+def _check_file(path: str | os.PathLike) -> int:
+    """Size of an MCAP file, or LogError for a missing, empty or non-MCAP one."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+    except FileNotFoundError:
+        raise LogError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read ({exc.strerror})") from None
+    if p.is_dir():
+        raise LogError(f"{path}: is a directory, not an MCAP log")
+    if size == 0:
+        raise LogError(f"{path}: empty file, not an MCAP log")
+    try:
+        with open(p, "rb") as f:
+            head = f.read(len(_MAGIC))
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read ({exc.strerror})") from None
+    if head != _MAGIC[:len(head)] or len(head) < len(_MAGIC):
+        if head == _MAGIC[:len(head)]:
+            raise LogError(f"{path}: truncated; run `swarm recover {path}`")
+        raise LogError(f"{path}: not an MCAP file")
+    return size
+
+
+def _has_footer(path: str | os.PathLike, size: int) -> bool:
+    if size < 2 * len(_MAGIC) + _FOOTER_RECORD:
+        return False
+    with open(path, "rb") as f:
+        f.seek(size - len(_MAGIC) - _FOOTER_RECORD)
+        tail = f.read()
+    if tail[-len(_MAGIC):] != _MAGIC:
+        return False
+    opcode, length = struct.unpack_from("<BQ", tail, 0)
+    return opcode == _FOOTER_OPCODE and length == _FOOTER_LEN
+
+
+def is_truncated(path: str | os.PathLike) -> bool:
+    """True if the file is an MCAP log without its footer and summary (a recorder that
+    was killed); LogError if it is no MCAP log at all."""
+    try:
+        size = _check_file(path)
+    except LogError as exc:
+        if "truncated" in str(exc):
+            return True
+        raise
+    return not _has_footer(path, size)
+
+
+@dataclass
+class RawLog:
+    """Every message of a log, in file order, undecoded.
+
+    ``channel[i]`` indexes ``topics``/``kinds``; ``data[i]`` are the stored bytes.
+    """
+
+    path: str
+    topics: list[str]
+    kinds: list[str | None]
+    channel: np.ndarray  # (M,) int32
+    log_time: np.ndarray  # (M,) int64 ns
+    publish_time: np.ndarray  # (M,) int64 ns
+    data: list[bytes]
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    schemas: dict[str, tuple[str, str, bytes]] = field(default_factory=dict)  # topic -> ...
+    encodings: dict[str, str] = field(default_factory=dict)  # topic -> message encoding
+    truncated: bool = False
+    damaged: bool = False  # reading stopped at damage (a truncated or corrupt record)
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def order(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """Indices in log-time order (stable: ties keep file order); only ``mask``."""
+        idx = np.arange(len(self.data)) if mask is None else np.flatnonzero(mask)
+        return idx[np.argsort(self.log_time[idx], kind="stable")]
+
+    def kind_mask(self, kinds: Iterable[str | None]) -> np.ndarray:
+        want = set(kinds)
+        sel = np.array([k in want for k in self.kinds] + [False], dtype=bool)
+        return sel[self.channel] if len(self.channel) else np.zeros(0, dtype=bool)
+
+    def counts(self) -> dict[str, int]:
+        """Messages per topic."""
+        n = np.bincount(self.channel, minlength=len(self.topics)) if len(self.channel) else \
+            np.zeros(len(self.topics), dtype=int)
+        return {t: int(c) for t, c in zip(self.topics, n, strict=True)}
+
+    @property
+    def info(self) -> dict[str, str]:
+        """The "swarm" metadata record (empty if the log has none)."""
+        return self.metadata.get(METADATA_NAME, {})
+
+
+class _Collector:
+    """Accumulates messages and channel facts while a reader walks a file."""
+
+    def __init__(self, path: str, total: int, progress: Progress | None) -> None:
+        self.path = path
+        self.total = total
+        self.progress = progress
+        self.chan_index: dict[int, int] = {}  # mcap channel id -> our index
+        self.topics: list[str] = []
+        self.kinds: list[str | None] = []
+        self.schemas: dict[str, tuple[str, str, bytes]] = {}
+        self.encodings: dict[str, str] = {}
+        self.ch: list[int] = []
+        self.lt: list[int] = []
+        self.pt: list[int] = []
+        self.data: list[bytes] = []
+        self.metadata: dict[str, dict[str, str]] = {}
+
+    def channel(self, channel, schema) -> int:
+        idx = self.chan_index.get(channel.id)
+        if idx is None:
+            idx = len(self.topics)
+            self.chan_index[channel.id] = idx
+            self.topics.append(channel.topic)
+            self.kinds.append(kind_of_key(channel.topic))
+            self.encodings[channel.topic] = channel.message_encoding
+            if schema is not None:
+                self.schemas[channel.topic] = (schema.name, schema.encoding, bytes(schema.data))
+        return idx
+
+    def tick(self) -> None:
+        if self.progress is not None and len(self.data) % _PROGRESS_EVERY == 0:
+            self.progress("read", len(self.data), max(self.total, len(self.data)))
+
+    def result(self, truncated: bool, damaged: bool) -> RawLog:
+        if self.progress is not None:
+            self.progress("read", len(self.data), len(self.data))
+        return RawLog(
+            path=self.path, topics=self.topics, kinds=self.kinds,
+            channel=np.asarray(self.ch, dtype=np.int32),
+            log_time=np.asarray(self.lt, dtype=np.int64),
+            publish_time=np.asarray(self.pt, dtype=np.int64),
+            data=self.data, metadata=self.metadata, schemas=self.schemas,
+            encodings=self.encodings, truncated=truncated, damaged=damaged)
+
+
+def _read_indexed(path: str, progress: Progress | None) -> RawLog:
+    with open(path, "rb") as f:
+        reader = SeekingReader(f)
+        summary = reader.get_summary()
+        total = 0
+        if summary is not None and summary.statistics is not None:
+            total = summary.statistics.message_count
+        col = _Collector(path, total, progress)
+        ch_map = col.chan_index
+        ch, lt, pt, data = col.ch, col.lt, col.pt, col.data
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            idx = ch_map.get(channel.id)
+            if idx is None:
+                idx = col.channel(channel, schema)
+            ch.append(idx)
+            lt.append(message.log_time)
+            pt.append(message.publish_time)
+            data.append(message.data)
+            if len(data) % _PROGRESS_EVERY == 0:
+                col.tick()
+        for md in reader.iter_metadata():
+            col.metadata[md.name] = dict(md.metadata)
+    return col.result(truncated=False, damaged=False)
+
+
+def _walk_stream(path: str, on_record: Callable[[Any], None]) -> bool:
+    """Feed every complete record of a (possibly truncated) file to ``on_record``, chunks
+    broken up and checked (CRC); returns True if reading stopped at damage."""
+    with open(path, "rb") as f:
+        records = StreamReader(io.BufferedReader(f, 1 << 20), emit_chunks=True,
+                               record_size_limit=1 << 31).records
+        while True:
+            try:
+                rec = next(records)
+            except StopIteration:
+                return False
+            except Exception:  # a record cut short or garbage: stop at the damage
+                return True
+            if isinstance(rec, Chunk):
+                try:
+                    inner = breakup_chunk(rec, validate_crc=True)
+                except Exception:
+                    return True
+                for r in inner:
+                    on_record(r)
+            else:
+                on_record(rec)
+
+
+def _read_stream(path: str, progress: Progress | None, truncated: bool) -> RawLog:
+    from mcap.records import Channel, Schema
+
+    col = _Collector(path, 0, progress)
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+    bad_channels: set[int] = set()
+
+    def on_record(r: Any) -> None:
+        if isinstance(r, Message):
+            c = channels.get(r.channel_id)
+            if c is None:
+                bad_channels.add(r.channel_id)
+                return
+            idx = col.chan_index.get(r.channel_id)
+            if idx is None:
+                idx = col.channel(c, schemas.get(c.schema_id))
+            col.ch.append(idx)
+            col.lt.append(r.log_time)
+            col.pt.append(r.publish_time)
+            col.data.append(r.data)
+            if len(col.data) % _PROGRESS_EVERY == 0:
+                col.tick()
+        elif isinstance(r, Schema):
+            schemas[r.id] = r
+        elif isinstance(r, Channel):
+            channels.setdefault(r.id, r)
+        elif isinstance(r, Metadata):
+            col.metadata.setdefault(r.name, dict(r.metadata))
+
+    damaged = _walk_stream(path, on_record)
+    return col.result(truncated=truncated, damaged=damaged)
+
+
+def read_raw(path: str | os.PathLike, progress: Progress | None = None,
+             allow_truncated: bool = False) -> RawLog:
+    """Read every message of a log undecoded, in file order.
+
+    Raises LogError for a missing, empty, non-MCAP or corrupt file, and for a
+    truncated one unless ``allow_truncated`` (then every complete chunk is read).
+    """
+    path = str(path)
+    size = _check_file(path)
+    complete = _has_footer(path, size)
+    if not complete and not allow_truncated:
+        raise LogError(f"{path}: truncated; run `swarm recover {path}`")
+    try:
+        if complete:
+            return _read_indexed(path, progress)
+        return _read_stream(path, progress, truncated=True)
+    except LogError:
+        raise
+    except Exception as exc:  # mcap, struct, zstd, unicode errors: a damaged file
+        text = " ".join(str(exc).split())[:160]
+        raise LogError(f"{path}: corrupt MCAP file ({exc.__class__.__name__}"
+                       f"{': ' + text if text else ''})") from None
+
+
+def read_metadata(path: str | os.PathLike, allow_truncated: bool = True) -> dict[str, dict]:
+    """The metadata records of a log by name (reads the whole file)."""
+    return read_raw(path, allow_truncated=allow_truncated).metadata
+
+
+class LogMessages:
+    """Decoded messages of a log in log-time order; iterate for
+    ``(key, kind, msg, log_time_ns, publish_time_ns)``.
+
+    Messages that fail validation (:func:`swarm.wire.decode`) are skipped and
+    counted in ``invalid`` (by kind).  Keys of unknown kind yield the plain
+    msgpack map (kind None) when it is one.
+    """
+
+    def __init__(self, raw: RawLog, kinds: Iterable[str | None] | None = None,
+                 progress: Progress | None = None) -> None:
+        self.raw = raw
+        self.metadata = raw.metadata
+        self.invalid: Counter[str] = Counter()
+        self.progress = progress
+        self._order = raw.order(None if kinds is None else raw.kind_mask(kinds))
+
+    def __len__(self) -> int:
+        return int(self._order.size)
+
+    def __iter__(self) -> Iterator[tuple[str, str | None, dict, int, int]]:
+        raw = self.raw
+        topics, kinds, data = raw.topics, raw.kinds, raw.data
+        ch = raw.channel[self._order].tolist()
+        lt = raw.log_time[self._order].tolist()
+        pt = raw.publish_time[self._order].tolist()
+        order = self._order.tolist()
+        total = len(order)
+        progress = self.progress
+        invalid = self.invalid
+        for n, (i, c, log_t, pub_t) in enumerate(zip(order, ch, lt, pt, strict=True)):
+            if progress is not None and n % _PROGRESS_EVERY == 0:
+                progress("decode", n, total)
+            kind = kinds[c]
+            try:
+                if kind is None:
+                    msg = msgpack.unpackb(data[i], raw=False, strict_map_key=False)
+                    if not isinstance(msg, dict):
+                        raise WireError("payload is not a map")
+                else:
+                    msg = decode(data[i], kind, topics[c])
+            except Exception:  # WireError, or anything a hostile payload raises
+                invalid[kind or "unknown"] += 1
+                continue
+            yield topics[c], kind, msg, log_t, pub_t
+        if progress is not None:
+            progress("decode", total, total)
+
+    @property
+    def invalid_total(self) -> int:
+        return sum(self.invalid.values())
+
+
+def read_messages(path: str | os.PathLike, kinds: Iterable[str | None] | None = None,
+                  progress: Progress | None = None,
+                  allow_truncated: bool = False) -> LogMessages:
+    """Messages of a log, decoded and in log-time order (see :class:`LogMessages`).
+
+    Args:
+        path: the MCAP file.
+        kinds: only these message kinds (None: all).
+        progress: ``progress(stage, done, total)`` while reading and decoding.
+        allow_truncated: read the complete chunks of a truncated file instead of
+            raising LogError.
+    """
+    raw = read_raw(path, progress=progress, allow_truncated=allow_truncated)
+    return LogMessages(raw, kinds, progress)
+
+
+# --- recovery and export -------------------------------------------------------------
+
+def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
+def recover(path: str | os.PathLike, out: str | os.PathLike) -> int:
+    """Rewrite every complete chunk of a (truncated) log into a valid indexed file;
+    returns the number of messages saved."""
+    from mcap.records import Channel, Schema
+
+    _check_file(path)
+    if _same_file(path, out):
+        raise LogError(f"{out}: the recovered file must not be the damaged one")
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    saved = 0
+    with open(out, "wb") as f:
+        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start(profile="", library=f"swarm-shapes {_version('swarm-shapes')} (recovered)")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        pending_channels: dict[int, Any] = {}
+        schemas: dict[int, Any] = {}
+
+        def on_record(r: Any) -> None:
+            nonlocal saved
+            if isinstance(r, Message):
+                cid = channel_ids.get(r.channel_id)
+                if cid is None:
+                    c = pending_channels.get(r.channel_id)
+                    if c is None:
+                        return  # a message whose channel record was lost
+                    sid = 0
+                    if c.schema_id:
+                        s = schemas.get(c.schema_id)
+                        if s is not None:
+                            sid = schema_ids.get(s.id) or w.register_schema(
+                                s.name, s.encoding, s.data)
+                            schema_ids[s.id] = sid
+                    cid = w.register_channel(c.topic, c.message_encoding, sid,
+                                             dict(c.metadata))
+                    channel_ids[r.channel_id] = cid
+                w.add_message(cid, r.log_time, r.data, r.publish_time, r.sequence)
+                saved += 1
+            elif isinstance(r, Schema):
+                schemas.setdefault(r.id, r)
+            elif isinstance(r, Channel):
+                pending_channels.setdefault(r.id, r)
+            elif isinstance(r, Metadata):
+                w.add_metadata(r.name, dict(r.metadata))
+
+        try:
+            _walk_stream(str(path), on_record)
+        finally:
+            w.finish()
+    return saved
+
+
+def export_json(path: str | os.PathLike, out: str | os.PathLike,
+                allow_truncated: bool = False) -> int:
+    """Write a copy of a log with JSON-encoded channels (message encoding "json", JSON
+    Schema), in log-time order, so that Foxglove can open it; returns the number of
+    messages written (payloads that are not JSON-representable maps are left out)."""
+    if _same_file(path, out):
+        raise LogError(f"{out}: the export must not overwrite the log")
+    raw = read_raw(path, allow_truncated=allow_truncated)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    written = 0
+    with open(out, "wb") as f:
+        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start(profile="", library=f"swarm-shapes {_version('swarm-shapes')} (json export)")
+        for name, md in raw.metadata.items():
+            w.add_metadata(name, md)
+        schema_ids: dict[bytes, int] = {}
+        channel_ids: list[int] = []
+        for topic, kind in zip(raw.topics, raw.kinds, strict=True):
+            s = raw.schemas.get(topic)
+            text = s[2] if s is not None and s[1] == SCHEMA_ENCODING else _schema_text(kind)
+            name = s[0] if s is not None else (f"swarm.{kind}" if kind else "swarm.unknown")
+            sid = schema_ids.get(text)
+            if sid is None:
+                sid = w.register_schema(name, SCHEMA_ENCODING, text)
+                schema_ids[text] = sid
+            channel_ids.append(w.register_channel(topic, "json", sid, {"kind": kind or ""}))
+        dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+        ch, lt, pt, data = raw.channel, raw.log_time, raw.publish_time, raw.data
+        for i in raw.order().tolist():
+            try:
+                msg = msgpack.unpackb(data[i], raw=False, strict_map_key=False)
+                if not isinstance(msg, dict):
+                    continue
+                text = dumps(msg).encode()
+            except Exception:  # not msgpack, bytes values, NaN: nothing Foxglove can show
+                continue
+            w.add_message(channel_ids[ch[i]], int(lt[i]), text, int(pt[i]))
+            written += 1
+        w.finish()
+    return written
