@@ -153,6 +153,56 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return EXIT_OK if run_ok(summary) and not summary.get("crashed") else EXIT_FAIL
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    from swarm.abstraction import abstract_state
+    from swarm.drive import reference_point
+    from swarm.mission import planned_goals
+    from swarm.planning import plot_plan
+    from swarm.scenario import initial_poses, load_scenario
+
+    sc = load_scenario(args.scenario)
+    if sc.plan is None:
+        raise UsageError(f"{args.scenario}: the scenario has no [plan] table")
+    if args.r0 is not None:
+        sc = dataclasses.replace(sc, plan=dataclasses.replace(sc.plan, r0=args.r0))
+    poses = initial_poses(sc, np.random.default_rng(sc.seed))
+    try:
+        _, res = planned_goals(sc, abstract_state(reference_point(poses, sc.robot.offset_m)))
+    except ValueError as exc:
+        print(f"swarm plan: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    console = Console()
+    table = Table(title=f"plan for {sc.name}: {len(res.waypoints)} waypoints, cost "
+                        f"{res.cost:.3f}, {res.nodes_expanded} nodes expanded, search "
+                        f"{res.search_time_s:.3f} s (+ {res.setup_time_s:.3f} s setup)",
+                  title_justify="left")
+    for col in ("#", "mu1", "mu2", "theta", "s1", "s2"):
+        table.add_column(col, justify="right")
+    for k, w in enumerate(res.waypoints):
+        table.add_row(str(k), *(f"{v:.3f}" for v in w))
+    console.print(table)
+    out = {"scenario": sc.name, "r0": sc.plan.r0, "found": res.found, "cost": res.cost,
+           "nodes_expanded": res.nodes_expanded, "nodes_admissible": res.nodes_admissible,
+           "search_time_s": res.search_time_s, "setup_time_s": res.setup_time_s,
+           "waypoints": res.waypoints.tolist()}
+    write_json(args.json, out)
+    if args.plot:
+        p = sc.plan.bounds
+        bounds = None if p is None else (p[0], p[2], p[1], p[3])
+        try:
+            plot_plan(res, list(sc.obstacles), args.plot, sc.plan.k_sigma, sc.robot.rho, bounds)
+        except OSError as exc:
+            raise UsageError(f"cannot write {args.plot}: {exc.strerror}") from None
+        console.print(f"plot written to {args.plot}")
+    return EXIT_OK
+
+
 def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Register the subcommands on the ``swarm`` parser."""
     p = sub.add_parser("launch", parents=[common],
@@ -182,6 +232,15 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     f.add_argument("--kill-hub", action="append", metavar="T[:DOWN]",
                    help="SIGKILL the hub at T, restart it DOWN s later")
     p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("plan", help="plan the ensemble's motion through obstacles",
+                       description="Minimum-energy path in the abstract space (MATH.md "
+                                   "section 9) for a scenario with a [plan] table.")
+    p.add_argument("scenario", help="scenario TOML file or example name")
+    p.add_argument("--r0", type=_positive_float, help="radius of zero energy (overrides)")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the plan over the obstacles")
+    p.add_argument("--json", metavar="PATH", help="write the plan as JSON")
+    p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("hub", help="run the Zenoh router that every process connects to")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
