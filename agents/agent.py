@@ -11,6 +11,7 @@ receive; the loop sleeps until the next tick (never polls).
 from __future__ import annotations
 
 import heapq
+import math
 import os
 import signal
 import threading
@@ -47,6 +48,19 @@ class AgentConfig:
     loss: float = 0.0  # probability that an outgoing state message is dropped
     seed: int = 0
     walls: np.ndarray | None = None  # (E, 4) obstacle edges: safety rows of their own
+    scope: str = "all"  # "all": every robot's state; "cells": only the 3 x 3 cells around
+    cell_m: float = 2.0  # cell size for "cells" (>= the activation reach)
+
+
+def cell_of(p: np.ndarray, cell_m: float) -> tuple[int, int]:
+    """Integer cell of a point for spatially scoped subscriptions."""
+    return int(math.floor(p[0] / cell_m)), int(math.floor(p[1] / cell_m))
+
+
+def block_of(cell: tuple[int, int]) -> set[tuple[int, int]]:
+    """The 3 x 3 cells around a cell: a robot anywhere in the centre cell sees at least
+    one cell size in every direction."""
+    return {(cell[0] + i, cell[1] + j) for i in (-1, 0, 1) for j in (-1, 0, 1)}
 
 
 class Outbox:
@@ -151,6 +165,27 @@ class NeighbourTable:
             self.t_ns[s] = t_ns
             self.dead[s] = False
 
+    def remove(self, rid: int) -> None:
+        """Forget a robot (it left the cells this robot listens to)."""
+        with self.lock:
+            s = self._slot.pop(rid, None)
+            if s is None:
+                return
+            last = self.n - 1
+            if s != last:  # move the last row into the hole
+                moved = int(self.ids[last])
+                for arr in (self.ids, self.p, self.u, self.t_ns, self.dead):
+                    arr[s] = arr[last]
+                self._slot[moved] = s
+            self.n -= 1
+
+    def prune_outside(self, inside) -> None:
+        """Forget every robot whose last position fails ``inside(p)``."""
+        with self.lock:
+            gone = [int(self.ids[k]) for k in range(self.n) if not inside(self.p[k])]
+        for rid in gone:
+            self.remove(rid)
+
     def mark_dead(self, rid: int) -> None:
         """Liveliness lost: the body stays where it stopped, as a static obstacle."""
         with self.lock:
@@ -199,7 +234,15 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
     missed = 0
     prefix = cfg.prefix
 
+    block: set[tuple[int, int]] = set()
+
+    def inside_block(p) -> bool:
+        return not block or cell_of(p, cfg.cell_m) in block
+
     def on_state(key: str, m: dict, recv_ns: int) -> None:
+        if cfg.scope == "cells" and not inside_block(m["p"]):
+            table.remove(m["id"])  # it left our cells (its last message says where to)
+            return
         table.update(m["id"], m["p"], m["u"], m["t_ns"])
         if m["id"] != cfg.rid and len(latest.lat_neighbour_ms) < 10000:
             latest.lat_neighbour_ms.append((recv_ns - m["t_ns"]) * 1e-6)
@@ -269,7 +312,26 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             table.mark_dead(int(ident))
 
     with Bus(prefix, connect=list(cfg.connect)) as bus:
-        bus.subscribe(f"{prefix}/robot/*/state", on_state, "robot_state")
+        cell_subs: dict[tuple[int, int], object] = {}
+        if cfg.scope == "cells":
+            def rescope(q: np.ndarray) -> tuple[int, int]:
+                """Listen to the 3 x 3 cells around the robot (subscribe first, then drop
+                the cells left behind, so that no neighbour is missed)."""
+                nonlocal block
+                c = cell_of(q, cfg.cell_m)
+                new = block_of(c)
+                for cc in new - set(cell_subs):
+                    cell_subs[cc] = bus.subscribe(
+                        f"{prefix}/robot/*/state/cell/{cc[0]}/{cc[1]}", on_state, "robot_state")
+                for cc in set(cell_subs) - new:
+                    bus.unsubscribe(cell_subs.pop(cc))
+                block = new
+                table.prune_outside(inside_block)
+                return c
+
+            my_cell = rescope(reference_point(pose[0], robot.offset_m))
+        else:
+            bus.subscribe(keys.robot_states(prefix), on_state, "robot_state")
         bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract")
         bus.subscribe(f"{prefix}/group/*/goal", on_goal, "goal")
         bus.subscribe(f"{prefix}/group/*/members", on_members, "members")
@@ -277,7 +339,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         bus.watch_alive("agent", on_alive)
         bus.queryable(keys.robot_bid(prefix, cfg.rid), on_bid)
         bus.declare_alive("agent", cfg.rid)
-        state_key = keys.robot_state(prefix, cfg.rid)
+        state_key = keys.robot_state(prefix, cfg.rid,
+                                     my_cell if cfg.scope == "cells" else None)
         pid = os.getpid()
         outbox = Outbox(bus, cfg.latency_s, cfg.jitter_s, cfg.loss,
                         np.random.default_rng([cfg.seed, cfg.rid, 7]))
@@ -333,6 +396,14 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             msg["pid"] = pid
             msg["invalid"] = bus.invalid.total
             msg["lost"] = outbox.lost
+            if cfg.scope == "cells":
+                c = cell_of(q, cfg.cell_m)
+                if c != my_cell:
+                    # tell the robots of the old cell where we went (they drop us), then
+                    # publish in the new one and listen around it
+                    outbox.send(state_key, msg)
+                    my_cell = rescope(q)
+                    state_key = keys.robot_state(prefix, cfg.rid, my_cell)
             outbox.send(state_key, msg)
         outbox.close()
         return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,

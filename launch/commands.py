@@ -106,7 +106,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
                       robot=sc.robot, control=sc.control, prefix=args.prefix,
                       connect=tuple(connect), latency_s=net.latency_ms / 1e3,
                       jitter_s=net.jitter_ms / 1e3, loss=net.loss, seed=sc.seed,
-                      walls=obstacle_edges(sc.obstacles),
+                      walls=obstacle_edges(sc.obstacles), scope=args.scope,
+                      cell_m=args.cell,
                       group=next(g for g, spec in enumerate(sc.group_specs())
                                  if args.id in spec.robots))
     run_agent(cfg)
@@ -138,6 +139,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     _check_prefix(args.prefix)
     if args.port is not None and not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
+    scope = args.scope if args.scope != "auto" else ("cells" if sc.robots > 20 else "all")
     plan = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
                             faults=args.fault, drops=args.drop, freezes=args.freeze,
                             kill_observer=args.kill_observer, kill_hub=args.kill_hub)
@@ -146,8 +148,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     record = launch_record_path(args.record, args.no_record, sc.name)
     opts = LaunchOptions(scenario=sc, scenario_args=_scenario_passthrough(args), port=args.port,
                          prefix=args.prefix, headless=args.headless, faults=plan,
-                         log_dir=None if args.logs is None else Path(args.logs), record=record)
+                         log_dir=None if args.logs is None else Path(args.logs), record=record,
+                         extra_agent_args=["--scope", scope])
     summary = run_launch(opts)
+    summary["scope"] = scope
     write_json(args.json, summary)
     print_summary(summary, title=f"swarm launch: {sc.name} ({sc.robots} robots, seed {sc.seed})")
     return EXIT_OK if run_ok(summary) and not summary.get("crashed") else EXIT_FAIL
@@ -219,6 +223,10 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="record every message to FILE.mcap "
                         "(default: runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap)")
     p.add_argument("--no-record", action="store_true", help="do not record")
+    p.add_argument("--scope", choices=("auto", "all", "cells"), default="auto",
+                   help="what each robot receives: every robot's state (all), or only the "
+                        "states in the 3 x 3 cells of 2 m around it (cells); auto: cells above "
+                        "20 robots")
     f = p.add_argument_group("fault injection (times in seconds after the start)")
     _net_fault_options(f)
     f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",
@@ -253,6 +261,11 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
 
     p = sub.add_parser("agent", parents=[common], help="run one robot process")
     p.add_argument("--id", type=_int_at_least(0), required=True, help="robot id (0..N-1)")
+    p.add_argument("--scope", choices=("all", "cells"), default="all",
+                   help="receive every robot's state, or only those of the 3 x 3 cells around "
+                        "(default all)")
+    p.add_argument("--cell", type=_positive_float, default=2.0, metavar="M",
+                   help="cell size in metres for --scope cells (default 2)")
     _net_options(p)
     _net_fault_options(p)
     p.set_defaults(func=cmd_agent)

@@ -62,7 +62,7 @@ def run_observer(
 
     period = 1.0 / rate_hz
     with Bus(prefix, connect=connect) as bus:
-        bus.subscribe(f"{prefix}/robot/*/state", on_state, "robot_state")
+        bus.subscribe(keys.robot_states(prefix), on_state, "robot_state")
         bus.watch_alive("agent", on_alive)
         bus.declare_alive("observer", 0)
         next_t = time.monotonic()

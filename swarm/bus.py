@@ -172,7 +172,7 @@ class Bus:
         key_expr: str,
         callback: Callable[[str, dict, int], None],
         kind: str | None = None,
-    ) -> None:
+    ) -> Any:
         """Subscribe; ``callback(key, msg, recv_ns)`` gets only valid messages.
 
         ``kind`` is the message kind to validate against; by default it is
@@ -199,7 +199,17 @@ class Bus:
             except Exception:  # a bug in a handler must not kill Zenoh's thread
                 _log.exception("handler for %s failed", key)
 
-        self._keep.append(self.session.declare_subscriber(key_expr, on_sample))
+        sub = self.session.declare_subscriber(key_expr, on_sample)
+        self._keep.append(sub)
+        return sub
+
+    def unsubscribe(self, sub: Any) -> None:
+        """Undeclare a subscriber returned by :meth:`subscribe`."""
+        try:
+            self._keep.remove(sub)
+            sub.undeclare()
+        except Exception as exc:
+            _log.debug("unsubscribe: %s", exc)
 
     def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes, int], None]) -> None:
         """Subscribe to raw payloads (the recorder stores bytes as they came)."""

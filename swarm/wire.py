@@ -37,8 +37,17 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
     """Key expressions under a prefix (DESIGN.md section 4)."""
 
     @staticmethod
-    def robot_state(prefix: str, rid: int | str) -> str:
-        return f"{prefix}/robot/{rid}/state"
+    def robot_state(prefix: str, rid: int | str, cell: tuple[int, int] | None = None) -> str:
+        """``{prefix}/robot/{id}/state``, or with spatial scoping
+        ``{prefix}/robot/{id}/state/cell/{cx}/{cy}`` (subscribe to ``.../state/**`` for
+        every robot, to ``{prefix}/robot/*/state/cell/{cx}/{cy}`` for one cell)."""
+        base = f"{prefix}/robot/{rid}/state"
+        return base if cell is None else f"{base}/cell/{cell[0]}/{cell[1]}"
+
+    @staticmethod
+    def robot_states(prefix: str) -> str:
+        """Every robot's state, scoped by cell or not."""
+        return f"{prefix}/robot/*/state/**"
 
     @staticmethod
     def robot_bid(prefix: str, rid: int | str) -> str:
@@ -76,6 +85,8 @@ KINDS = ("robot_state", "abstract", "goal", "members", "event", "control", "bid"
 def kind_of_key(key: str) -> str | None:
     """The message kind a key expression carries (None if it is not ours)."""
     parts = key.split("/")
+    if len(parts) >= 7 and parts[-4] == "state" and parts[-3] == "cell":
+        parts = parts[:-3]  # .../robot/{id}/state/cell/{cx}/{cy}
     if len(parts) >= 4 and parts[-3] == "robot" and parts[-1] == "state":
         return "robot_state"
     if len(parts) >= 4 and parts[-3] == "group" and parts[-1] in ("abstract", "goal", "members"):
@@ -278,6 +289,8 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
         raise WireError(f"invalid ({exc.__class__.__name__})") from None
     if key is not None:
         parts = key.split("/")
+        if kind == "robot_state" and len(parts) >= 7 and parts[-3] == "cell":
+            parts = parts[:-3]
         if kind == "robot_state" and parts[-2] != str(m["id"]):
             raise WireError(f"id {m['id']} does not match key {key}")
         if kind in ("abstract", "goal", "members") and parts[-2] != str(m["group"]):
