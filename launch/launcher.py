@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +42,8 @@ class LaunchOptions:
     extra_agent_args: list[str] = field(default_factory=list)
     log_dir: Path | None = None
     faults: FaultPlan = field(default_factory=FaultPlan)
+    stop_when_converged: bool = True
+    sampler: Callable[[Launcher, float], None] | None = None  # called ~4 Hz while running
     record: str | None = None  # MCAP file the recorder writes (None: no recorder)
 
 
@@ -364,7 +367,9 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     elapsed = time.monotonic() - t_run
                     with mon.lock:
                         done = mon.builder is not None and mon.builder.converged()
-                    if done:
+                    if opts.sampler is not None:
+                        opts.sampler(launcher, elapsed)
+                    if done and opts.stop_when_converged:
                         reason = "converged"
                         break
                     if elapsed >= sc.duration_s:

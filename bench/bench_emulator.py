@@ -1,0 +1,160 @@
+"""Emulator benchmarks: latency, achieved rates, tick punctuality, RSS and CPU per agent.
+
+    python bench/bench_emulator.py                 # the default set below
+    python bench/bench_emulator.py --only scale    # just the N scan at 10 Hz
+    python bench/bench_emulator.py --only twin     # twin vs emulator, time to converge
+
+Each row is a real ``swarm launch`` (hub, observer, supervisor, recorder off, N agent
+processes) run for a fixed window without stopping at convergence.  Figures:
+
+- one-way network latency robot -> observer and observer -> robot (receive time minus
+  the sender's wall clock, medians and p99 of what the processes measured), and their
+  sum: the latency of the robot -> observer -> robot path without the observer's wait
+  for its next tick;
+- achieved rate (min / median / max over robots) and the fraction of ticks within 10 %
+  of their period (target >= 95 %);
+- RSS per agent (VmRSS, median and max) and CPU per agent (utime + stime over the
+  window), read from /proc by PID.
+
+The machine is shared: compare rows of one run, not runs of different days.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from launch.launcher import LaunchOptions, run_launch  # noqa: E402
+from swarm.scenario import load_scenario  # noqa: E402
+from swarm.twin import run_twin  # noqa: E402
+
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / TICK
+    except OSError:
+        return float("nan")
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> dict:
+    sc = load_scenario("paper-20-robots").with_overrides(
+        robots=n, seed=seed, rate_hz=(rate, rate) if rate else None,
+        duration_s=window_s + 5.0)
+    args = ["paper-20-robots", "-n", str(n), "--seed", str(seed),
+            "--duration", str(window_s + 5.0)]
+    if rate:
+        args += ["--rate", f"{rate}:{rate}"]
+    samples: dict = {"cpu0": None, "cpu1": None, "t0": 0.0, "t1": 0.0, "rss": []}
+
+    def sampler(launcher, elapsed: float) -> None:
+        pids = launcher.agent_pids()
+        if samples["cpu0"] is None and elapsed >= 3.0:  # after start-up transients
+            samples["cpu0"] = {p: _cpu_s(p) for p in pids}
+            samples["t0"] = time.monotonic()
+        elif samples["cpu0"] is not None and elapsed <= window_s + 3.0:
+            samples["cpu1"] = {p: _cpu_s(p) for p in pids}
+            samples["t1"] = time.monotonic()
+            samples["rss"] = [_rss_mb(p) for p in pids]
+
+    opts = LaunchOptions(scenario=sc, scenario_args=args, headless=True,
+                         stop_when_converged=False, sampler=sampler,
+                         extra_agent_args=["--scope", scope])
+    from rich.console import Console
+
+    s = run_launch(opts, console=Console(file=open(os.devnull, "w")))  # noqa: SIM115
+    span = max(1e-9, samples["t1"] - samples["t0"])
+    cpu = [(samples["cpu1"][p] - samples["cpu0"][p]) / span
+           for p in samples["cpu0"] if samples["cpu1"] and p in samples["cpu1"]]
+    s["cpu_per_agent"] = float(np.median(cpu)) if cpu else float("nan")
+    s["cpu_agents_total"] = float(np.sum(cpu)) if cpu else float("nan")
+    s["rss_mb"] = samples["rss"]
+    return s
+
+
+def _lat(s: dict, key: str, q: str) -> float:
+    v = (s.get("net_latency_ms") or {}).get(key)
+    return float("nan") if v is None else float(v[q])
+
+
+def row(label: str, s: dict) -> str:
+    r = s.get("achieved_rate_hz") or {}
+    rss = s["rss_mb"] or [float("nan")]
+    up, down = _lat(s, "robot_to_observer", "median"), _lat(s, "observer_to_robot", "median")
+    up99, down99 = _lat(s, "robot_to_observer", "p99"), _lat(s, "observer_to_robot", "p99")
+    return (f"{label:22} {s['processes']:>5} {r.get('min', 0):>6.1f} {r.get('median', 0):>6.1f} "
+            f"{r.get('max', 0):>6.1f} {100 * (s.get('ticks_on_time') or 0):>6.1f} "
+            f"{up:>6.2f} {down:>6.2f} {up + down:>6.2f} {up99 + down99:>7.2f} "
+            f"{np.nanmedian(rss):>6.1f} {np.nanmax(rss):>6.1f} "
+            f"{100 * s['cpu_per_agent']:>6.1f} {s['cpu_agents_total']:>6.2f} "
+            f"{s.get('missed_ticks', 0):>6}")
+
+
+HEAD = (f"{'run':22} {'procs':>5} {'r_min':>6} {'r_med':>6} {'r_max':>6} {'ontime%':>6} "
+        f"{'r->o':>6} {'o->r':>6} {'r-o-r':>6} {'p99sum':>7} {'rssMB':>6} {'rssMx':>6} "
+        f"{'cpu%':>6} {'cores':>6} {'missed':>6}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", choices=("latency", "scale", "twin"))
+    ap.add_argument("--window", type=float, default=20.0, help="seconds measured per run")
+    ap.add_argument("--scan", type=int, nargs="+", default=[20, 50, 75, 100])
+    args = ap.parse_args()
+    if args.only in (None, "latency"):
+        print("latency and rates (ms; cpu% of one core per agent; cores: all agents)")
+        print(HEAD)
+        print(row("N=20 20Hz all", emulate(20, 20.0, args.window, "all")), flush=True)
+        print(row("N=20 20Hz cells", emulate(20, 20.0, args.window, "cells")), flush=True)
+        print(row("N=50 10Hz cells", emulate(50, 10.0, args.window, "cells")), flush=True)
+        print()
+    if args.only in (None, "scale"):
+        print("largest N at 10 Hz with >= 95 % of ticks within 10 % of the period")
+        print(HEAD)
+        best = 0
+        for n in args.scan:
+            s = emulate(n, 10.0, args.window, "cells")
+            print(row(f"N={n} 10Hz cells", s), flush=True)
+            if (s.get("ticks_on_time") or 0) >= 0.95 and s["processes"] == n:
+                best = n
+        print(f"largest N holding the target: {best}\n")
+    if args.only in (None, "twin"):
+        print("time to converge, twin vs emulator, same scenario and seed")
+        print(f"{'scenario':18} {'seed':>4} {'twin s':>7} {'emu s':>7} {'ratio':>6}")
+        for name in ("paper-4-robots", "paper-20-robots"):
+            for seed in (1, 2):
+                sc = load_scenario(name).with_overrides(seed=seed)
+                tw = run_twin(sc).summary["time_to_converge_s"]
+                opts = LaunchOptions(scenario=sc, scenario_args=[name, "--seed", str(seed)],
+                                     headless=True)
+                from rich.console import Console
+
+                em = run_launch(opts, console=Console(file=open(os.devnull, "w")))  # noqa: SIM115
+                et = em["time_to_converge_s"]
+                ratio = et / tw if tw and et else float("nan")
+                print(f"{name:18} {seed:>4} {tw or float('nan'):>7.2f} "
+                      f"{et or float('nan'):>7.2f} {ratio:>6.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
