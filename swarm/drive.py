@@ -33,7 +33,10 @@ def reference_point(pose: np.ndarray, offset: float) -> np.ndarray:
         (..., 2) positions of the reference points.
     """
     pose = np.asarray(pose, dtype=float)
-    return pose[..., :2] + offset * np.stack((np.cos(pose[..., 2]), np.sin(pose[..., 2])), -1)
+    out = np.empty(pose.shape[:-1] + (2,))
+    out[..., 0] = pose[..., 0] + offset * np.cos(pose[..., 2])
+    out[..., 1] = pose[..., 1] + offset * np.sin(pose[..., 2])
+    return out
 
 
 def drive_to_velocity(v: float, omega: float, psi: float, offset: float) -> np.ndarray:

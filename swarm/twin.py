@@ -117,6 +117,7 @@ def run_twin(
     seq = np.zeros(n, dtype=np.int64)
     solvers = [SafetyQP(control.max_neighbours) for _ in range(n)]
     all_ids = np.arange(n)
+    others_of = None if n > _SMALL_N else [np.delete(all_ids, i) for i in range(n)]
     walls = obstacle_edges(sc.obstacles)
     goals0 = None
     if sc.plan is not None:
@@ -274,7 +275,7 @@ def run_twin(
                     res = stop_tick("watchdog")
                 else:
                     gs = mission.groups[gid].seq
-                    others = cand[i] if big else np.delete(all_ids, i)
+                    others = cand[i] if big else others_of[i]
                     others = others[has_pub[others]]
                     nb = Neighbours(others, pub_p[others], pub_u[others], t - pub_t[others],
                                     np.zeros(others.shape[0], dtype=bool))

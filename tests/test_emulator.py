@@ -44,7 +44,8 @@ def test_four_robots_converge_as_separate_processes(tmp_path):
 
 
 def test_twenty_robots_converge_without_collision(tmp_path):
-    rc, s = _launch(tmp_path, "paper-20-robots", "--duration", "80")
+    # spatially scoped subscriptions (each robot hears only the cells around it)
+    rc, s = _launch(tmp_path, "paper-20-robots", "--duration", "80", "--scope", "cells")
     assert s["converged"], s
     assert rc == 0
     assert s["collisions"] == 0
