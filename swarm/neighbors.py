@@ -30,7 +30,9 @@ def candidate_pairs(points: np.ndarray, radius: float) -> np.ndarray:
     n = points.shape[0]
     if n < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    cells = np.floor(points / radius).astype(np.int64)
+    # cells a hair larger than the radius: a pair at exactly the radius whose
+    # coordinates round across two cell borders must still land in adjacent cells
+    cells = np.floor(points / (radius * (1.0 + 1e-9) + 1e-300)).astype(np.int64)
     cells -= cells.min(axis=0)
     width = int(cells[:, 1].max()) + 3
     key = cells[:, 0] * width + cells[:, 1] + 1

@@ -35,6 +35,7 @@ QP_STATUS = ("solved", "relaxed", "fallback")
 _INF = 1e30
 _ACTIVE_TOL = 1e-6
 _SLACK_TOL = 1e-7
+_RETRY_FACTOR = 1e4
 
 
 @dataclass(slots=True)
@@ -90,10 +91,19 @@ class SafetyQP:
         st.eps_abs = 1e-10
         st.eps_rel = 0.0
         st.preconditioner_iter = 0
-        st.check_duality_gap = False
+        # the duality-gap test is what makes "solved" mean "at the optimum": without it
+        # PIQP stopped up to 5e-3 away on about 1 % of instances
+        st.check_duality_gap = True
+        st.eps_duality_gap_abs = 1e-10
+        st.eps_duality_gap_rel = 0.0
         self._solver.setup(self._P, self._c, None, None, self._G, self._hl, self._hu,
                            self._xl, self._xu)
         self._n_rows = 0
+
+    def _run(self, G: np.ndarray, hl: np.ndarray, hu: np.ndarray):
+        self._solver.update(P=self._P, c=self._c, G=G, h_l=hl, h_u=hu)
+        status = self._solver.solve()
+        return status, self._solver.result
 
     def solve(
         self,
@@ -118,9 +128,13 @@ class SafetyQP:
         Returns:
             (u (2,), report).  u is a copy; on fallback it is zero.
         """
-        m = safety_normals.shape[0]
+        m = safety_normals.shape[0] if safety_normals.ndim == 2 else -1
         if safety_normals.shape != (m, 2) or safety_bounds.shape != (m,):
             raise ValueError("safety rows must be (M, 2) with bounds (M,)")
+        # piqp's update() does not check sizes and solves a wrong problem on a bad shape
+        if np.shape(u_star) != (2,) or (a is not None and np.shape(a) != (2,)) or \
+                np.shape(box_rows) != (2, 2) or np.shape(box_half) != (2,):
+            raise ValueError("u_star and a must be (2,), box_rows (2, 2), box_half (2,)")
         if m > self.max_rows:
             m = self.max_rows
         G, hl, hu = self._G, self._hl, self._hu
@@ -155,9 +169,14 @@ class SafetyQP:
         G[r : r + 2, 0:2] = box_rows
         hl[r : r + 2] = -box_half
         hu[r : r + 2] = box_half
-        self._solver.update(P=self._P, c=self._c, G=G, h_l=hl, h_u=hu)
-        status = self._solver.solve()
-        res = self._solver.result
+        status, res = self._run(G, hl, hu)
+        if status == piqp.PIQP_SOLVED and (res.x[2] > _SLACK_TOL or res.x[3] > _SLACK_TOL):
+            # A slack was used: the hard problem is infeasible, or a row's multiplier
+            # exceeded its exact-penalty weight (two rows meeting at a very small angle).
+            # Solve once more with much larger weights before calling it infeasible.
+            self._c[2:] *= _RETRY_FACTOR
+            status, res = self._run(G, hl, hu)
+            self._c[2:] /= _RETRY_FACTOR
         if status != piqp.PIQP_SOLVED or not np.all(np.isfinite(res.x)):
             return np.zeros(2), QPReport("fallback", False, False, False, 0, False,
                                          math.nan, math.nan, int(res.info.iter))

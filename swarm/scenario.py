@@ -150,6 +150,8 @@ class Scenario:
                     f"--robots: this scenario fixes its groups ({sc.robots} robots)")
             sc = replace(sc, robots=int(robots))
         if seed is not None:
+            if seed < 0:
+                raise ScenarioError(f"--seed must be >= 0 (got {seed})")
             sc = replace(sc, seed=int(seed))
         if goal is not None:
             if sc.groups or sc.plan or sc.split or sc.merge:
@@ -363,7 +365,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     return Scenario(
         name=data.get("name", Path(source).stem),
         description=data.get("description", ""),
-        seed=data.get("seed", 0),
+        seed=_seed(data.get("seed", 0)),
         duration_s=_positive(data.get("duration_s", 60.0), "duration_s"),
         robots=count,
         robot=robot,
@@ -393,6 +395,12 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         merge=merge,
         waypoint_scale=_positive(cv.get("waypoint_scale", 3.0), "convergence.waypoint_scale"),
     )
+
+
+def _seed(v: int) -> int:
+    if v < 0:
+        raise ScenarioError(f"seed must be >= 0 (got {v})")
+    return v
 
 
 def _parse_goals(raw: list, where: str) -> tuple[Goal, ...]:

@@ -79,7 +79,7 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{prefix}/control/{target}"
 
 
-KINDS = ("robot_state", "abstract", "goal", "members", "event", "control", "bid")
+KINDS = ("robot_state", "abstract", "goal", "members", "event", "control")
 
 
 def kind_of_key(key: str) -> str | None:
@@ -279,7 +279,7 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
         raise WireError(f"not msgpack ({exc.__class__.__name__})") from None
     if not isinstance(m, dict):
         raise WireError("payload is not a map")
-    if m.get("schema") != SCHEMA_VERSION:
+    if type(m.get("schema")) is not int or m["schema"] != SCHEMA_VERSION:
         raise WireError(f"schema version {m.get('schema')!r} is not {SCHEMA_VERSION}")
     try:
         _VALIDATORS[kind](m)

@@ -1,0 +1,257 @@
+"""The wire contract: round trips, and decode never lets anything but WireError out
+(swarm/wire.py, DESIGN.md section 4)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarm.params import ControlParams, RobotParams
+from swarm.qp import SafetyQP
+from swarm.scenario import EXAMPLES_DIR, load_scenario
+from swarm.tick import NO_NEIGHBOURS, control_tick
+from swarm.twin import run_twin
+from swarm.wire import (
+    JSON_SCHEMAS,
+    MAX_ID,
+    SCHEMA_VERSION,
+    WireError,
+    decode,
+    encode,
+    keys,
+    kind_of_key,
+    robot_state_msg,
+)
+
+
+def _robot_state() -> dict:
+    pose = np.array([0.3, -0.2, 0.7])
+    x = np.array([0.0, 0.0, 0.4, 1.0, 0.5])
+    res = control_tick(pose, x, 5, np.array([1.0, 1.0, 0.2, 1.2, 0.6]),
+                       np.diag([1.0, 1.0, 0.8, 0.8, 0.8]), NO_NEIGHBOURS, RobotParams(),
+                       ControlParams(), SafetyQP(), 0.1)
+    return robot_state_msg(3, 17, 123_456_789, 0, pose, [0.38, -0.13], res, 0.1, 0.1, 0.02,
+                           -1.0)
+
+
+VALID = {
+    "robot_state": _robot_state(),
+    "abstract": {"schema": SCHEMA_VERSION, "group": 0, "seq": 4, "t_ns": 10**18,
+                 "x": [1.0, -2.0, 0.3, 1.5, 0.2], "n": 3, "members": [0, 5, 9]},
+    "goal": {"schema": SCHEMA_VERSION, "group": 1, "seq": 2, "t_ns": 5,
+             "x": [3.0, 3.0, 0.5, 1.5, 1.0], "gains": [1.0, 1.0, 0.8, 0.8, 0.8], "index": 0,
+             "final": True},
+    "members": {"schema": SCHEMA_VERSION, "group": 2, "seq": 1, "t_ns": 7, "members": [1, 2]},
+    "event": {"schema": SCHEMA_VERSION, "t_ns": 9, "kind": "drop", "text": "robot 3 dropped"},
+    "control": {"schema": SCHEMA_VERSION, "t_ns": 11, "command": "stop"},
+}
+DECODABLE = sorted(VALID)
+
+
+def _valid(kind: str) -> dict:
+    return copy.deepcopy(VALID[kind])
+
+
+@pytest.mark.parametrize("kind", DECODABLE)
+def test_round_trip(kind):
+    msg = _valid(kind)
+    assert decode(encode(msg), kind) == msg
+    # encode adds the schema version when it is missing
+    bare = {k: v for k, v in msg.items() if k != "schema"}
+    assert decode(encode(bare), kind) == msg
+
+
+@pytest.mark.parametrize("kind", DECODABLE)
+def test_schema_lists_every_field(kind):
+    assert set(JSON_SCHEMAS[kind]["properties"]) >= set(VALID[kind])
+    assert set(JSON_SCHEMAS[kind]["required"]) <= set(VALID[kind])
+
+
+@pytest.mark.parametrize("kind", DECODABLE)
+def test_missing_fields_are_refused(kind):
+    for field in VALID[kind]:
+        msg = _valid(kind)
+        del msg[field]
+        with pytest.raises(WireError):
+            decode(msgpack.packb(msg), kind)
+
+
+def test_missing_nested_qp_fields_are_refused():
+    for field in VALID["robot_state"]["qp"]:
+        msg = _valid("robot_state")
+        del msg["qp"][field]
+        with pytest.raises(WireError):
+            decode(encode(msg), "robot_state")
+
+
+@pytest.mark.parametrize("schema", [2, 0, "1", None, [1], -1])
+def test_wrong_schema_version_is_refused(schema):
+    msg = _valid("control")
+    msg["schema"] = schema
+    with pytest.raises(WireError):
+        decode(msgpack.packb(msg), "control")
+
+
+def test_boolean_schema_is_refused():
+    msg = _valid("control")
+    msg["schema"] = True
+    with pytest.raises(WireError):
+        decode(msgpack.packb(msg), "control")
+
+
+# (kind, field path, bad value): wrong types, non-finite numbers, ranges, ids, huge numbers
+BAD_FIELDS = [
+    ("robot_state", ("id",), -1),
+    ("robot_state", ("id",), MAX_ID + 1),
+    ("robot_state", ("id",), 1.0),
+    ("robot_state", ("id",), True),
+    ("robot_state", ("id",), "3"),
+    ("robot_state", ("seq",), 2**63),
+    ("robot_state", ("t_ns",), 2**64 - 1),
+    ("robot_state", ("t_ns",), -5),
+    ("robot_state", ("group",), -2),
+    ("robot_state", ("pose",), [0.0, 0.0]),
+    ("robot_state", ("pose",), [0.0, 0.0, math.nan]),
+    ("robot_state", ("p",), [math.inf, 0.0]),
+    ("robot_state", ("u",), [1e300, 0.0]),
+    ("robot_state", ("u",), "fast"),
+    ("robot_state", ("nu",), [True, 0.0]),
+    ("robot_state", ("v_mps",), math.nan),
+    ("robot_state", ("v_mps",), -math.inf),
+    ("robot_state", ("omega_radps",), 1e7),
+    ("robot_state", ("omega_radps",), None),
+    ("robot_state", ("mode",), "dancing"),
+    ("robot_state", ("mode",), 3),
+    ("robot_state", ("period_s",), -0.1),
+    ("robot_state", ("neighbours",), -1),
+    ("robot_state", ("nu_star_violates",), 0),
+    ("robot_state", ("qp",), [1, 2]),
+    ("robot_state", ("qp", "status"), "maybe"),
+    ("robot_state", ("qp", "safety_active"), -1),
+    ("robot_state", ("qp", "slack_c"), -1.0),
+    ("robot_state", ("qp", "slack_s"), math.nan),
+    ("abstract", ("x",), [0.0, 0.0, 0.0, 0.1, 0.5]),  # s1 < s2
+    ("abstract", ("x",), [0.0, 0.0, 0.0, 0.5, -0.1]),  # s2 < 0
+    ("abstract", ("x",), [0.0, 0.0, 2.0, 0.5, 0.1]),  # theta outside (-pi/2, pi/2]
+    ("abstract", ("x",), [0.0, 0.0, 0.0, 0.5]),
+    ("abstract", ("n",), 2),
+    ("abstract", ("n",), 4),  # members has 3
+    ("abstract", ("members",), [0, 1, -1]),
+    ("abstract", ("members",), [0, 1, MAX_ID + 1]),
+    ("abstract", ("members",), [0, 1, 2.0]),
+    ("abstract", ("members",), "0,1,2"),
+    ("abstract", ("group",), -1),
+    ("goal", ("x",), [0.0, 0.0, 0.0, 1.0, 0.0]),
+    ("goal", ("gains",), [1.0, 1.0, 0.8, 0.8, 0.0]),
+    ("goal", ("gains",), [1.0, 1.0, 0.8, 0.8]),
+    ("goal", ("final",), "yes"),
+    ("goal", ("index",), -1),
+    ("members", ("members",), None),
+    ("event", ("text",), "x" * 5000),
+    ("event", ("kind",), 7),
+    ("control", ("command",), b"stop"),
+]
+
+
+def _put(msg: dict, path: tuple, value) -> None:
+    for k in path[:-1]:
+        msg = msg[k]
+    msg[path[-1]] = value
+
+
+@pytest.mark.parametrize("kind,path,value", BAD_FIELDS)
+def test_bad_fields_are_refused(kind, path, value):
+    msg = _valid(kind)
+    _put(msg, path, value)
+    with pytest.raises(WireError):
+        decode(msgpack.packb(msg, use_bin_type=True), kind)
+
+
+@pytest.mark.parametrize("kind", DECODABLE)
+def test_non_maps_and_garbage_are_refused(kind):
+    for payload in (b"", b"\xc1", msgpack.packb([1, 2, 3]), msgpack.packb("text"),
+                    msgpack.packb(None), msgpack.packb(VALID[kind])[:-1],
+                    msgpack.packb(VALID[kind]) + b"\x00"):
+        with pytest.raises(WireError):
+            decode(payload, kind)
+
+
+def test_unknown_kind_is_a_wire_error():
+    with pytest.raises(WireError):
+        decode(encode(VALID["control"]), "nonsense")
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(max_size=200), st.sampled_from(DECODABLE))
+def test_random_bytes_give_wire_error_only(data, kind):
+    try:
+        decode(data, kind)
+    except WireError:
+        pass
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats()
+    | st.text(max_size=8) | st.binary(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
+                                                                max_size=4),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.sampled_from(DECODABLE), st.data())
+def test_mutated_valid_messages_decode_or_give_wire_error(kind, data):
+    # Replace one field (maybe nested) of a valid message with an arbitrary value.
+    msg = _valid(kind)
+    fields = [(k,) for k in msg] + ([("qp", k) for k in msg["qp"]] if "qp" in msg else [])
+    path = data.draw(st.sampled_from(fields))
+    _put(msg, path, data.draw(_json))
+    try:
+        out = decode(msgpack.packb(msg, use_bin_type=True), kind)
+    except WireError:
+        return
+    # whatever passes holds only finite numbers, at any depth
+    stack = [out]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, dict):
+            stack.extend(v.values())
+        elif isinstance(v, list):
+            stack.extend(v)
+        elif isinstance(v, float):
+            assert math.isfinite(v)
+
+
+def test_keys_and_kinds():
+    p = "swarm"
+    assert kind_of_key(keys.robot_state(p, 7)) == "robot_state"
+    assert kind_of_key(keys.abstract(p, 0)) == "abstract"
+    assert kind_of_key(keys.goal(p, 0)) == "goal"
+    assert kind_of_key(keys.members(p, 2)) == "members"
+    assert kind_of_key(keys.event(p, "split")) == "event"
+    assert kind_of_key(keys.control(p, "robot-3")) == "control"
+    assert kind_of_key(keys.alive(p, "agent", 3)) is None
+    assert kind_of_key("other/thing") is None
+    assert keys.robot_state("lab/a", 7) == "lab/a/robot/7/state"
+
+
+def test_every_message_the_twin_publishes_decodes():
+    sc = load_scenario(EXAMPLES_DIR / "paper-4-robots.toml").with_overrides(duration_s=3.0)
+    counts: dict[str, int] = {}
+
+    def sink(key: str, msg: dict) -> None:
+        kind = kind_of_key(key)
+        assert kind is not None
+        assert decode(encode(msg), kind) == msg
+        counts[kind] = counts.get(kind, 0) + 1
+
+    s = run_twin(sc, sink=sink, stop_when_converged=False).summary
+    assert counts["robot_state"] == s["robot_ticks"]
+    assert counts["abstract"] > 0 and counts["goal"] >= 1
