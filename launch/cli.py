@@ -167,4 +167,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the *imported* module's main: under `python -m launch.cli` this file is
+    # __main__, and the UsageError that launch.commands raises is launch.cli's class.
+    from launch import cli as _cli
+
+    sys.exit(_cli.main())

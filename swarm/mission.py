@@ -225,11 +225,22 @@ class Mission:
         """Create the subgroups of a split; returns membership changes [(gid, members)]."""
         sp = self.sc.split
         assert sp is not None
+        # The stochastic rule guarantees no sizes: a subgroup of fewer than 3 robots has no
+        # abstract state (MATH.md section 1), so its robots join the largest subgroup.
+        parts = [list(p) for p in parts]
+        big = max(range(len(parts)), key=lambda k: len(parts[k]))
+        for k, part in enumerate(parts):
+            if k != big and len(part) < 3:
+                parts[big].extend(part)
+                part.clear()
         old = self.groups[request.gid]
         old.retired = True
         out: list[tuple[int, tuple[int, ...]]] = [(old.gid, ())]
+        base = self._new_gid()  # subgroup k gets id base + k, as the stochastic event says
         for k, part in enumerate(parts):
-            gid = self._new_gid()
+            if not part:
+                continue
+            gid = base + k
             goals = sp.goals[k] if k < len(sp.goals) else old.seq.goals
             self.groups[gid] = GroupState(gid, tuple(sorted(part)), self._sequencer(goals))
             out.append((gid, tuple(sorted(part))))
