@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from swarm.abstraction import abstract_state
-from swarm.auction import AuctionState, stochastic_choice
+from swarm.auction import AuctionState, eps_schedule, eps_start_for, stochastic_choice
 from swarm.bus import Bus
 from swarm.drive import reference_point
 from swarm.mission import Mission, SplitRequest, planned_goals
@@ -49,39 +49,53 @@ def run_auction(bus: Bus, prefix: str, req: SplitRequest, round_timeout_s: float
     state = AuctionState.initial(req.capacities, len(members))
     messages = 0
     out: list[int] = []
-    while not state.done() and state.rounds < MAX_ROUNDS:
-        active = [members[i] for i in np.flatnonzero(state.active)]
-        request = {"schema": SCHEMA_VERSION, "auction": auction_id, "round": state.rounds,
-                   "group": req.gid, "members": active,
-                   "unassigned": [members[i] for i in state.unassigned()],
-                   "centres": req.centres.tolist(), "slot_group": state.slot_group.tolist(),
-                   "prices": state.prices.tolist(), "eps": req.eps}
-        replies = bus.query(f"{prefix}/robot/*/bid", request, round_timeout_s)
-        messages += 1 + len(replies)
-        answered: set[int] = set()
-        bids: dict[int, tuple[int, float]] = {}
-        for _, rep in replies:
-            rid = rep.get("id")
-            if rep.get("auction") != auction_id or rep.get("round") != state.rounds or \
-                    not isinstance(rid, int) or rid not in index:
-                continue
-            answered.add(rid)
-            slot, price = rep.get("slot"), rep.get("bid")
-            if isinstance(slot, int) and 0 <= slot < state.prices.size and \
-                    isinstance(price, (int, float)) and np.isfinite(price):
-                bids[index[rid]] = (slot, float(price))
-        for rid in active:
-            if rid not in answered:  # silent within the deadline: out of the auction
-                state.remove_bidder(index[rid])
-                out.append(rid)
-        if state.active.sum() == 0:
-            break
-        state.resolve({i: b for i, b in bids.items() if state.active[i]})  # counts a round
+    for phase, eps in enumerate(eps_schedule(req.eps, eps_start_for(req.centres, req.eps))):
+        if phase:
+            state.restart()
+        rounds = 0
+        while not state.done() and rounds < MAX_ROUNDS and state.active.any():
+            rounds += 1
+            active = [members[i] for i in np.flatnonzero(state.active)]
+            request = {"schema": SCHEMA_VERSION, "auction": auction_id,
+                       "round": state.rounds, "group": req.gid, "members": active,
+                       "unassigned": [members[i] for i in state.unassigned()],
+                       "centres": req.centres.tolist(),
+                       "slot_group": state.slot_group.tolist(),
+                       "prices": state.prices.tolist(), "eps": eps}
+            replies = bus.query(f"{prefix}/robot/*/bid", request, round_timeout_s)
+            messages += 1 + len(replies)
+            answered: set[int] = set()
+            bids: dict[int, tuple[int, float]] = {}
+            for _, rep in replies:
+                rid = rep.get("id")
+                if rep.get("auction") != auction_id or rep.get("round") != state.rounds or \
+                        not isinstance(rid, int) or rid not in index:
+                    continue
+                answered.add(rid)
+                slot, price = rep.get("slot"), rep.get("bid")
+                if isinstance(slot, int) and 0 <= slot < state.prices.size and \
+                        isinstance(price, (int, float)) and np.isfinite(price):
+                    bids[index[rid]] = (slot, float(price))
+            # resolve the bids against the slots they were made for, then drop the
+            # members silent within the deadline (that renumbers the slots)
+            state.resolve({i: b for i, b in bids.items() if members[i] in answered})
+            for rid in active:
+                if rid not in answered:
+                    state.remove_bidder(index[rid])
+                    out.append(rid)
+        if not state.done():
+            break  # out of rounds: reported below, never silently
     groups = state.groups()
     parts = [[members[i] for i in np.flatnonzero(groups == k)]
              for k in range(len(req.capacities))]
+    unassigned = [members[i] for i in state.unassigned()]
+    if unassigned:  # never strand a robot: the rest join the subgroup with room, in order
+        for rid in unassigned:
+            k = int(np.argmin([len(p) - c for p, c in zip(parts, req.capacities, strict=True)]))
+            parts[k].append(rid)
     return parts, {"rounds": state.rounds, "messages": messages,
-                   "time_s": round(time.perf_counter() - t0, 4), "out": out}
+                   "time_s": round(time.perf_counter() - t0, 4), "out": out,
+                   "unfinished": unassigned}
 
 
 def run_supervisor(

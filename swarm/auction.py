@@ -233,6 +233,11 @@ class AuctionState:
         """(K,) current number of slots of each subgroup."""
         return np.bincount(self.slot_group, minlength=self.n_groups).astype(np.int64)
 
+    def restart(self) -> None:
+        """A new epsilon-scaling phase: every robot unassigned, the prices kept."""
+        self.owner[:] = -1
+        self.assignment[:] = -1
+
     def unassigned(self) -> np.ndarray:
         """Active robots without a slot, ascending ids, shape (U,)."""
         return np.flatnonzero(self.active & (self.assignment < 0))
@@ -371,20 +376,51 @@ class AuctionState:
         self.owner = self.owner[keep]
 
 
+def eps_schedule(eps: float, eps_start: float | None, factor: float = 5.0) -> list[float]:
+    """The phases of epsilon-scaling: eps_start, eps_start/factor, ..., ending at eps.
+
+    With identical slots, a contested subgroup makes every bid raise a price by only
+    about eps (the second-best slot is the same subgroup's next one), so a plain
+    forward auction needs (benefit range)/eps rounds: thousands for eps = 0.01 m^2.
+    Starting with a coarse increment and keeping the prices from phase to phase
+    (Bertsekas' epsilon-scaling) needs a few rounds per phase; the last phase, at
+    ``eps``, keeps the bound of N * eps from the optimum.
+    """
+    out: list[float] = []
+    e = eps if eps_start is None else max(float(eps_start), eps)
+    while e > eps * (1.0 + 1e-9):
+        out.append(e)
+        e /= factor
+    out.append(eps)
+    return out
+
+
+def eps_start_for(centres: np.ndarray, eps: float) -> float:
+    """First epsilon-scaling increment for a split: a quarter of the largest squared
+    distance between subgroup centres (the scale of the benefit differences)."""
+    c = np.asarray(centres, dtype=float)
+    d = c[:, None, :] - c[None, :, :]
+    return max(eps, 0.25 * float(np.max(np.einsum("ijk,ijk->ij", d, d), initial=0.0)))
+
+
 def run_rounds(
-    state: AuctionState, benefit: np.ndarray, eps: float, max_rounds: int | None = None
+    state: AuctionState, benefit: np.ndarray, eps: float, max_rounds: int | None = None,
+    eps_start: float | None = None,
 ) -> AuctionState:
     """Run Jacobi auction rounds in one process until done or ``max_rounds``.
 
     In each round every unassigned active robot i bids
-    ``bid(slot_values(benefit[i], state.slot_group), state.prices, eps)`` and the
-    round is resolved with :meth:`AuctionState.resolve`.
+    ``bid(slot_values(benefit[i], state.slot_group), state.prices, e)`` and the
+    round is resolved with :meth:`AuctionState.resolve`; with ``eps_start`` the
+    increment e follows :func:`eps_schedule` (every robot unassigned again at each
+    new phase, prices kept).
 
     Args:
         state: the auction, modified in place.
         benefit: (N, K) benefit of robot i for subgroup k.
-        eps: bid increment, > 0.
-        max_rounds: stop after this many rounds (None: until done).
+        eps: final bid increment, > 0.
+        max_rounds: stop after this many rounds per phase (None: until done).
+        eps_start: first increment of epsilon-scaling (None: a single phase at eps).
 
     Returns:
         ``state``.
@@ -395,14 +431,17 @@ def run_rounds(
         raise ValueError(
             f"benefit has {b.shape[0]} rows but the auction has {state.assignment.size} robots"
         )
-    count = 0
-    while not state.done() and (max_rounds is None or count < max_rounds):
-        bids = {
-            int(i): bid(slot_values(b[i], state.slot_group), state.prices, eps)
-            for i in state.unassigned()
-        }
-        state.resolve(bids)
-        count += 1
+    for phase, e in enumerate(eps_schedule(eps, eps_start)):
+        if phase:
+            state.restart()
+        count = 0
+        while not state.done() and (max_rounds is None or count < max_rounds):
+            bids = {
+                int(i): bid(slot_values(b[i], state.slot_group), state.prices, e)
+                for i in state.unassigned()
+            }
+            state.resolve(bids)
+            count += 1
     return state
 
 
@@ -440,7 +479,7 @@ def auction(benefit: np.ndarray, capacities: Sequence[int], eps: float) -> np.nd
     # raises some price by >= eps: this bounds the rounds; past it something is wrong.
     spread = float(b.max() - b.min())
     bound = n * (math.ceil(spread / eps) + 2) + 1
-    run_rounds(state, b, eps, max_rounds=bound)
+    run_rounds(state, b, eps, max_rounds=bound, eps_start=max(eps, spread / 4))
     if not state.done():
         raise RuntimeError(f"auction did not finish within its bound of {bound} rounds")
     return state.groups()

@@ -210,8 +210,7 @@ class Mission:
                     self.split_pending = True
                     break
         mg = self.sc.merge
-        if mg is not None and not self.merge_done and len(self.active) > 1 and \
-                not self.split_pending:
+        if mg is not None and not self.merge_done and not self.split_pending:
             due = mg.at_s is not None and t_s >= mg.at_s
             if mg.after_goals and (sp is None or self.split_done):
                 due = due or all(g.seq.final and g.seq.reached(abstracts.get(g.gid))

@@ -357,6 +357,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         count = first
         if not goals:
             goals = groups[-1].goals
+    if "split" in data and max((len(g.robots) for g in groups), default=count) < 6:
+        raise ScenarioError("[split] needs a group of at least 6 robots (two subgroups of 3)")
     plan = _parse_plan(data["plan"], goals) if "plan" in data else None
     if plan is not None:
         goals = (Goal(plan.goal),)

@@ -24,7 +24,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.abstraction import abstract_state
-from swarm.auction import AuctionState, run_rounds, split_benefit, stochastic_choice
+from swarm.auction import (
+    AuctionState,
+    eps_start_for,
+    run_rounds,
+    split_benefit,
+    stochastic_choice,
+)
 from swarm.control import lyapunov
 from swarm.drive import integrate_unicycle, reference_point
 from swarm.mission import Mission, SplitRequest, planned_goals
@@ -188,7 +194,7 @@ def run_twin(
         if req.rule == "auction":
             benefit = split_benefit(pub_p[mem], req.centres)
             state = AuctionState.initial(req.capacities, len(mem))
-            run_rounds(state, benefit, req.eps)
+            run_rounds(state, benefit, req.eps, eps_start=eps_start_for(req.centres, req.eps))
             assign = state.groups()
             rounds, messages = state.rounds, 2 * state.rounds * len(mem)
         else:

@@ -1,0 +1,302 @@
+"""The mission over Zenoh: the supervisor's market auction as rounds of queries to the
+robots' bid queryables, a bidder that vanishes mid-auction, and whole launches that
+split, pass walls and merge (DESIGN.md section 7; observer/supervisor.py run_auction,
+agents/agent.py on_bid, swarm launch).
+
+Loopback only: a hub subprocess on a free port, every session a client of it.  Every
+process started here is ended by PID in ``finally``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
+from scipy.optimize import linear_sum_assignment
+
+from observer.supervisor import run_auction
+from swarm.auction import (
+    AuctionState,
+    bid,
+    eps_start_for,
+    half_capacities,
+    run_rounds,
+    shrink_capacities,
+    slot_groups,
+    slot_values,
+    split_benefit,
+)
+from swarm.bus import Bus, free_port, wait_for_port
+from swarm.mission import SplitRequest
+from swarm.wire import keys
+
+pytestmark = pytest.mark.slow
+
+PREFIX = "swarm"
+ROUND_TIMEOUT_S = 0.3
+AUCTION_ID = 1
+CENTRES = np.array([[-2.0, 0.0], [2.0, 0.0]])  # the two subgroups' desired centres
+
+
+class Bidder:
+    """One robot's side of the auction from a fixed position, as agents/agent.py's
+    ``on_bid`` answers: a bid for its best slot when unassigned, a hold otherwise.
+
+    ``silent_from``: from this round of auction ``AUCTION_ID`` on it answers no more
+    (the handler returns None, as a robot whose process hangs).
+    """
+
+    def __init__(self, rid: int, position: np.ndarray, connect: list[str],
+                 silent_from: int | None = None) -> None:
+        self.rid = rid
+        self.position = np.asarray(position, dtype=float)
+        self.silent_from = silent_from
+        self.rounds: list[int] = []  # rounds of auction AUCTION_ID it answered
+        self.bus = Bus(PREFIX, connect=connect).open()
+        self.bus.queryable(keys.robot_bid(PREFIX, rid), self.on_bid)
+
+    def on_bid(self, req: dict) -> dict | None:
+        members = req.get("members")
+        if not isinstance(members, list) or self.rid not in members:
+            return None
+        rnd = req.get("round")
+        if req.get("auction") == AUCTION_ID:
+            if self.silent_from is not None and rnd >= self.silent_from:
+                return None
+            self.rounds.append(rnd)
+        rep = {"schema": 1, "id": self.rid, "auction": req.get("auction"), "round": rnd,
+               "slot": -1, "bid": 0.0}
+        if self.rid not in req.get("unassigned", []):
+            return rep
+        benefit = split_benefit(self.position[None, :], np.asarray(req["centres"]))[0]
+        slot, price = bid(slot_values(benefit, np.asarray(req["slot_group"], dtype=np.int64)),
+                          np.asarray(req["prices"], dtype=float), float(req["eps"]))
+        rep["slot"], rep["bid"] = int(slot), float(price)
+        return rep
+
+
+def _probe(ids: list[int]) -> dict:
+    """A query that every listed bidder answers with a hold (no auction of the tests)."""
+    return {"schema": 1, "auction": 0, "round": -1, "members": ids, "unassigned": []}
+
+
+@pytest.fixture
+def hub():
+    """A hub subprocess on a free loopback port; yields its client endpoints."""
+    port = free_port()
+    proc = subprocess.Popen(swarm_cmd("hub", "--port", str(port)), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert wait_for_port("127.0.0.1", port, 30.0), "the hub did not listen"
+        yield [f"tcp/127.0.0.1:{port}"]
+    finally:
+        end_process(proc)
+
+
+@contextlib.contextmanager
+def bidders(connect: list[str], positions: np.ndarray, silent_from: dict[int, int] | None = None):
+    """K bidder sessions and a supervisor session that sees every bid queryable."""
+    bs: list[Bidder] = []
+    sup = Bus(PREFIX, connect=connect)
+    silent_from = silent_from or {}
+    try:
+        for rid, p in enumerate(positions):
+            bs.append(Bidder(rid, p, connect, silent_from.get(rid)))
+        sup.open()
+        k = len(bs)
+        assert wait_until(
+            lambda: len(sup.query(f"{PREFIX}/robot/*/bid", _probe(list(range(k))), 1.0)) == k,
+            30.0), "not every bid queryable is visible to the supervisor"
+        yield sup, bs
+    finally:
+        sup.close()
+        for b in bs:
+            b.bus.close()
+
+
+def _close_before_round(sup: Bus, bidder: Bidder, rnd: int) -> None:
+    """Close ``bidder``'s session just before the supervisor sends round ``rnd``, and wait
+    until its queryable is gone from the network: the robot vanished between rounds."""
+    query = sup.query
+
+    def wrapped(selector: str, request: dict, timeout_s: float):
+        if request.get("auction") == AUCTION_ID and request.get("round") == rnd:
+            bidder.bus.close()
+            assert wait_until(lambda: not query(f"{PREFIX}/robot/{bidder.rid}/bid",
+                                                _probe([bidder.rid]), 0.5), 10.0)
+        return query(selector, request, timeout_s)
+
+    sup.query = wrapped  # type: ignore[method-assign]
+
+
+def _optimum(benefit: np.ndarray, capacities: np.ndarray) -> float:
+    """Best total benefit (Hungarian method on the slot-expanded problem)."""
+    slots = slot_groups(capacities)
+    rows, cols = linear_sum_assignment(benefit[:, slots], maximize=True)
+    return float(benefit[rows, slots[cols]].sum())
+
+
+def _total(benefit: np.ndarray, parts: list[list[int]], row: dict[int, int]) -> float:
+    return float(sum(benefit[row[r], k] for k, part in enumerate(parts) for r in part))
+
+
+def _positions(k: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-3.0, 3.0, (k, 2))
+
+
+def _request(k: int, capacities, eps: float) -> SplitRequest:
+    return SplitRequest(0, tuple(range(k)), np.asarray(capacities, dtype=np.int64), CENTRES,
+                        "auction", eps)
+
+
+# (robots, capacities, eps, seed of the positions); each is contested (several rounds) but
+# ends well within the supervisor's round limit.
+CASES = [
+    (8, (4, 4), 0.1, 3),
+    (9, (6, 3), 0.05, 2),
+    (12, (6, 6), 0.05, 1),
+    (20, (10, 10), 0.01, 1),
+]
+
+
+@pytest.mark.parametrize(("k", "caps", "eps", "seed"), CASES,
+                         ids=[f"{c[0]}-robots-{c[1][0]}-{c[1][1]}" for c in CASES])
+def test_auction_over_zenoh_is_within_n_eps_of_the_optimum(hub, k, caps, eps, seed):
+    pos = _positions(k, seed)
+    benefit = split_benefit(pos, CENTRES)
+    caps = np.array(caps)
+    with bidders(hub, pos) as (sup, bs):
+        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
+                                   AUCTION_ID)
+    assert stats["out"] == []
+    assert [len(p) for p in parts] == caps.tolist()
+    assert sorted(r for p in parts for r in p) == list(range(k))
+    got = _total(benefit, parts, {r: r for r in range(k)})
+    best = _optimum(benefit, caps)
+    assert best - k * eps - 1e-9 <= got <= best + 1e-9
+    # the same Jacobi rounds (and epsilon-scaling phases) as the in-process auction of
+    # the twin, bid for bid
+    state = AuctionState.initial(caps, k)
+    run_rounds(state, benefit, eps, eps_start=eps_start_for(CENTRES, eps))
+    ref = state.groups()
+    assert parts == [[r for r in range(k) if ref[r] == g] for g in range(len(caps))]
+    assert stats["rounds"] == state.rounds >= 2
+    # one query and one reply per robot in every round
+    assert stats["messages"] == stats["rounds"] * (1 + k)
+    # every robot was asked every round (holders answer with a hold)
+    assert all(b.rounds == list(range(stats["rounds"])) for b in bs)
+
+
+def _holders_after_first_round(benefit: np.ndarray, caps: np.ndarray, eps: float) -> set[int]:
+    state = AuctionState.initial(caps, benefit.shape[0])
+    run_rounds(state, benefit, eps, max_rounds=1)
+    return {int(i) for i in np.flatnonzero(state.assignment >= 0)}
+
+
+VANISH_K, VANISH_EPS, VANISH_SEED = 8, 0.1, 3
+
+
+@pytest.mark.parametrize("close", [False, True], ids=["silent", "session-closed"])
+@pytest.mark.parametrize("holder", [True, False], ids=["slot-holder", "unassigned"])
+def test_a_bidder_that_vanishes_after_the_first_round_is_out(hub, close, holder):
+    k, eps = VANISH_K, VANISH_EPS
+    pos = _positions(k, VANISH_SEED)
+    benefit = split_benefit(pos, CENTRES)
+    caps = half_capacities(k)
+    held = _holders_after_first_round(benefit, caps, eps)
+    gone = min(held) if holder else min(set(range(k)) - held)
+    with bidders(hub, pos, None if close else {gone: 1}) as (sup, bs):
+        if close:
+            _close_before_round(sup, bs[gone], 1)
+        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
+                                   AUCTION_ID)
+        assert bs[gone].rounds == [0]
+        assert stats["rounds"] >= 2
+    assert stats["out"] == [gone]
+    rest = [r for r in range(k) if r != gone]
+    assert sorted(r for p in parts for r in p) == rest
+    left = shrink_capacities(caps, k - 1)
+    assert [len(p) for p in parts] == left.tolist()
+    assert sum(len(p) for p in parts) == k - 1
+    # the eps-complementary slackness survives the removal (AuctionState.resize)
+    sub = benefit[rest]
+    got = _total(sub, parts, {r: j for j, r in enumerate(rest)})
+    assert got >= _optimum(sub, left) - (k - 1) * eps - 1e-9
+
+
+def test_a_bidder_that_vanishes_later_in_the_auction_is_out(hub):
+    k, eps = 6, 0.1
+    pos = _positions(k, 0)
+    benefit = split_benefit(pos, CENTRES)
+    caps = half_capacities(k)
+    with bidders(hub, pos, {0: 2}) as (sup, _):
+        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
+                                   AUCTION_ID)
+    assert stats["out"] == [0]
+    rest = list(range(1, k))
+    assert sorted(r for p in parts for r in p) == rest
+    sub = benefit[rest]
+    left = shrink_capacities(caps, k - 1)
+    assert _total(sub, parts, {r: j for j, r in enumerate(rest)}) >= \
+        _optimum(sub, left) - (k - 1) * eps - 1e-9
+
+
+def test_a_long_auction_still_assigns_every_robot(hub):
+    k, eps = 8, 0.01
+    pos = _positions(k, 0)
+    caps = half_capacities(k)
+    state = AuctionState.initial(caps, k)
+    run_rounds(state, split_benefit(pos, CENTRES), eps)
+    assert state.rounds > 500  # the case this test is about
+    with bidders(hub, pos) as (sup, _):
+        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
+                                   AUCTION_ID)
+    assert stats["out"] == []
+    assert sorted(r for p in parts for r in p) == list(range(k)), (parts, stats)
+
+
+# --------------------------------------------------------------------------- launches
+
+
+def _launch(tmp_path, name: str, *extra: str, timeout: float = 300.0) -> tuple[int, dict]:
+    out = tmp_path / f"{name}.json"
+    proc = subprocess.Popen(
+        swarm_cmd("launch", str(EXAMPLES / f"{name}.toml"), "--headless", "--json", str(out),
+                  "--no-record", "--port", str(free_port()), *extra),
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    try:
+        rc = proc.wait(timeout)
+    finally:
+        end_process(proc)
+    assert out.exists(), f"no summary after {time.monotonic() - t0:.0f} s (rc {proc.returncode})"
+    return rc, json.loads(out.read_text())
+
+
+def test_launch_split_by_auction_over_zenoh_passes_the_gaps_and_merges(tmp_path):
+    rc, s = _launch(tmp_path, "split-auction")
+    assert s["converged"], s
+    assert rc == 0
+    assert s["splits"] == 1 and s["merges"] == 1
+    assert s["auction"]["rule"] == "auction"
+    assert s["auction"]["rounds"] >= 1
+    assert s["auction"]["messages"] >= s["robots"] == 8
+    assert s["collisions"] == 0
+    assert s["wall_contacts"] == 0 and s["min_wall_clearance_m"] >= 0.0
+    assert s["processes"] == 8 and s["crashed"] == []
+    assert list(s["groups"].values()) == [{"n": 8, "final": True, "converged": True}]
+
+
+def test_launch_merge_converges_with_one_group(tmp_path):
+    rc, s = _launch(tmp_path, "paper-merge-7")
+    assert s["converged"], s
+    assert rc == 0
+    assert s["merges"] == 1 and s["splits"] == 0
+    assert s["collisions"] == 0
+    assert s["processes"] == 7 and s["crashed"] == []
+    assert list(s["groups"].values()) == [{"n": 7, "final": True, "converged": True}]
