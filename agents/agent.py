@@ -13,7 +13,6 @@ from __future__ import annotations
 import heapq
 import math
 import os
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -21,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.auction import bid, slot_values, split_benefit, stochastic_choice
-from swarm.bus import Bus
+from swarm.bus import Bus, stop_on_signals
 from swarm.drive import integrate_unicycle, reference_point
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import SafetyQP
@@ -218,10 +217,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
 
     Returns counters (ticks, missed ticks, invalid messages) when it ends.
     """
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     robot, control = cfg.robot, cfg.control
     period = 1.0 / cfg.rate_hz
     table = NeighbourTable(cfg.rid)

@@ -7,14 +7,13 @@ fewer than 3) and publishes it.  It is the only source of the abstract state.
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
 
 import numpy as np
 
 from swarm.abstraction import abstract_state
-from swarm.bus import Bus
+from swarm.bus import Bus, stop_on_signals
 from swarm.wire import SCHEMA_VERSION, keys
 
 __all__ = ["run_observer"]
@@ -30,10 +29,7 @@ def run_observer(
     stop: threading.Event | None = None,
 ) -> dict:
     """Run until ``stop`` is set (or SIGINT/SIGTERM); returns counters."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     rng = np.random.default_rng([seed, 2])
     lock = threading.Lock()
     states: dict[int, tuple[list[float], int, int]] = {}  # id -> (p, group, t_ns)

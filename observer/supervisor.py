@@ -11,7 +11,6 @@ rule) and merges groups.
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
 
@@ -19,7 +18,7 @@ import numpy as np
 
 from swarm.abstraction import abstract_state
 from swarm.auction import AuctionState, eps_schedule, eps_start_for, stochastic_choice
-from swarm.bus import Bus
+from swarm.bus import Bus, stop_on_signals
 from swarm.drive import reference_point
 from swarm.mission import Mission, SplitRequest, planned_goals
 from swarm.scenario import Scenario, initial_poses
@@ -107,10 +106,7 @@ def run_supervisor(
     stop: threading.Event | None = None,
 ) -> dict:
     """Run until ``stop`` is set (or SIGINT/SIGTERM); returns counters."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(stop)
     expected = sc.robots if expected_robots is None else expected_robots
     alive: set[str] = set()
     lock = threading.Lock()

@@ -288,6 +288,23 @@ class Bus:
         return out
 
 
+def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
+    """The Event a process loop waits on, set by SIGINT and SIGTERM.
+
+    A handler that only sets a flag while the main thread blocks in Zenoh hangs the
+    process (DESIGN.md section 9): loops wait on this Event instead.  Signal handlers
+    can only be installed from the main thread; elsewhere (tests) the Event is returned
+    as is.
+    """
+    import signal
+
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
 def run_hub(port: int, host: str = "127.0.0.1", stop: threading.Event | None = None,
             extra_listen: list[str] | None = None, connect: list[str] | None = None) -> None:
     """Run a Zenoh router on ``tcp/host:port`` until ``stop`` is set."""
