@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from swarm.abstraction import abstract_state
-from swarm.auction import AuctionState, eps_schedule, eps_start_for, stochastic_choice
+from swarm.auction import AuctionState, auction_phases, eps_start_for, stochastic_choice
 from swarm.bus import Bus, stop_on_signals
 from swarm.drive import reference_point
 from swarm.mission import Mission, SplitRequest, planned_goals
@@ -48,11 +48,13 @@ def run_auction(bus: Bus, prefix: str, req: SplitRequest, round_timeout_s: float
     state = AuctionState.initial(req.capacities, len(members))
     messages = 0
     out: list[int] = []
-    for phase, eps in enumerate(eps_schedule(req.eps, eps_start_for(req.centres, req.eps))):
+    phases = auction_phases(req.eps, eps_start_for(req.centres, req.eps), len(members))
+    for phase, (eps, cap) in enumerate(phases):
         if phase:
             state.restart()
         rounds = 0
-        while not state.done() and rounds < MAX_ROUNDS and state.active.any():
+        cap = MAX_ROUNDS if cap is None else cap
+        while not state.done() and rounds < cap and state.active.any():
             rounds += 1
             active = [members[i] for i in np.flatnonzero(state.active)]
             request = {"schema": SCHEMA_VERSION, "auction": auction_id,
@@ -82,7 +84,9 @@ def run_auction(bus: Bus, prefix: str, req: SplitRequest, round_timeout_s: float
                 if rid not in answered:
                     state.remove_bidder(index[rid])
                     out.append(rid)
-        if not state.done():
+        if phase == 0 and state.done():
+            break  # the plain auction finished: already within N eps
+        if phase > 0 and not state.done():
             break  # out of rounds: reported below, never silently
     groups = state.groups()
     parts = [[members[i] for i in np.flatnonzero(groups == k)]

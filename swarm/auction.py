@@ -395,6 +395,21 @@ def eps_schedule(eps: float, eps_start: float | None, factor: float = 5.0) -> li
     return out
 
 
+def auction_phases(eps: float, eps_start: float | None, n: int) -> list[tuple[float, int | None]]:
+    """The phases (increment, round cap) an auction runs through; one list for the twin
+    and the supervisor.
+
+    First a plain forward auction at ``eps``, capped at 3 N rounds: it settles an easy
+    split (robots already near their subgroups) in a few rounds.  If it does not finish,
+    epsilon-scaling from ``eps_start`` (:func:`eps_schedule`), which bounds the rounds
+    of a contested split.  Every phase after the first starts with all robots
+    unassigned and the prices kept; a phase ends when every robot holds a slot.
+    """
+    if eps_start is None:
+        return [(eps, None)]
+    return [(eps, 3 * max(1, n))] + [(e, None) for e in eps_schedule(eps, eps_start)]
+
+
 def eps_start_for(centres: np.ndarray, eps: float) -> float:
     """First epsilon-scaling increment for a split: a quarter of the largest squared
     distance between subgroup centres (the scale of the benefit differences)."""
@@ -420,7 +435,8 @@ def run_rounds(
         benefit: (N, K) benefit of robot i for subgroup k.
         eps: final bid increment, > 0.
         max_rounds: stop after this many rounds per phase (None: until done).
-        eps_start: first increment of epsilon-scaling (None: a single phase at eps).
+        eps_start: first increment of epsilon-scaling if the plain auction needs more
+            than 3 N rounds (:func:`auction_phases`; None: a single phase at eps).
 
     Returns:
         ``state``.
@@ -431,17 +447,21 @@ def run_rounds(
         raise ValueError(
             f"benefit has {b.shape[0]} rows but the auction has {state.assignment.size} robots"
         )
-    for phase, e in enumerate(eps_schedule(eps, eps_start)):
+    for phase, (e, cap) in enumerate(auction_phases(eps, eps_start, b.shape[0])):
         if phase:
             state.restart()
+        if max_rounds is not None:
+            cap = max_rounds if cap is None else min(cap, max_rounds)
         count = 0
-        while not state.done() and (max_rounds is None or count < max_rounds):
+        while not state.done() and (cap is None or count < cap):
             bids = {
                 int(i): bid(slot_values(b[i], state.slot_group), state.prices, e)
                 for i in state.unassigned()
             }
             state.resolve(bids)
             count += 1
+        if phase == 0 and state.done():
+            break  # the plain auction finished: already within N eps
     return state
 
 
