@@ -7,6 +7,7 @@ on stderr and exit status 2 (:class:`launch.cli.UsageError`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import signal
@@ -23,10 +24,8 @@ __all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cm
 
 
 def _one_line_errors(cmd):
-    """Report UsageError/LogError as one line and exit status 2 here, not in
-    launch.cli.main: under ``python -m launch.cli`` (how the launcher starts children)
-    that module runs as __main__, whose UsageError is another class than the one
-    imported from launch.cli, so main would not catch it."""
+    """Report a UsageError or LogError as one line on stderr and exit status 2 (here, so
+    that a LogError needs no special case in launch.cli.main)."""
 
     @functools.wraps(cmd)
     def run(args: argparse.Namespace) -> int:
@@ -91,6 +90,8 @@ def cmd_record(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
     try:
         stats = run_recorder(args.prefix, connect, args.file, metadata=md)
+    except ConnectionError as exc:
+        raise UsageError(str(exc)) from None
     except OSError as exc:
         raise UsageError(f"cannot write {args.file}: {exc.strerror or exc}") from None
     if not args.quiet:
@@ -205,15 +206,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from collections import Counter
 
     from launch.commands import _check_prefix, _connect
-    from swarm.bus import Bus, free_port, wait_for_port
+    from observer.recorder import open_bus
+    from swarm.bus import free_port, wait_for_port
     from swarm.mcaplog import LogError, read_raw
     from swarm.wire import decode
 
     if args.port is not None and args.connect:
         raise UsageError("give --port (start a hub) or --connect (use one), not both")
     if args.port is not None and not 0 <= args.port < 65536:
-        raise UsageError(f"--port must be in 1..65535 (got {args.port})")
-    _check_prefix(args.prefix)
+        raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
+    if args.prefix is not None:
+        _check_prefix(args.prefix)
     try:
         raw = read_raw(args.file, allow_truncated=args.truncated)
     except LogError as exc:
@@ -221,7 +224,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if len(raw) == 0:
         raise UsageError(f"{args.file}: no messages to replay")
     old = _replay_prefix(raw, raw.info.get("prefix"))
-    new = args.prefix
+    new = args.prefix or old or "swarm"
+    args.prefix = new  # for _connect's check
     topics = list(raw.topics)
     if old is not None and old != new:
         topics = [new + t[len(old):] if t.startswith(old + "/") else t for t in topics]
@@ -245,7 +249,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
             connect = _connect(args)
         print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
               f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
-        with Bus(new, connect=connect) as bus:
+        try:
+            bus_ctx = open_bus(new, connect)
+        except ConnectionError as exc:
+            raise UsageError(str(exc)) from None
+        with contextlib.closing(bus_ctx) as bus:  # open already; Bus.__enter__ would reopen
             stop.wait(args.wait)  # let subscribers of a fresh hub be matched
             if args.dashboard:
                 from rich.console import Console
@@ -426,7 +434,9 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
                    help="time scale: 2 replays twice as fast (default 1)")
     p.add_argument("--port", type=int,
                    help="start a hub on this port (0: a free one) and replay into it")
-    _net_options(p)
+    p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
+                   help="hub endpoint (default tcp/127.0.0.1:7447; repeatable)")
+    p.add_argument("--prefix", help="publish under this prefix (default: the log's)")
     p.add_argument("--dashboard", action="store_true",
                    help="show the replayed abstract states and robots")
     p.add_argument("--wait", type=float, default=0.5, metavar="SECONDS",

@@ -22,10 +22,12 @@ import msgpack
 from swarm.bus import Bus
 from swarm.mcaplog import McapRecorder
 
-__all__ = ["run_recorder", "publish_time_of"]
+__all__ = ["run_recorder", "publish_time_of", "open_bus"]
 
 FLUSH_S = 1.0
-DRAIN_S = 0.1
+DRAIN_S = 0.05  # how often the queue is written (20 wake-ups/s; nothing to do when idle)
+_SLICE = 1000  # messages written between two yields of the GIL (a few ms)
+_YIELD_S = 0.0002
 
 
 _T_NS_KEY = b"\xa4t_ns"  # the msgpack fixstr "t_ns"
@@ -88,21 +90,27 @@ def run_recorder(
         append((key, data, recv_ns))
 
     def drain(rec: McapRecorder) -> None:
-        n = len(queue)
-        stats["max_backlog"] = max(stats["max_backlog"], n)
-        pop = queue.popleft
-        write = rec.write_raw
-        for _ in range(n):
-            key, data, recv_ns = pop()
-            t = publish_time_of(data, -1)
-            if t < 0:
-                stats["no_t_ns"] += 1
-                t = recv_ns
-            write(key, data, recv_ns, t)
-        stats["messages"] += n
+        # in slices, with a short sleep between them: the writer holds the GIL while it
+        # works, and Zenoh's thread needs it for every sample it hands over
+        while queue:
+            n = min(len(queue), _SLICE)
+            stats["max_backlog"] = max(stats["max_backlog"], len(queue))
+            pop = queue.popleft
+            batch = []
+            for _ in range(n):
+                key, data, recv_ns = pop()
+                t = publish_time_of(data, -1)
+                if t < 0:
+                    stats["no_t_ns"] += 1
+                    t = recv_ns
+                batch.append((key, data, recv_ns, t))
+            stats["messages"] += rec.write_raw_many(batch)
+            if queue:
+                time.sleep(_YIELD_S)
 
     try:
-        with Bus(prefix, connect=connect) as bus:
+        bus = open_bus(prefix, connect)
+        try:
             bus.subscribe_raw(f"{prefix}/**", on_sample)
             rec = McapRecorder(path, metadata=metadata)
             try:
@@ -118,7 +126,20 @@ def run_recorder(
                 drain(rec)
             finally:
                 rec.close()
+        finally:
+            bus.close()
     finally:
         for sig, h in prev.items():
             signal.signal(sig, h)
     return stats
+
+
+def open_bus(prefix: str, connect: list[str]) -> Bus:
+    """An open client Bus, or ConnectionError (one line) if no hub answers in time."""
+    bus = Bus(prefix, connect=connect)
+    try:
+        bus.open()
+    except Exception as exc:  # zenoh's error type: this module does not import zenoh
+        text = " ".join(str(exc).split()).split(" at /")[0][:160]
+        raise ConnectionError(f"cannot connect to {', '.join(connect)}: {text}") from None
+    return bus

@@ -12,11 +12,13 @@ QP relaxations, loop periods and latencies.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -66,22 +68,73 @@ class RobotTrace:
     lat_neighbour_ms: np.ndarray
 
 
-@dataclass
 class Traces:
-    """Everything the figures need, decoded from one log."""
+    """Everything the figures need, decoded from one log.
 
-    path: str
-    t0_ns: int
-    rho: float
-    tolerance: tuple[float, float, float]
-    robots: dict[int, RobotTrace] = field(default_factory=dict)
-    abstract: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)  # t, x, n
-    goals: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)  # t, x
-    error: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)  # t, e (n, 5)
-    events: list[dict] = field(default_factory=list)
-    lat_in_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    recv_lat_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    metadata: dict[str, str] = field(default_factory=dict)
+    The arrays are built on first use (``robots``, ``abstract``, ``goals``,
+    ``error``, ``lat_in_ms``) from the messages :func:`analyze` kept, so that
+    computing the summary does not pay for the figures.
+    """
+
+    def __init__(self, path: str, t0_ns: int, rho: float,
+                 tolerance: tuple[float, float, float], metadata: dict[str, str] | None = None,
+                 events: list[dict] | None = None,
+                 states: dict[int, list[dict]] | None = None,
+                 abstracts: dict[int, list[dict]] | None = None,
+                 goals: dict[int, list[dict]] | None = None,
+                 error_traces: dict[int, list] | None = None,
+                 recv_lat_ms: np.ndarray | None = None) -> None:
+        self.path = path
+        self.t0_ns = t0_ns
+        self.rho = rho
+        self.tolerance = tolerance
+        self.metadata = dict(metadata or {})
+        self.events = list(events or [])
+        self.recv_lat_ms = np.zeros(0) if recv_lat_ms is None else recv_lat_ms
+        self._states = states or {}
+        self._abstracts = abstracts or {}
+        self._goals = goals or {}
+        self._errors = error_traces or {}
+
+    def _t(self, ms: list[dict]) -> np.ndarray:
+        return (np.fromiter((m["t_ns"] for m in ms), np.int64, len(ms)) - self.t0_ns) * 1e-9
+
+    @cached_property
+    def robots(self) -> dict[int, RobotTrace]:
+        """Per robot id, its state messages as arrays."""
+        gc_was_on = gc.isenabled()
+        gc.disable()  # many small lists: see analyze()
+        try:
+            return {rid: _robot_trace(rid, ms, self.t0_ns) for rid, ms in self._states.items()}
+        finally:
+            if gc_was_on:
+                gc.enable()
+
+    @cached_property
+    def abstract(self) -> dict[int, dict[str, np.ndarray]]:
+        """Per group: t (s), x (n, 5), n (robots in the estimate)."""
+        return {g: {"t": self._t(ms), "x": np.asarray([m["x"] for m in ms], dtype=float),
+                    "n": np.fromiter((m["n"] for m in ms), np.int64, len(ms))}
+                for g, ms in self._abstracts.items()}
+
+    @cached_property
+    def goals(self) -> dict[int, dict[str, np.ndarray]]:
+        """Per group: t (s), x (n, 5) of each goal message."""
+        return {g: {"t": self._t(ms), "x": np.asarray([m["x"] for m in ms], dtype=float)}
+                for g, ms in self._goals.items()}
+
+    @cached_property
+    def error(self) -> dict[int, dict[str, np.ndarray]]:
+        """Per group: t (s), e (n, 5) = x_des - x as SummaryBuilder computed it."""
+        return {g: {"t": (np.asarray([e[0] for e in tr], dtype=np.int64) - self.t0_ns) * 1e-9,
+                    "e": np.asarray([e[1] for e in tr], dtype=float)}
+                for g, tr in self._errors.items() if tr}
+
+    @cached_property
+    def lat_in_ms(self) -> np.ndarray:
+        """Robot -> observer latencies the observer reported (lat_in_ms), if any."""
+        return np.asarray([m["lat_in_ms"] for ms in self._abstracts.values() for m in ms
+                           if m.get("lat_in_ms", -1) >= 0], dtype=float)
 
     def closest_approach(self, step_s: float = _GRID_S) -> tuple[np.ndarray, np.ndarray]:
         """(t, d): smallest distance between the reference points of two robots, on a
@@ -161,25 +214,29 @@ def _start_and_stop(raw: RawLog) -> tuple[int, int | None]:
 
 
 def _robot_trace(rid: int, ms: list[dict], t0_ns: int) -> RobotTrace:
-    def vec(k: str) -> np.ndarray:
-        return np.asarray([m[k] for m in ms], dtype=float)
-
-    def num(k: str, dtype=float) -> np.ndarray:
-        return np.fromiter((m[k] for m in ms), dtype=dtype, count=len(ms))
-
-    qps = [m["qp"] for m in ms]
+    """One pass over a robot's messages into one flat list (numpy converts a flat list
+    of floats about 50 times faster than a list of tuples), then columns."""
+    n = len(ms)
+    flat: list = []
+    put = flat.extend
+    for m in ms:
+        p, pose, u, us, nu, nus, q = (m["p"], m["pose"], m["u"], m["u_star"], m["nu"],
+                                      m["nu_star"], m["qp"])
+        put((p[0], p[1], pose[0], pose[1], pose[2], u[0], u[1], us[0], us[1], nu[0], nu[1],
+             nus[0], nus[1], m["v_mps"], m["omega_radps"], m["dt_s"], m["age_abstract_s"],
+             m["age_neighbour_s"], m["neighbours"], q["conv_active"], q["conv_relaxed"],
+             q["safety_active"], q["safety_relaxed"]))
+    rows = np.array(flat, dtype=float).reshape(n, 23)
+    t_ns = np.fromiter((m["t_ns"] for m in ms), np.int64, n)
     return RobotTrace(
-        rid=rid, t=(num("t_ns", np.int64) - t0_ns) * 1e-9, p=vec("p"), pose=vec("pose"),
-        u=vec("u"), u_star=vec("u_star"), nu=vec("nu"), nu_star=vec("nu_star"),
-        v=num("v_mps"), omega=num("omega_radps"), dt=num("dt_s"),
-        age_abstract=num("age_abstract_s"), age_neighbour=num("age_neighbour_s"),
-        neighbours=num("neighbours", np.int64), mode=np.asarray([m["mode"] for m in ms]),
-        status=np.asarray([q["status"] for q in qps]),
-        conv_active=np.fromiter((q["conv_active"] for q in qps), bool, len(qps)),
-        conv_relaxed=np.fromiter((q["conv_relaxed"] for q in qps), bool, len(qps)),
-        safety_active=np.fromiter((q["safety_active"] for q in qps), np.int64, len(qps)),
-        safety_relaxed=np.fromiter((q["safety_relaxed"] for q in qps), bool, len(qps)),
-        seq=num("seq", np.int64),
+        rid=rid, t=(t_ns - t0_ns) * 1e-9, p=rows[:, 0:2], pose=rows[:, 2:5], u=rows[:, 5:7],
+        u_star=rows[:, 7:9], nu=rows[:, 9:11], nu_star=rows[:, 11:13], v=rows[:, 13],
+        omega=rows[:, 14], dt=rows[:, 15], age_abstract=rows[:, 16], age_neighbour=rows[:, 17],
+        neighbours=rows[:, 18].astype(np.int64), mode=np.asarray([m["mode"] for m in ms]),
+        status=np.asarray([m["qp"]["status"] for m in ms]),
+        conv_active=rows[:, 19] > 0, conv_relaxed=rows[:, 20] > 0,
+        safety_active=rows[:, 21].astype(np.int64), safety_relaxed=rows[:, 22] > 0,
+        seq=np.fromiter((m["seq"] for m in ms), np.int64, n),
         lat_abstract_ms=np.asarray([m["lat_abstract_ms"] for m in ms
                                     if m.get("lat_abstract_ms", -1) >= 0], dtype=float),
         lat_neighbour_ms=np.asarray([m["lat_neighbour_ms"] for m in ms
@@ -188,13 +245,15 @@ def _robot_trace(rid: int, ms: list[dict], t0_ns: int) -> RobotTrace:
 
 
 def analyze(path: str | os.PathLike, progress: Progress | None = None,
-            allow_truncated: bool = False) -> tuple[dict, Traces]:
+            allow_truncated: bool = False, workers: int | None = None) -> tuple[dict, Traces]:
     """The run summary (keys of ``swarm launch``/``swarm sim``) and the traces of a log.
 
     Args:
         path: the MCAP log (a complete file; a truncated one raises LogError unless
             ``allow_truncated``).
         progress: ``progress(stage, done, total)`` while reading and decoding.
+        workers: helper processes that validate messages ahead of the feed
+            (:class:`swarm.mcaplog.LogMessages`; None: 1 for large logs, 0: none).
 
     Returns:
         (summary, traces).  The summary adds "messages", "messages_invalid",
@@ -206,27 +265,36 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
     t0, t_stop = _start_and_stop(raw)
     t_end = t_stop if t_stop is not None else 2**63 - 1
     builder = SummaryBuilder(rho, tol, hold, t0)
-    msgs = LogMessages(raw, FEED_KINDS, progress)
+    msgs = LogMessages(raw, FEED_KINDS, progress, workers=workers)
     feed_state, feed_abstract = builder.robot_state, builder.abstract
     feed_goal, feed_event = builder.goal, builder.event
     by_robot: dict[int, list[dict]] = defaultdict(list)
     abstracts: dict[int, list[dict]] = defaultdict(list)
     goals: dict[int, list[dict]] = defaultdict(list)
-    for _key, kind, m, _lt, _pt in msgs:
-        t = m["t_ns"]
-        if t < t0 or t > t_end:
-            continue
-        if kind == "robot_state":
-            feed_state(m)
-            by_robot[m["id"]].append(m)
-        elif kind == "abstract":
-            feed_abstract(m)
-            abstracts[m["group"]].append(m)
-        elif kind == "goal":
-            feed_goal(m)
-            goals[m["group"]].append(m)
-        else:
-            feed_event(m)
+    # Decoding keeps every message alive (for the traces): the cyclic collector would
+    # walk the growing heap again and again (a quarter of the time); nothing here
+    # makes reference cycles, so it is paused for the loop.
+    gc_was_on = gc.isenabled()
+    gc.disable()
+    try:
+        for _key, kind, m, _lt, _pt in msgs:
+            t = m["t_ns"]
+            if t < t0 or t > t_end:
+                continue
+            if kind == "robot_state":
+                feed_state(m)
+                by_robot[m["id"]].append(m)
+            elif kind == "abstract":
+                feed_abstract(m)
+                abstracts[m["group"]].append(m)
+            elif kind == "goal":
+                feed_goal(m)
+                goals[m["group"]].append(m)
+            else:
+                feed_event(m)
+    finally:
+        if gc_was_on:
+            gc.enable()
     summary = builder.summary()
     summary["messages"] = len(raw)
     summary["messages_invalid"] = msgs.invalid_total
@@ -238,30 +306,14 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
         summary["seed"] = int(info["seed"]) if info["seed"].lstrip("-").isdigit() \
             else info["seed"]
 
-    traces = Traces(path=str(path), t0_ns=t0, rho=rho, tolerance=tol, metadata=dict(info),
-                    events=list(builder.events))
-    for rid, ms in by_robot.items():
-        traces.robots[rid] = _robot_trace(rid, ms, t0)
-    for g, ms in abstracts.items():
-        traces.abstract[g] = {
-            "t": (np.fromiter((m["t_ns"] for m in ms), np.int64, len(ms)) - t0) * 1e-9,
-            "x": np.asarray([m["x"] for m in ms], dtype=float),
-            "n": np.fromiter((m["n"] for m in ms), np.int64, len(ms))}
-    lat_in = [m["lat_in_ms"] for ms in abstracts.values() for m in ms
-              if m.get("lat_in_ms", -1) >= 0]
-    traces.lat_in_ms = np.asarray(lat_in, dtype=float)
-    for g, ms in goals.items():
-        traces.goals[g] = {
-            "t": (np.fromiter((m["t_ns"] for m in ms), np.int64, len(ms)) - t0) * 1e-9,
-            "x": np.asarray([m["x"] for m in ms], dtype=float)}
-    for g, grp in builder.groups.items():
-        if grp.error_trace:
-            traces.error[g] = {
-                "t": (np.asarray([e[0] for e in grp.error_trace], dtype=np.int64) - t0) * 1e-9,
-                "e": np.asarray([e[1] for e in grp.error_trace], dtype=float)}
     sel = raw.kind_mask(("robot_state",))
     recv = (raw.log_time[sel] - raw.publish_time[sel]) * 1e-6
-    traces.recv_lat_ms = recv if recv.size and np.any(recv != 0) else np.zeros(0)
+    traces = Traces(
+        path=str(path), t0_ns=t0, rho=rho, tolerance=tol, metadata=info,
+        events=builder.events, states=dict(by_robot), abstracts=dict(abstracts),
+        goals=dict(goals),
+        error_traces={g: grp.error_trace for g, grp in builder.groups.items()},
+        recv_lat_ms=recv if recv.size and np.any(recv != 0) else np.zeros(0))
     return summary, traces
 
 
@@ -489,7 +541,7 @@ def _fig_latency(traces: Traces, out: Path) -> Path | None:
     series = {k: v for k, v in series.items() if v.size}
     if not series:
         return None
-    fig = _new_figure(8, 4.5)
+    fig = _new_figure(8, 5.5)
     ax = fig.subplots()
     for name, v in series.items():
         s = np.sort(v)
@@ -499,7 +551,7 @@ def _fig_latency(traces: Traces, out: Path) -> Path | None:
     ax.set_xlabel("ms")
     ax.set_ylabel("fraction of samples")
     ax.set_ylim(0, 1.01)
-    ax.legend(fontsize="x-small", loc="lower right")
+    ax.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)
     ax.set_title("latency and data age distributions (CDF)")
     fig.savefig(out, dpi=100)
     return out

@@ -12,9 +12,14 @@ killed recorder loses only what came after the last flush, and
 indexed one.  The lockstep twin writes the same layout, so one analysis serves
 both.
 
-Pure: no Zenoh.  Reading is a bulk read in file order (``log_time_order=False``,
-several times faster than the time-ordered read) followed by a stable numpy
-sort on log time.
+Pure: no Zenoh.  Writing goes through a small chunk writer of this module
+(:class:`_ChunkWriter`: the records of ``mcap.records``, messages packed with
+one struct call, 5x faster than ``mcap.writer.Writer.add_message``); the files
+are checked with mcap's readers in the tests.  Reading is a bulk read in file
+order (the summary with mcap's SeekingReader, then each chunk parsed with
+struct, as ``iter_messages(log_time_order=False)`` would, at a tenth of its
+cost) followed by a stable numpy sort on log time.  Truncated files are read
+with mcap's StreamReader, which yields complete records until the damage.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import shlex
 import struct
 import threading
 import time
+import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -35,8 +41,23 @@ from typing import Any
 
 import msgpack
 import numpy as np
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Chunk, Message, Metadata
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -59,8 +80,7 @@ _FOOTER_OPCODE = 0x02
 _FOOTER_LEN = 20  # summary_start u64, summary_offset_start u64, summary_crc u32
 _FOOTER_RECORD = 1 + 8 + _FOOTER_LEN
 _PROGRESS_EVERY = 4096
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}
+_COMPRESSIONS = ("zstd", "lz4", "none")
 
 #: progress(stage, done, total): stage "read" (messages read from chunks) or
 #: "decode" (messages decoded), called every few thousand messages and at the end.
@@ -130,6 +150,191 @@ def run_metadata(sc: Any | None, argv: Iterable[str], mode: str, prefix: str = "
     return md
 
 
+
+class _ChunkWriter:
+    """An MCAP writer with a fast message path (DESIGN.md section 10: >= 50,000 msg/s).
+
+    ``mcap.writer.Writer`` costs about 6-10 us per message (a Message object, a
+    RecordBuilder write per field); the recorder's budget is a few us.  This
+    writer packs each message record with one struct call into the chunk buffer
+    and leaves every other record to ``mcap.records``; the file has the layout
+    ``mcap.writer.Writer`` produces: chunks (schema and channel records inside
+    the chunk where they are first used) each followed by its message indexes,
+    then DataEnd, a summary (schemas, channels, statistics, chunk and metadata
+    indexes, summary offsets) and the footer with its CRC.  ``flush()`` ends the
+    chunk in progress like ``Writer.flush()`` of mcap >= 1.6.
+    """
+
+    _MSG = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
+
+    def __init__(self, stream: Any, chunk_size: int, compression: str, library: str) -> None:
+        self._out = stream
+        self._pos = 0
+        self._chunk_size = chunk_size
+        self._compression = compression
+        if compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor(level=3).compress
+        elif compression == "lz4":
+            import lz4.frame  # optional dependency, as in mcap
+
+            self._compress = lz4.frame.compress
+        else:
+            self._compress = None
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._buf = bytearray()
+        self._index: dict[int, list[int]] = {}  # channel -> [log_time, offset, ...]
+        self._n_chunk = 0
+        self._t_lo = self._t_hi = 0
+        self.message_count = 0
+        self._t_first = self._t_last = 0
+        self._channel_counts: dict[int, int] = {}
+        self._write(b"\x89MCAP0\r\n")
+        self._record(Header(profile="", library=library))
+
+    def _write(self, data: bytes | bytearray | memoryview) -> None:
+        self._out.write(data)
+        self._pos += len(data)
+
+    def _record(self, rec: Any) -> int:
+        rb = RecordBuilder()
+        rec.write(rb)
+        start = self._pos
+        self._write(rb.end())
+        return start
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sch = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
+        self._schemas.append(sch)
+        rb = RecordBuilder()
+        sch.write(rb)
+        self._buf += rb.end()
+        return sch.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: dict[str, str]) -> int:
+        ch = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
+                     metadata=metadata, schema_id=schema_id)
+        self._channels.append(ch)
+        self._channel_counts[ch.id] = 0
+        rb = RecordBuilder()
+        ch.write(rb)
+        self._buf += rb.end()
+        return ch.id
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        rec = Metadata(name=name, metadata=data)
+        start = self._record(rec)
+        self._metadata_indexes.append(MetadataIndex(offset=start, length=self._pos - start,
+                                                    name=name))
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes,
+                    publish_time: int, sequence: int = 0) -> None:
+        head = self._MSG.pack(5, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        buf = self._buf  # (packed first: a bad time raises struct.error before any change)
+        idx = self._index.get(channel_id)
+        if idx is None:
+            idx = self._index[channel_id] = []
+        idx += (log_time, len(buf))
+        buf += head
+        buf += data
+        self._channel_counts[channel_id] += 1
+        if self._n_chunk:
+            if log_time < self._t_lo:
+                self._t_lo = log_time
+            elif log_time > self._t_hi:
+                self._t_hi = log_time
+        else:
+            self._t_lo = self._t_hi = log_time
+        self._n_chunk += 1
+        if len(buf) > self._chunk_size:
+            self._end_chunk()
+
+    def _end_chunk(self) -> None:
+        if not self._n_chunk:
+            return
+        raw = bytes(self._buf)
+        data = self._compress(raw) if self._compress is not None else raw
+        chunk = Chunk(compression=self._compression if self._compress else "", data=data,
+                      message_start_time=self._t_lo, message_end_time=self._t_hi,
+                      uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
+        start = self._record(chunk)
+        length = self._pos - start
+        offsets: dict[int, int] = {}
+        idx_start = self._pos
+        parts = []
+        for cid, flat in self._index.items():
+            entries = np.asarray(flat, dtype="<u8").tobytes()
+            offsets[cid] = idx_start + sum(len(p) for p in parts)
+            parts.append(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(entries), cid,
+                                     len(entries)) + entries)
+        for part in parts:
+            self._write(part)
+        self._chunk_indexes.append(ChunkIndex(
+            chunk_length=length, chunk_start_offset=start, compression=chunk.compression,
+            compressed_size=len(data), message_end_time=self._t_hi,
+            message_index_length=self._pos - idx_start, message_index_offsets=offsets,
+            message_start_time=self._t_lo, uncompressed_size=len(raw)))
+        if self.message_count == 0:
+            self._t_first, self._t_last = self._t_lo, self._t_hi
+        else:
+            self._t_first = min(self._t_first, self._t_lo)
+            self._t_last = max(self._t_last, self._t_hi)
+        self.message_count += self._n_chunk
+        self._buf = bytearray()
+        self._index = {}
+        self._n_chunk = 0
+
+    def flush(self) -> None:
+        """End the chunk in progress (if it has messages) and flush the stream."""
+        self._end_chunk()
+        self._out.flush()
+
+    def finish(self) -> None:
+        """Write the last chunk, DataEnd, the summary and the footer."""
+        self._end_chunk()
+        self._record(DataEnd(data_section_crc=0))
+        summary_start = self._pos
+        rb = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: int, records: list) -> None:
+            if not records:
+                return
+            start = rb.count
+            for r in records:
+                r.write(rb)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
+                                         group_length=rb.count - start))
+
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [Statistics(
+            attachment_count=0, channel_count=len(self._channels),
+            channel_message_counts=dict(self._channel_counts),
+            chunk_count=len(self._chunk_indexes), message_count=self.message_count,
+            message_end_time=self._t_last, message_start_time=self._t_first,
+            metadata_count=len(self._metadata_indexes), schema_count=len(self._schemas))])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        offset_start = summary_start + rb.count
+        for o in offsets:
+            o.write(rb)
+        summary = rb.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start),
+                         crc)
+        self._write(summary)
+        self._record(Footer(summary_start=summary_start, summary_offset_start=offset_start,
+                            summary_crc=crc))
+        self._write(b"\x89MCAP0\r\n")
+        self._out.flush()
+
+
 class McapRecorder:
     """Writes wire messages to an MCAP file; thread-safe (Zenoh callbacks write from
     several threads).
@@ -143,26 +348,24 @@ class McapRecorder:
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, str] | None = None,
                  chunk_size: int = 1 << 20, compression: str = "zstd") -> None:
-        if compression not in _COMPRESSION:
-            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}")
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.Lock()
-        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=chunk_size,
-                              compression=_COMPRESSION[compression])
-        self._writer.start(profile="", library=f"swarm-shapes {_version('swarm-shapes')}, "
-                                               f"mcap-python {_version('mcap')}")
-        self._schemas: dict[str | None, int] = {}
-        self._channels: dict[str, int] = {}
-        self.counts: Counter[str] = Counter()
-        self.messages = 0
-        self.closed = False
+        if compression not in _COMPRESSIONS:
+            raise ValueError(f"compression must be one of {_COMPRESSIONS}")
         if metadata:
             bad = [k for k, v in metadata.items() if not isinstance(k, str)
                    or not isinstance(v, str)]
             if bad:
                 raise TypeError(f"metadata values must be str (not {bad[:3]})")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = _ChunkWriter(self._file, chunk_size, compression,
+                                    f"swarm-shapes {_version('swarm-shapes')}")
+        self._schemas: dict[str | None, int] = {}
+        self._channels: dict[str, int] = {}
+        self.messages = 0
+        self.closed = False
+        if metadata:
             self._writer.add_metadata(METADATA_NAME, dict(metadata))
         # the header and metadata are on disk before the first message
         self._writer.flush()
@@ -190,8 +393,33 @@ class McapRecorder:
             if cid is None:
                 cid = self._channel(key)
             self._writer.add_message(cid, log_time_ns, data, publish_time_ns)
-            self.counts[key] += 1
             self.messages += 1
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per key so far."""
+        with self._lock:
+            per_id = dict(self._writer._channel_counts)
+        return {key: per_id[cid] for key, cid in self._channels.items()}
+
+    def write_raw_many(self, items: Iterable[tuple[str, bytes, int, int]]) -> int:
+        """:meth:`write_raw` for each (key, data, log_time_ns, publish_time_ns), under one
+        lock (the recorder's drain loop); returns how many were written."""
+        n = 0
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"{self.path}: the recorder is closed")
+            channels, add = self._channels, self._writer.add_message
+            try:
+                for key, data, log_ns, pub_ns in items:
+                    cid = channels.get(key)
+                    if cid is None:
+                        cid = self._channel(key)
+                    add(cid, log_ns, data, pub_ns)
+                    n += 1
+            finally:
+                self.messages += n
+        return n
 
     def write_message(self, key: str, msg: dict) -> None:
         """Encode and store a message dict with log = publish time = ``msg["t_ns"]``
@@ -232,7 +460,7 @@ class McapRecorder:
 
 # --- reading -------------------------------------------------------------------------
 
-def _check_file(path: str | os.PathLike) -> int:
+def _check_file(path: str | os.PathLike, recovering: bool = False) -> int:
     """Size of an MCAP file, or LogError for a missing, empty or non-MCAP one."""
     p = Path(path)
     try:
@@ -252,6 +480,8 @@ def _check_file(path: str | os.PathLike) -> int:
         raise LogError(f"{path}: cannot read ({exc.strerror})") from None
     if head != _MAGIC[:len(head)] or len(head) < len(_MAGIC):
         if head == _MAGIC[:len(head)]:
+            if recovering:
+                raise LogError(f"{path}: truncated in its first bytes, nothing to recover")
             raise LogError(f"{path}: truncated; run `swarm recover {path}`")
         raise LogError(f"{path}: not an MCAP file")
     return size
@@ -356,6 +586,10 @@ class _Collector:
                 self.schemas[channel.topic] = (schema.name, schema.encoding, bytes(schema.data))
         return idx
 
+    def tick_chunk(self) -> None:
+        if self.progress is not None:
+            self.progress("read", len(self.data), max(self.total, len(self.data)))
+
     def tick(self) -> None:
         if self.progress is not None and len(self.data) % _PROGRESS_EVERY == 0:
             self.progress("read", len(self.data), max(self.total, len(self.data)))
@@ -372,7 +606,34 @@ class _Collector:
             encodings=self.encodings, truncated=truncated, damaged=damaged)
 
 
+_REC_HEAD = struct.Struct("<BQ")
+_MSG_HEAD = struct.Struct("<HIQQ")
+
+
+def _chunk_records(chunk: Chunk) -> bytes:
+    """The uncompressed records of a chunk."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise ValueError("chunk size does not match its header")
+    return data
+
+
 def _read_indexed(path: str, progress: Progress | None) -> RawLog:
+    """Bulk read of a complete file: the summary from mcap's SeekingReader, then each
+    chunk (in file order) parsed with struct, which costs about a tenth of
+    ``iter_messages(log_time_order=False)`` per message (Message objects and a read
+    call per field there)."""
     with open(path, "rb") as f:
         reader = SeekingReader(f)
         summary = reader.get_summary()
@@ -382,16 +643,42 @@ def _read_indexed(path: str, progress: Progress | None) -> RawLog:
         col = _Collector(path, total, progress)
         ch_map = col.chan_index
         ch, lt, pt, data = col.ch, col.lt, col.pt, col.data
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            idx = ch_map.get(channel.id)
-            if idx is None:
-                idx = col.channel(channel, schema)
-            ch.append(idx)
-            lt.append(message.log_time)
-            pt.append(message.publish_time)
-            data.append(message.data)
-            if len(data) % _PROGRESS_EVERY == 0:
-                col.tick()
+        if summary is None or not summary.chunk_indexes:  # unchunked: mcap's linear read
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                idx = ch_map.get(channel.id)
+                if idx is None:
+                    idx = col.channel(channel, schema)
+                ch.append(idx)
+                lt.append(message.log_time)
+                pt.append(message.publish_time)
+                data.append(message.data)
+        else:
+            channels, schemas = summary.channels, summary.schemas
+            unpack_rec, unpack_msg = _REC_HEAD.unpack_from, _MSG_HEAD.unpack_from
+            for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                f.seek(ci.chunk_start_offset)
+                op, length = _REC_HEAD.unpack(f.read(9))
+                if op != Opcode.CHUNK:
+                    raise ValueError(f"chunk index points at opcode {op:#x}")
+                buf = _chunk_records(Chunk.read(ReadDataStream(io.BytesIO(f.read(length)))))
+                pos, end = 0, len(buf)
+                while pos < end:
+                    op, length = unpack_rec(buf, pos)
+                    pos += 9
+                    if op == 0x05:  # Message
+                        cid, _seq, log_t, pub_t = unpack_msg(buf, pos)
+                        idx = ch_map.get(cid)
+                        if idx is None:
+                            c = channels[cid]
+                            idx = col.channel(c, schemas.get(c.schema_id))
+                        ch.append(idx)
+                        lt.append(log_t)
+                        pt.append(pub_t)
+                        data.append(buf[pos + 22:pos + length])
+                    pos += length
+                if pos != end:
+                    raise ValueError("a record runs past the end of its chunk")
+                col.tick_chunk()
         for md in reader.iter_metadata():
             col.metadata[md.name] = dict(md.metadata)
     return col.result(truncated=False, damaged=False)
@@ -422,8 +709,6 @@ def _walk_stream(path: str, on_record: Callable[[Any], None]) -> bool:
 
 
 def _read_stream(path: str, progress: Progress | None, truncated: bool) -> RawLog:
-    from mcap.records import Channel, Schema
-
     col = _Collector(path, 0, progress)
     schemas: dict[int, Any] = {}
     channels: dict[int, Any] = {}
@@ -484,6 +769,26 @@ def read_metadata(path: str | os.PathLike, allow_truncated: bool = True) -> dict
     return read_raw(path, allow_truncated=allow_truncated).metadata
 
 
+_BATCH = 8192
+_PARALLEL_FROM = 50_000  # messages; below this a helper process costs more than it saves
+
+
+def _validate_batch(items: list[tuple[str | None, str, bytes]]) -> bytes:
+    """1 for each (kind, key, payload) that :func:`swarm.wire.decode` accepts (kind None:
+    any msgpack map), else 0.  Runs in a helper process (see :class:`LogMessages`)."""
+    out = bytearray(len(items))
+    for j, (kind, key, data) in enumerate(items):
+        try:
+            if kind is None:
+                out[j] = isinstance(msgpack.unpackb(data, raw=False, strict_map_key=False), dict)
+            else:
+                decode(data, kind, key)
+                out[j] = 1
+        except Exception:  # invalid: a 0
+            pass
+    return bytes(out)
+
+
 class LogMessages:
     """Decoded messages of a log in log-time order; iterate for
     ``(key, kind, msg, log_time_ns, publish_time_ns)``.
@@ -491,15 +796,28 @@ class LogMessages:
     Messages that fail validation (:func:`swarm.wire.decode`) are skipped and
     counted in ``invalid`` (by kind).  Keys of unknown kind yield the plain
     msgpack map (kind None) when it is one.
+
+    Validation costs about twice the msgpack decoding.  With ``workers`` > 0 (by
+    default 1 for logs of 50,000 messages or more on a machine with two cores or
+    more) helper processes (spawned, never forked: the caller may hold a Zenoh
+    session) validate batches ahead of the iteration, which then only decodes
+    with msgpack the messages they accepted; a batch not validated yet when the
+    iteration reaches it is decoded and validated here, as without workers.  The
+    result is the same either way.
     """
 
     def __init__(self, raw: RawLog, kinds: Iterable[str | None] | None = None,
-                 progress: Progress | None = None) -> None:
+                 progress: Progress | None = None, workers: int | None = None) -> None:
         self.raw = raw
         self.metadata = raw.metadata
         self.invalid: Counter[str] = Counter()
         self.progress = progress
         self._order = raw.order(None if kinds is None else raw.kind_mask(kinds))
+        if workers is None:
+            workers = 1 if (os.cpu_count() or 1) >= 2 and self._order.size >= _PARALLEL_FROM \
+                else 0
+        self.workers = workers
+        self.batches_validated_ahead = 0
 
     def __len__(self) -> int:
         return int(self._order.size)
@@ -514,21 +832,54 @@ class LogMessages:
         total = len(order)
         progress = self.progress
         invalid = self.invalid
-        for n, (i, c, log_t, pub_t) in enumerate(zip(order, ch, lt, pt, strict=True)):
-            if progress is not None and n % _PROGRESS_EVERY == 0:
-                progress("decode", n, total)
-            kind = kinds[c]
-            try:
-                if kind is None:
-                    msg = msgpack.unpackb(data[i], raw=False, strict_map_key=False)
-                    if not isinstance(msg, dict):
-                        raise WireError("payload is not a map")
-                else:
-                    msg = decode(data[i], kind, topics[c])
-            except Exception:  # WireError, or anything a hostile payload raises
-                invalid[kind or "unknown"] += 1
-                continue
-            yield topics[c], kind, msg, log_t, pub_t
+        unpackb = msgpack.unpackb
+        starts = range(0, total, _BATCH)
+        futures: list = []
+        pool = None
+        if self.workers > 0 and total > _BATCH:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            pool = ProcessPoolExecutor(self.workers,
+                                       mp_context=multiprocessing.get_context("spawn"))
+            futures = [pool.submit(_validate_batch, [
+                (kinds[ch[j]], topics[ch[j]], data[order[j]])
+                for j in range(a, min(a + _BATCH, total))]) for a in starts]
+        try:
+            for b, a in enumerate(starts):
+                if progress is not None:
+                    progress("decode", a, total)
+                flags = None
+                if futures:
+                    fut = futures[b]
+                    if fut.done() and not fut.cancelled() and fut.exception() is None:
+                        flags = fut.result()
+                        self.batches_validated_ahead += 1
+                    else:
+                        fut.cancel()  # do it here; the helper has not got that far
+                for j in range(a, min(a + _BATCH, total)):
+                    i, c = order[j], ch[j]
+                    kind = kinds[c]
+                    if flags is not None:
+                        if not flags[j - a]:
+                            invalid[kind or "unknown"] += 1
+                            continue
+                        msg = unpackb(data[i], raw=False, strict_map_key=False)
+                    else:
+                        try:
+                            if kind is None:
+                                msg = unpackb(data[i], raw=False, strict_map_key=False)
+                                if not isinstance(msg, dict):
+                                    raise WireError("payload is not a map")
+                            else:
+                                msg = decode(data[i], kind, topics[c])
+                        except Exception:  # WireError, or anything a hostile payload raises
+                            invalid[kind or "unknown"] += 1
+                            continue
+                    yield topics[c], kind, msg, lt[j], pt[j]
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
         if progress is not None:
             progress("decode", total, total)
 
@@ -565,9 +916,7 @@ def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
 def recover(path: str | os.PathLike, out: str | os.PathLike) -> int:
     """Rewrite every complete chunk of a (truncated) log into a valid indexed file;
     returns the number of messages saved."""
-    from mcap.records import Channel, Schema
-
-    _check_file(path)
+    _check_file(path, recovering=True)
     if _same_file(path, out):
         raise LogError(f"{out}: the recovered file must not be the damaged one")
     Path(out).parent.mkdir(parents=True, exist_ok=True)
