@@ -64,11 +64,11 @@ def min_energy_velocity_body(p: np.ndarray, x: np.ndarray, zeta: np.ndarray) -> 
         (M, 2) nu_i*.
     """
     s1, s2 = max(float(x[3]), S_FLOOR), max(float(x[4]), S_FLOOR)
-    c1 = (s1 - s2) / (s1 + s2)
-    out = np.empty_like(p, dtype=float)
-    out[:, 0] = zeta[0] + c1 * zeta[2] * p[:, 1] + zeta[3] * p[:, 0] / (2 * s1)
-    out[:, 1] = zeta[1] + c1 * zeta[2] * p[:, 0] + zeta[4] * p[:, 1] / (2 * s2)
-    return out
+    r = (s1 - s2) / (s1 + s2) * float(zeta[2])  # c1 xi3: the shear of the rotation part
+    # nu_i* = xi12 + A p_i with the symmetric A = [[sigma1/(2 s1), c1 xi3],
+    # [c1 xi3, sigma2/(2 s2)]]: one small matrix product for all robots
+    a = np.array([[float(zeta[3]) / (2 * s1), r], [r, float(zeta[4]) / (2 * s2)]])
+    return p @ a + zeta[:2]
 
 
 def convergence_rows(p: np.ndarray, x: np.ndarray, zeta: np.ndarray, n: int) -> np.ndarray:
@@ -92,11 +92,11 @@ def convergence_rows(p: np.ndarray, x: np.ndarray, zeta: np.ndarray, n: int) -> 
     """
     kappa = 1.0 / (n - 1)
     gap = float(x[3]) - float(x[4])
-    rot_term = zeta[2] / gap if zeta[2] != 0.0 else 0.0
-    out = np.empty_like(p, dtype=float)
-    out[:, 0] = zeta[0] / n + kappa * (rot_term * p[:, 1] + 2 * zeta[3] * p[:, 0])
-    out[:, 1] = zeta[1] / n + kappa * (rot_term * p[:, 0] + 2 * zeta[4] * p[:, 1])
-    return out
+    r = kappa * float(zeta[2]) / gap if zeta[2] != 0.0 else 0.0
+    # a_i = xi12/N + B p_i with the symmetric B = kappa [[2 sigma1, xi3/(s1-s2)],
+    # [xi3/(s1-s2), 2 sigma2]]
+    b = np.array([[2 * kappa * float(zeta[3]), r], [r, 2 * kappa * float(zeta[4])]])
+    return p @ b + zeta[:2] / n
 
 
 def _to_inertial(v: np.ndarray, theta: float) -> np.ndarray:

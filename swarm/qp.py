@@ -99,9 +99,13 @@ class SafetyQP:
         self._solver.setup(self._P, self._c, None, None, self._G, self._hl, self._hu,
                            self._xl, self._xu)
         self._n_rows = 0
+        self._sigma = 1.0
 
-    def _run(self, G: np.ndarray, hl: np.ndarray, hu: np.ndarray):
-        self._solver.update(P=self._P, c=self._c, G=G, h_l=hl, h_u=hu)
+    def _run(self, G: np.ndarray, hl: np.ndarray, hu: np.ndarray, update_p: bool = True):
+        if update_p:
+            self._solver.update(P=self._P, c=self._c, G=G, h_l=hl, h_u=hu)
+        else:
+            self._solver.update(c=self._c, G=G, h_l=hl, h_u=hu)
         status = self._solver.solve()
         return status, self._solver.result
 
@@ -143,7 +147,10 @@ class SafetyQP:
         # weights above them hold: a slack is then used only when the hard problem is
         # infeasible.
         sigma = max(1.0, math.hypot(u_star[0], u_star[1]))
-        self._P[0, 0] = self._P[1, 1] = 2.0 / sigma
+        update_p = sigma != self._sigma
+        if update_p:
+            self._sigma = sigma
+            self._P[0, 0] = self._P[1, 1] = 2.0 / sigma
         self._c[0] = -2.0 * u_star[0] / sigma
         self._c[1] = -2.0 * u_star[1] / sigma
         if a is not None:
@@ -169,24 +176,27 @@ class SafetyQP:
         G[r : r + 2, 0:2] = box_rows
         hl[r : r + 2] = -box_half
         hu[r : r + 2] = box_half
-        status, res = self._run(G, hl, hu)
-        if status == piqp.PIQP_SOLVED and (res.x[2] > _SLACK_TOL or res.x[3] > _SLACK_TOL):
+        status, res = self._run(G, hl, hu, update_p)
+        z = res.x.copy()  # result.x is a view that the next solve overwrites
+        if status == piqp.PIQP_SOLVED and (z[2] > _SLACK_TOL or z[3] > _SLACK_TOL):
             # A slack was used: the hard problem is infeasible, or a row's multiplier
             # exceeded its exact-penalty weight (two rows meeting at a very small angle).
             # Solve once more with much larger weights before calling it infeasible.
             self._c[2:] *= _RETRY_FACTOR
             status, res = self._run(G, hl, hu)
             self._c[2:] /= _RETRY_FACTOR
-        if status != piqp.PIQP_SOLVED or not np.all(np.isfinite(res.x)):
+            z = res.x.copy()
+        z0, z1, z2, z3 = float(z[0]), float(z[1]), float(z[2]), float(z[3])
+        if status != piqp.PIQP_SOLVED or not (math.isfinite(z0) and math.isfinite(z1)
+                                              and math.isfinite(z2) and math.isfinite(z3)):
             return np.zeros(2), QPReport("fallback", False, False, False, 0, False,
                                          math.nan, math.nan, int(res.info.iter))
-        z = res.x.copy()  # result.x is a view that the next solve overwrites
         u = z[:2]
-        s_c = max(float(z[2]), 0.0)
-        s_s = max(float(z[3]), 0.0)
+        s_c = max(z2, 0.0)
+        s_s = max(z3, 0.0)
         conv_relaxed = s_c > _SLACK_TOL
         safe_relaxed = s_s > _SLACK_TOL
-        conv_active = na > 1e-12 and (G[0, 0] * u[0] + G[0, 1] * u[1] + s_c) <= _ACTIVE_TOL
+        conv_active = na > 1e-12 and (G[0, 0] * z0 + G[0, 1] * z1 + s_c) <= _ACTIVE_TOL
         if m:
             resid = safety_normals[:m] @ u + s_s - safety_bounds[:m]
             n_active = int(np.count_nonzero(resid <= _ACTIVE_TOL))
