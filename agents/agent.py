@@ -48,7 +48,7 @@ class AgentConfig:
     seed: int = 0
     walls: np.ndarray | None = None  # (E, 4) obstacle edges: safety rows of their own
     scope: str = "all"  # "all": every robot's state; "cells": only the 3 x 3 cells around
-    cell_m: float = 2.0  # cell size for "cells" (>= the activation reach)
+    cell_m: float = 1.0  # cell size for "cells" (>= the activation reach, about 0.85 m)
 
 
 def cell_of(p: np.ndarray, cell_m: float) -> tuple[int, int]:
@@ -317,17 +317,20 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                 c = cell_of(q, cfg.cell_m)
                 new = block_of(c)
                 for cc in new - set(cell_subs):
-                    cell_subs[cc] = bus.subscribe(
-                        f"{prefix}/robot/*/state/cell/{cc[0]}/{cc[1]}", on_state, "robot_state")
+                    cell_subs[cc] = bus.subscribe_drained(
+                        f"{prefix}/robot/*/state/cell/{cc[0]}/{cc[1]}", "robot_state_brief")
                 for cc in set(cell_subs) - new:
-                    bus.unsubscribe(cell_subs.pop(cc))
+                    old = cell_subs.pop(cc)
+                    old.drain(on_state)  # what it still holds is news too
+                    bus.unsubscribe(old.sub)
                 block = new
                 table.prune_outside(inside_block)
                 return c
 
             my_cell = rescope(reference_point(pose[0], robot.offset_m))
         else:
-            bus.subscribe(keys.robot_states(prefix), on_state, "robot_state")
+            cell_subs[(0, 0)] = bus.subscribe_drained(keys.robot_states(prefix),
+                                                      "robot_state_brief")
         bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract")
         bus.subscribe(f"{prefix}/group/*/goal", on_goal, "goal")
         bus.subscribe(f"{prefix}/group/*/members", on_members, "members")
@@ -365,6 +368,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             dt_actual = 0.0 if last_tick_mono is None else now - last_tick_mono
             last_tick_mono = now
             now_ns = time.time_ns()
+            for sub in list(cell_subs.values()):  # neighbours' states, queued since last tick
+                sub.drain(on_state)
             ab = latest.abstract.get(group)
             gl = latest.goal.get(group)
             age_abs = -1.0 if ab is None else (now_ns - ab[2]) * 1e-9

@@ -225,7 +225,7 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--no-record", action="store_true", help="do not record")
     p.add_argument("--scope", choices=("auto", "all", "cells"), default="auto",
                    help="what each robot receives: every robot's state (all), or only the "
-                        "states in the 3 x 3 cells of 2 m around it (cells); auto: cells above "
+                        "states in the 3 x 3 cells of 1 m around it (cells); auto: cells above "
                         "20 robots")
     f = p.add_argument_group("fault injection (times in seconds after the start)")
     _net_fault_options(f)
@@ -264,8 +264,9 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--scope", choices=("all", "cells"), default="all",
                    help="receive every robot's state, or only those of the 3 x 3 cells around "
                         "(default all)")
-    p.add_argument("--cell", type=_positive_float, default=2.0, metavar="M",
-                   help="cell size in metres for --scope cells (default 2)")
+    p.add_argument("--cell", type=_positive_float, default=1.0, metavar="M",
+                   help="cell size in metres for --scope cells (default 1; at least the "
+                        "activation reach, about 0.85 m with the paper's robots)")
     _net_options(p)
     _net_fault_options(p)
     p.set_defaults(func=cmd_agent)

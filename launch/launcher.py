@@ -331,7 +331,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     try:
         launcher.start_all()
         with Bus(opts.prefix, connect=[launcher.endpoint]) as bus:
-            bus.subscribe(f"{opts.prefix}/**", mon.on_message)
+            # the monitor drains its queue a few times a second: no wake-up per message
+            inbox = bus.subscribe_drained(f"{opts.prefix}/**", None, capacity=1 << 17)
             bus.watch_alive("agent", mon.on_alive)
             live = None
             if not opts.headless:
@@ -341,6 +342,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 t_start_wait = time.monotonic()
                 failed = False
                 while not mon.started.is_set():
+                    inbox.drain(mon.on_message)
                     if stop.wait(0.1):
                         reason = "interrupted"
                         failed = True
@@ -364,6 +366,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     if stop.wait(0.25):
                         reason = "interrupted"
                         break
+                    inbox.drain(mon.on_message)
                     elapsed = time.monotonic() - t_run
                     with mon.lock:
                         done = mon.builder is not None and mon.builder.converged()
@@ -393,6 +396,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             finally:
                 if live is not None:
                     live.stop()
+            inbox.drain(mon.on_message)  # what arrived since the last look
             with mon.lock:
                 builder = mon.builder
                 summary = builder.summary() if builder is not None else {

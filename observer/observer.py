@@ -58,7 +58,7 @@ def run_observer(
 
     period = 1.0 / rate_hz
     with Bus(prefix, connect=connect) as bus:
-        bus.subscribe(keys.robot_states(prefix), on_state, "robot_state")
+        bus.subscribe(keys.robot_states(prefix), on_state, "robot_state_brief")
         bus.watch_alive("agent", on_alive)
         bus.declare_alive("observer", 0)
         next_t = time.monotonic()

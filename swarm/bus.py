@@ -203,6 +203,20 @@ class Bus:
         self._keep.append(sub)
         return sub
 
+    def subscribe_drained(self, key_expr: str, kind: str | None,
+                          capacity: int = 1024) -> Drained:
+        """Subscribe into a ring buffer that the caller drains at its own pace.
+
+        No Python callback runs per sample: Zenoh queues samples (keeping the newest
+        ``capacity``), and :meth:`Drained.drain` decodes and validates them when the
+        control loop asks, once per tick.  A callback per sample costs a thread wake-up
+        (about 90 us of CPU, DESIGN.md section 9); with every robot receiving every
+        other robot's state that dominates an agent's CPU.
+        """
+        sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+        self._keep.append(sub)
+        return Drained(self, sub, kind)
+
     def unsubscribe(self, sub: Any) -> None:
         """Undeclare a subscriber returned by :meth:`subscribe`."""
         try:
@@ -286,6 +300,38 @@ class Bus:
             except Exception as err:
                 self.invalid.drop("bid", err)
         return out
+
+
+class Drained:
+    """A ring-buffered subscription (see :meth:`Bus.subscribe_drained`)."""
+
+    def __init__(self, bus: Bus, sub: Any, kind: str | None) -> None:
+        self.bus, self.sub, self.kind = bus, sub, kind  # kind None: from each key
+
+    def drain(self, callback: Callable[[str, dict, int], None], limit: int = 100000) -> int:
+        """Decode, validate and hand over every queued sample; returns how many."""
+        now_ns = time.time_ns()
+        n = 0
+        while n < limit:
+            try:
+                sample = self.sub.try_recv()
+            except Exception:  # the subscriber is gone (session closing)
+                break
+            if sample is None:
+                break
+            n += 1
+            key = str(sample.key_expr)
+            kind = self.kind or kind_of_key(key)
+            try:
+                if kind is None:
+                    raise WireError("unknown key")
+                msg = decode(sample.payload.to_bytes(), kind, key)
+            except Exception as err:
+                self.bus.invalid.drop(kind or "unknown", err)
+                continue
+            self.bus.received += 1
+            callback(key, msg, now_ns)
+        return n
 
 
 def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:

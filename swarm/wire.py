@@ -203,6 +203,17 @@ def _validate_robot_state(m: dict) -> None:
     _num(qp, "slack_s", 0.0)
 
 
+def _validate_robot_state_brief(m: dict) -> None:
+    """Only the fields a neighbour or the observer uses (id, time, group, P, u): a robot
+    receives every neighbour's state at every tick, and the full check costs about
+    five times more.  What is not checked is not read."""
+    _int(m, "id", 0, MAX_ID)
+    _int(m, "t_ns")
+    _int(m, "group", -1, MAX_ID)
+    _vec(m, "p", 2)
+    _vec(m, "u", 2)
+
+
 def _validate_abstract(m: dict) -> None:
     _int(m, "group", 0, MAX_ID)
     _int(m, "seq")
@@ -259,6 +270,7 @@ def _validate_control(m: dict) -> None:
 
 _VALIDATORS = {
     "robot_state": _validate_robot_state,
+    "robot_state_brief": _validate_robot_state_brief,
     "abstract": _validate_abstract,
     "goal": _validate_goal,
     "members": _validate_members,
@@ -289,9 +301,10 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
         raise WireError(f"invalid ({exc.__class__.__name__})") from None
     if key is not None:
         parts = key.split("/")
-        if kind == "robot_state" and len(parts) >= 7 and parts[-3] == "cell":
+        state = kind.startswith("robot_state")
+        if state and len(parts) >= 7 and parts[-3] == "cell":
             parts = parts[:-3]
-        if kind == "robot_state" and parts[-2] != str(m["id"]):
+        if state and parts[-2] != str(m["id"]):
             raise WireError(f"id {m['id']} does not match key {key}")
         if kind in ("abstract", "goal", "members") and parts[-2] != str(m["group"]):
             raise WireError(f"group {m['group']} does not match key {key}")

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 def _launch(tmp_path, name: str, *extra: str, timeout: float = 240.0) -> tuple[int, dict]:
     out = tmp_path / f"{name}-{time.monotonic_ns()}.json"
     proc = subprocess.Popen(
-        swarm_cmd("launch", str(EXAMPLES / f"{name}.toml"), "--headless", "--json", str(out),
+        swarm_cmd("launch", str(EXAMPLES / f"{name}.toml"), "--headless", "--no-record", "--json", str(out),
                   "--port", str(free_port()), *extra),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -58,7 +58,7 @@ def test_twenty_robots_converge_without_collision(tmp_path):
 def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
     outs = [tmp_path / "a.json", tmp_path / "b.json"]
     procs = [subprocess.Popen(
-        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--json",
+        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record", "--json",
                   str(o), "--port", str(free_port()), "--seed", str(seed), "--duration", "60"),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         for o, seed in zip(outs, (1, 2), strict=True)]
@@ -78,7 +78,7 @@ def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
 
 def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
     proc = subprocess.Popen(
-        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless",
+        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record",
                   "--port", str(free_port()), "--duration", "120", "--json",
                   str(tmp_path / "s.json")),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -18,6 +18,7 @@ from helpers_proc import EXAMPLES, end_process, swarm_cmd, wait_until
 
 from launch.faults import FaultError, parse_fault_args
 from swarm.bus import Bus, free_port, wait_for_port
+from swarm.mcaplog import read_messages
 from swarm.wire import SCHEMA_VERSION, encode
 
 pytestmark = pytest.mark.reliability
@@ -26,7 +27,8 @@ pytestmark = pytest.mark.reliability
 def _run(tmp_path, *args: str, timeout: float = 240.0) -> tuple[int, dict]:
     out = tmp_path / f"run-{time.monotonic_ns()}.json"
     proc = subprocess.Popen(swarm_cmd("launch", *args, "--headless", "--json", str(out),
-                                      "--port", str(free_port())),
+                                      "--port", str(free_port()),
+                                      "--record", str(out.with_suffix(".mcap"))),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         rc = proc.wait(timeout)
@@ -69,6 +71,10 @@ def test_latency_loss_and_dropped_robots(tmp_path):
     # some messages were really lost, none crashed anything
     assert s["messages_lost"] > 0
     assert s["crashed"] == []
+    # every fault was published as an event and recorded
+    events = [m for _, kind, m, _, _ in read_messages(s["record"], kinds={"event"})
+              if m["kind"] == "drop"]
+    assert sorted(m["robot"] for m in events) == sorted(s["dropped"])
 
 
 def test_frozen_robot_lost_observer_and_hub_restart(tmp_path):
@@ -108,7 +114,8 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted(tmp_path):
     port = free_port()
     out = tmp_path / "s.json"
     proc = subprocess.Popen(
-        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--json",
+        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record",
+                  "--json",
                   str(out), "--port", str(port), "--duration", "60"),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sent = 0
