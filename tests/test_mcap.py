@@ -266,9 +266,12 @@ def test_missing_file_and_corrupt_chunk(tmp_path):
         read_raw(tmp_path / "nope.mcap")
     path = tmp_path / "a.mcap"
     write_log(path, sample_messages(ticks=200))
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
     data = bytearray(path.read_bytes())
-    mid = len(data) // 3
-    data[mid:mid + 64] = os.urandom(64)  # inside the zstd chunk, magic and footer intact
+    # the middle of the first chunk's compressed records; magic and footer intact
+    mid = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[mid:mid + 64] = np.random.default_rng(3).integers(0, 256, 64, dtype=np.uint8).tobytes()
     path.write_bytes(bytes(data))
     assert not is_truncated(path)
     with pytest.raises(LogError) as info:
