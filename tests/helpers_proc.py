@@ -70,3 +70,20 @@ def end_process(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
             proc.kill()
             proc.wait(5)
     kill_all([k for k in kids if pid_running(k)])
+
+
+def launch_summary(tmp_path: Path, *args: str, timeout: float = 240.0) -> tuple[int, dict]:
+    """Run ``swarm launch ARGS --headless`` on a free port; its exit status and summary."""
+    import json
+
+    from swarm.bus import free_port
+
+    out = tmp_path / f"launch-{time.monotonic_ns()}.json"
+    proc = subprocess.Popen(
+        swarm_cmd("launch", *args, "--headless", "--json", str(out), "--port", str(free_port())),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        rc = proc.wait(timeout)
+    finally:
+        end_process(proc)
+    return rc, json.loads(out.read_text())

@@ -6,27 +6,25 @@ import json
 import os
 import signal
 import subprocess
-import time
 
 import pytest
-from helpers_proc import EXAMPLES, children_of, end_process, pid_running, swarm_cmd, wait_until
+from helpers_proc import (
+    EXAMPLES,
+    children_of,
+    end_process,
+    launch_summary,
+    pid_running,
+    swarm_cmd,
+    wait_until,
+)
 
 from swarm.bus import free_port
 
 pytestmark = pytest.mark.slow
 
 
-def _launch(tmp_path, name: str, *extra: str, timeout: float = 240.0) -> tuple[int, dict]:
-    out = tmp_path / f"{name}-{time.monotonic_ns()}.json"
-    proc = subprocess.Popen(
-        swarm_cmd("launch", str(EXAMPLES / f"{name}.toml"), "--headless", "--no-record", "--json", str(out),
-                  "--port", str(free_port()), *extra),
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        rc = proc.wait(timeout)
-    finally:
-        end_process(proc)
-    return rc, json.loads(out.read_text())
+def _launch(tmp_path, name: str, *extra: str) -> tuple[int, dict]:
+    return launch_summary(tmp_path, str(EXAMPLES / f"{name}.toml"), "--no-record", *extra)
 
 
 def test_four_robots_converge_as_separate_processes(tmp_path):
@@ -58,8 +56,9 @@ def test_twenty_robots_converge_without_collision(tmp_path):
 def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
     outs = [tmp_path / "a.json", tmp_path / "b.json"]
     procs = [subprocess.Popen(
-        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record", "--json",
-                  str(o), "--port", str(free_port()), "--seed", str(seed), "--duration", "60"),
+        swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record",
+                  "--json", str(o), "--port", str(free_port()), "--seed", str(seed),
+                  "--duration", "60"),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         for o, seed in zip(outs, (1, 2), strict=True)]
     try:

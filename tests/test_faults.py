@@ -14,7 +14,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from helpers_proc import EXAMPLES, end_process, swarm_cmd, wait_until
+from helpers_proc import EXAMPLES, end_process, launch_summary, swarm_cmd, wait_until
 
 from launch.faults import FaultError, parse_fault_args
 from swarm.bus import Bus, free_port, wait_for_port
@@ -24,17 +24,9 @@ from swarm.wire import SCHEMA_VERSION, encode
 pytestmark = pytest.mark.reliability
 
 
-def _run(tmp_path, *args: str, timeout: float = 240.0) -> tuple[int, dict]:
-    out = tmp_path / f"run-{time.monotonic_ns()}.json"
-    proc = subprocess.Popen(swarm_cmd("launch", *args, "--headless", "--json", str(out),
-                                      "--port", str(free_port()),
-                                      "--record", str(out.with_suffix(".mcap"))),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        rc = proc.wait(timeout)
-    finally:
-        end_process(proc)
-    return rc, json.loads(out.read_text())
+def _run(tmp_path, *args: str) -> tuple[int, dict]:
+    # recorded: the fault events must be in the log
+    return launch_summary(tmp_path, *args, "--record", str(tmp_path / "run.mcap"))
 
 
 def test_parse_faults_and_refuse_bad_ones():
