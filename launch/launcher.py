@@ -342,7 +342,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 t_start_wait = time.monotonic()
                 failed = False
                 while not mon.started.is_set():
-                    inbox.drain(mon.on_message)
+                    inbox.drain(mon.on_message, budget_s=0.5)
                     if stop.wait(0.1):
                         reason = "interrupted"
                         failed = True
@@ -366,7 +366,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     if stop.wait(0.25):
                         reason = "interrupted"
                         break
-                    inbox.drain(mon.on_message)
+                    inbox.drain(mon.on_message, budget_s=0.5)
                     elapsed = time.monotonic() - t_run
                     with mon.lock:
                         done = mon.builder is not None and mon.builder.converged()
@@ -396,7 +396,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             finally:
                 if live is not None:
                     live.stop()
-            inbox.drain(mon.on_message)  # what arrived since the last look
+            inbox.drain(mon.on_message, budget_s=2.0)  # what arrived since the last look
             with mon.lock:
                 builder = mon.builder
                 summary = builder.summary() if builder is not None else {

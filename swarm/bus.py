@@ -308,11 +308,17 @@ class Drained:
     def __init__(self, bus: Bus, sub: Any, kind: str | None) -> None:
         self.bus, self.sub, self.kind = bus, sub, kind  # kind None: from each key
 
-    def drain(self, callback: Callable[[str, dict, int], None], limit: int = 100000) -> int:
-        """Decode, validate and hand over every queued sample; returns how many."""
+    def drain(self, callback: Callable[[str, dict, int], None], limit: int = 100000,
+              budget_s: float | None = None) -> int:
+        """Decode, validate and hand over the queued samples; returns how many.
+
+        Stops after ``limit`` samples or ``budget_s`` seconds, so that a caller that
+        cannot keep up still gets its loop back (the ring then drops the oldest).
+        """
         now_ns = time.time_ns()
+        end = None if budget_s is None else time.monotonic() + budget_s
         n = 0
-        while n < limit:
+        while n < limit and (end is None or (n & 63) or time.monotonic() < end):
             try:
                 sample = self.sub.try_recv()
             except Exception:  # the subscriber is gone (session closing)
