@@ -241,7 +241,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             return
         table.update(m["id"], m["p"], m["u"], m["t_ns"])
         if m["id"] != cfg.rid and len(latest.lat_neighbour_ms) < 10000:
-            latest.lat_neighbour_ms.append((recv_ns - m["t_ns"]) * 1e-6)
+            latest.lat_neighbour_ms.append(max(0.0, (recv_ns - m["t_ns"]) * 1e-6))
 
     def on_abstract(key: str, m: dict, recv_ns: int) -> None:
         g = m["group"]
@@ -249,7 +249,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         if old is None or m["t_ns"] > old[2]:
             latest.abstract[g] = (np.asarray(m["x"], dtype=float), m["n"], m["t_ns"])
         if len(latest.lat_abstract_ms) < 10000:
-            latest.lat_abstract_ms.append((recv_ns - m["t_ns"]) * 1e-6)
+            latest.lat_abstract_ms.append(max(0.0, (recv_ns - m["t_ns"]) * 1e-6))
 
     def on_goal(key: str, m: dict, recv_ns: int) -> None:
         old = latest.goal.get(m["group"])

@@ -412,6 +412,10 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 summary["processes"] = len(mon.pids)  # agent processes seen publishing
                 summary["messages_invalid"] = int(sum(mon.agent_invalid.values())) + \
                     int(sum(mon.component_invalid.values())) + bus.invalid.total
+                summary["messages_invalid_by"] = {
+                    "agents": int(sum(mon.agent_invalid.values())),
+                    **{k: int(v) for k, v in mon.component_invalid.items()},
+                    "launcher": bus.invalid.total, "launcher_last": bus.invalid.last_error}
                 summary["messages_lost"] = int(sum(mon.lost.values()))
                 summary["faults"] = opts.faults.describe()
                 summary["dropped"] = opts.faults.dropped_ids

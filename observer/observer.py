@@ -45,7 +45,7 @@ def run_observer(
             if old is None or m["t_ns"] > old[2]:
                 states[rid] = (m["p"], m["group"], m["t_ns"])
             if len(lat_in) < 100000:
-                lat_in.append((recv_ns - m["t_ns"]) * 1e-6)
+                lat_in.append(max(0.0, (recv_ns - m["t_ns"]) * 1e-6))
 
     def on_alive(ident: str, up: bool) -> None:
         if not ident.isdigit():

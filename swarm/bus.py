@@ -315,7 +315,6 @@ class Drained:
         Stops after ``limit`` samples or ``budget_s`` seconds, so that a caller that
         cannot keep up still gets its loop back (the ring then drops the oldest).
         """
-        now_ns = time.time_ns()
         end = None if budget_s is None else time.monotonic() + budget_s
         n = 0
         while n < limit and (end is None or (n & 63) or time.monotonic() < end):
@@ -336,7 +335,7 @@ class Drained:
                 self.bus.invalid.drop(kind or "unknown", err)
                 continue
             self.bus.received += 1
-            callback(key, msg, now_ns)
+            callback(key, msg, time.time_ns())
         return n
 
 
