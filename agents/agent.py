@@ -379,9 +379,11 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                     control.watchdog_s, 2.0):
                 res = stop_tick("watchdog")
             else:
+                # the rows must cover the time until the next tick: a loop that runs late
+                # (an overloaded machine) drives its last command for longer than a period
                 nb = table.snapshot(now_ns, cfg.stale_s)
                 res = control_tick(pose[0], ab[0], ab[1], gl[0], gl[1], nb, robot, control,
-                                   qp, period, cfg.walls)
+                                   qp, max(period, dt_actual), cfg.walls)
             cmd = (res.v, res.omega)
             seq += 1
             q = reference_point(pose[0], robot.offset_m)

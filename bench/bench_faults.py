@@ -37,8 +37,10 @@ def run(scenario: str, fault: list[str], seed: int, robots: int) -> dict:
         cmd = [sys.executable, "-m", "launch.cli", "launch", scenario, "--headless", "--seed",
                str(seed), "--json", str(out), "--duration", "120", *args]
         t0 = time.monotonic()
-        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=400,
-                       cwd=ROOT)
+        proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              timeout=400, cwd=ROOT, text=True)
+        if not out.exists():  # the launch itself failed: say so, keep the table going
+            return {"failed": f"rc {proc.returncode}: {proc.stderr.strip()[-120:]}"}
         s = json.loads(out.read_text())
         s["_wall"] = time.monotonic() - t0
         return s
@@ -62,6 +64,10 @@ def main() -> None:
                 continue  # dropping a quarter of 4 robots leaves too few for the abstraction
             for seed in args.seeds:
                 s = run(sc, FAULTS[name], seed, robots)
+                if "failed" in s:
+                    print(f"{sc:16} {name:28} {seed:>4} launch failed: {s['failed']}")
+                    bad += 1
+                    continue
                 det = max(s["drop_detected_s"].values()) if s.get("drop_detected_s") else None
                 t = s["time_to_converge_s"]
                 print(f"{sc:16} {name:28} {seed:>4} {'yes' if s['converged'] else 'NO':>5} "
