@@ -83,8 +83,8 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
 
     s = run_launch(opts, console=Console(file=open(os.devnull, "w")))  # noqa: SIM115
     span = max(1e-9, samples["t1"] - samples["t0"])
-    cpu = [(samples["cpu1"][p] - samples["cpu0"][p]) / span
-           for p in samples["cpu0"] if samples["cpu1"] and p in samples["cpu1"]]
+    c0, c1 = samples["cpu0"] or {}, samples["cpu1"] or {}  # empty if the run ended early
+    cpu = [(c1[p] - c0[p]) / span for p in c0 if p in c1]
     s["cpu_per_agent"] = float(np.median(cpu)) if cpu else float("nan")
     s["cpu_agents_total"] = float(np.sum(cpu)) if cpu else float("nan")
     s["rss_mb"] = samples["rss"]
