@@ -23,7 +23,7 @@ import numpy as np
 
 from launch.faults import FaultPlan, TimedFault
 from swarm.abstraction import abstract_error
-from swarm.bus import Bus, free_port, wait_for_port
+from swarm.bus import Bus, free_port, install_stop_handlers, wait_for_port
 from swarm.scenario import Scenario
 from swarm.summary import SummaryBuilder
 from swarm.tick import obstacle_edges
@@ -320,10 +320,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     sc = opts.scenario
     console = console or Console(stderr=True)
     stop = threading.Event()
-    prev = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            prev[sig] = signal.signal(sig, lambda *_: stop.set())
+    restore_signals = install_stop_handlers(stop)
     launcher = Launcher(opts)
     mon = _Monitor(sc)
     reason = "duration"
@@ -425,8 +422,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                                               sorted(mon.drop_detected_s.items())}
     finally:
         launcher.stop_all()
-        for sig, h in prev.items():
-            signal.signal(sig, h)
+        restore_signals()
     summary["agents_started"] = len(set(launcher.agent_pids()))
     crashed = [f"{c.role}-{c.ident}" for c in launcher.children
                if c.proc is not None and not c.killed_on_purpose

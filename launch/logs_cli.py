@@ -10,7 +10,6 @@ import argparse
 import contextlib
 import functools
 import json
-import signal
 import subprocess
 import sys
 import threading
@@ -18,6 +17,7 @@ import time
 from pathlib import Path
 
 from launch.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, UsageError, _positive_float, write_json
+from swarm.bus import install_stop_handlers
 
 __all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cmd_recover",
            "cmd_export", "default_recovered_path"]
@@ -49,20 +49,6 @@ def default_recovered_path(path: str) -> str:
     p = Path(path)
     stem = p.name[:-5] if p.name.endswith(".mcap") else p.name
     return str(p.with_name(f"{stem}.recovered.mcap"))
-
-
-def _stop_event() -> tuple[threading.Event, dict]:
-    stop = threading.Event()
-    prev = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            prev[sig] = signal.signal(sig, lambda *_: stop.set())
-    return stop, prev
-
-
-def _restore(prev: dict) -> None:
-    for sig, h in prev.items():
-        signal.signal(sig, h)
 
 
 # --- record ----------------------------------------------------------------------------
@@ -231,7 +217,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         topics = [new + t[len(old):] if t.startswith(old + "/") else t for t in topics]
     order = raw.order()
     hub = None
-    stop, prev = _stop_event()
+    stop = threading.Event()
+    restore_signals = install_stop_handlers(stop)
     counts: Counter[str] = Counter()
     sent = 0
     wall0 = time.monotonic()
@@ -313,7 +300,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             except subprocess.TimeoutExpired:
                 hub.kill()
                 hub.wait(timeout=5)
-        _restore(prev)
+        restore_signals()
     from launch.report import print_summary
 
     span = (int(raw.log_time.max()) - int(raw.log_time.min())) * 1e-9

@@ -12,14 +12,13 @@ still queued and finishes the file with its summary and index.
 from __future__ import annotations
 
 import os
-import signal
 import threading
 import time
 from collections import deque
 
 import msgpack
 
-from swarm.bus import Bus
+from swarm.bus import Bus, install_stop_handlers
 from swarm.mcaplog import McapRecorder
 
 __all__ = ["run_recorder", "publish_time_of", "open_bus"]
@@ -78,10 +77,7 @@ def run_recorder(
         counts payloads stored with their receive time as publish time.
     """
     stop = stop or threading.Event()
-    prev = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            prev[sig] = signal.signal(sig, lambda *_: stop.set())
+    restore_signals = install_stop_handlers(stop)
     queue: deque[tuple[str, bytes, int]] = deque()
     append = queue.append
     stats = {"messages": 0, "no_t_ns": 0, "flushes": 0, "max_backlog": 0, "path": str(path)}
@@ -129,8 +125,7 @@ def run_recorder(
         finally:
             bus.close()
     finally:
-        for sig, h in prev.items():
-            signal.signal(sig, h)
+        restore_signals()
     return stats
 
 
