@@ -80,7 +80,7 @@ class SummaryBuilder:
         self.ticks: dict[int, int] = {}
         self.first_t: dict[int, int] = {}
         self.last_t: dict[int, int] = {}
-        self.periods: list[float] = []
+        self.timed_ticks = 0  # ticks with a measured period (dt_s > 0)
         self.on_time = 0  # ticks within 10 % of their period
         self.age_abstract: list[float] = []
         self.age_neighbour: list[float] = []
@@ -145,7 +145,7 @@ class SummaryBuilder:
         self.first_t.setdefault(rid, t_ns)
         self.last_t[rid] = t_ns
         if m["dt_s"] > 0:
-            self.periods.append(m["dt_s"])
+            self.timed_ticks += 1
             self.on_time += abs(m["dt_s"] - m["period_s"]) <= 0.1 * m["period_s"]
         mode = m["mode"]
         if mode == "watchdog":
@@ -294,8 +294,8 @@ class SummaryBuilder:
             "achieved_rate_hz": None if not rates else {
                 "min": round(min(rates), 2), "median": round(float(np.median(rates)), 2),
                 "max": round(max(rates), 2)},
-            "ticks_on_time": None if not self.periods else round(
-                self.on_time / len(self.periods), 4),
+            "ticks_on_time": None if not self.timed_ticks else round(
+                self.on_time / self.timed_ticks, 4),
             "latency_ms": {"abstract": stats(self.age_abstract, 1e3),
                            "neighbour": stats(self.age_neighbour, 1e3)},
             "splits": len(self.splits),
