@@ -13,6 +13,7 @@ from __future__ import annotations
 import heapq
 import math
 import os
+import statistics
 import threading
 import time
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ import numpy as np
 
 from swarm.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.bus import Bus, stop_on_signals
-from swarm.drive import integrate_unicycle, reference_point
+from swarm.drive import reference_point_of, unicycle_step
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import SafetyQP
 from swarm.tick import Neighbours, control_tick, stop_tick
@@ -224,7 +225,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
     latest = _Latest()
     group = cfg.group
     qp = SafetyQP(control.max_neighbours)
-    pose = np.array([cfg.pose], dtype=float)
+    pose = tuple(float(v) for v in cfg.pose)  # (x, y, psi) of the axle
     cmd = (0.0, 0.0)
     seq = 0
     missed = 0
@@ -278,7 +279,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                                               cfg.rid)]
                 member_t[0] = m["t_ns"]
 
-    own_p = [np.zeros(2)]
+    own_p = [(0.0, 0.0)]
 
     def on_bid(req: dict) -> dict | None:
         """One auction round (DESIGN.md section 7): bid for the best slot, or hold."""
@@ -298,7 +299,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                 not (np.isfinite(centres).all() and np.isfinite(prices).all() and eps > 0) or \
                 slot_group.min(initial=0) < 0 or slot_group.max(initial=0) >= len(centres):
             raise ValueError("malformed auction round")
-        benefit = split_benefit(own_p[0][None, :], centres)[0]
+        benefit = split_benefit(np.array([own_p[0]]), centres)[0]
         slot, price = bid(slot_values(benefit, slot_group), prices, eps)
         rep["slot"], rep["bid"] = int(slot), float(price)
         return rep
@@ -327,7 +328,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                 table.prune_outside(inside_block)
                 return c
 
-            my_cell = rescope(reference_point(pose[0], robot.offset_m))
+            my_cell = rescope(reference_point_of(pose, robot.offset_m))
         else:
             cell_subs[(0, 0)] = bus.subscribe_drained(keys.robot_states(prefix),
                                                       "robot_state_brief")
@@ -363,8 +364,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                 next_tick += skipped * period
             next_tick += period
             if last_tick_mono is not None:
-                pose = integrate_unicycle(pose, np.array([cmd[0]]), np.array([cmd[1]]),
-                                          now - last_tick_mono)
+                pose = unicycle_step(*pose, cmd[0], cmd[1], now - last_tick_mono)
             dt_actual = 0.0 if last_tick_mono is None else now - last_tick_mono
             last_tick_mono = now
             now_ns = time.time_ns()
@@ -382,17 +382,17 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                 # the rows must cover the time until the next tick: a loop that runs late
                 # (an overloaded machine) drives its last command for longer than a period
                 nb = table.snapshot(now_ns, cfg.stale_s)
-                res = control_tick(pose[0], ab[0], ab[1], gl[0], gl[1], nb, robot, control,
+                res = control_tick(pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
                                    qp, max(period, dt_actual), cfg.walls)
             cmd = (res.v, res.omega)
             seq += 1
-            q = reference_point(pose[0], robot.offset_m)
+            q = reference_point_of(pose, robot.offset_m)
             own_p[0] = q
-            msg = robot_state_msg(cfg.rid, seq, now_ns, group, pose[0], q, res, period,
+            msg = robot_state_msg(cfg.rid, seq, now_ns, group, pose, q, res, period,
                                   dt_actual, age_abs, res.neighbour_age_s)
             la, ln = latest.lat_abstract_ms, latest.lat_neighbour_ms
-            msg["lat_abstract_ms"] = float(np.median(la)) if la else -1.0
-            msg["lat_neighbour_ms"] = float(np.median(ln)) if ln else -1.0
+            msg["lat_abstract_ms"] = float(statistics.median(la)) if la else -1.0
+            msg["lat_neighbour_ms"] = float(statistics.median(ln)) if ln else -1.0
             latest.lat_abstract_ms = []
             latest.lat_neighbour_ms = []
             msg["missed"] = missed
@@ -410,5 +410,5 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             outbox.send(state_key, msg)
         outbox.close()
         return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,
-                "pose": [float(v) for v in pose[0]]}
+                "pose": list(pose)}
 

@@ -7,6 +7,7 @@ fewer than 3) and publishes it.  It is the only source of the abstract state.
 
 from __future__ import annotations
 
+import statistics
 import threading
 import time
 
@@ -78,7 +79,7 @@ def run_observer(
                     if rid not in alive or g < 0 or (now_ns - t_ns) * 1e-9 > stale_s:
                         continue
                     groups.setdefault(g, []).append((rid, p))
-                lat = float(np.median(lat_in)) if lat_in else -1.0
+                lat = float(statistics.median(lat_in)) if lat_in else -1.0
                 lat_in.clear()
             for g, members in sorted(groups.items()):
                 if len(members) < 3:

@@ -19,6 +19,8 @@ __all__ = [
     "min_energy_velocity_body",
     "min_energy_velocities",
     "convergence_rows",
+    "nu_star_matrix",
+    "convergence_matrix",
     "lyapunov",
     "S_FLOOR",
 ]
@@ -41,12 +43,28 @@ def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.nd
         (5,) zeta = (xi1, xi2, xi3, sigma1, sigma2).  Inside the guard band near
         s1 = s2 the rotation component xi3 is zero (MATH.md section 1, item 3).
     """
-    w = np.asarray(gains, dtype=float) @ abstract_error(x_des, x)
+    w = (np.asarray(gains, dtype=float) @ abstract_error(x_des, x)).tolist()
     c, s = math.cos(x[2]), math.sin(x[2])
-    zeta = np.array([c * w[0] + s * w[1], -s * w[0] + c * w[1], w[2], w[3], w[4]])
-    if in_guard_band(float(x[3]), float(x[4])):
-        zeta[2] = 0.0
-    return zeta
+    xi3 = 0.0 if in_guard_band(float(x[3]), float(x[4])) else w[2]
+    return np.array([c * w[0] + s * w[1], -s * w[0] + c * w[1], xi3, w[3], w[4]])
+
+
+def nu_star_matrix(x: np.ndarray, zeta: np.ndarray) -> tuple[float, float, float]:
+    """The symmetric matrix A of nu_i* = xi12 + A p_i (MATH.md section 3, eq. (8)).
+
+    A = [[sigma1 / (2 s1), c1 xi3], [c1 xi3, sigma2 / (2 s2)]], c1 = (s1 - s2)/(s1 + s2).
+
+    Args:
+        x: (5,) abstract state of the group (gives s1, s2).
+        zeta: (5,) commanded body-frame abstract velocity.
+
+    Returns:
+        (A11, A12, A22) as floats: the one place the law's coefficients are formed, for
+        the vectorised :func:`min_energy_velocity_body` and the per-robot tick alike.
+    """
+    s1, s2 = max(float(x[3]), S_FLOOR), max(float(x[4]), S_FLOOR)
+    r = (s1 - s2) / (s1 + s2) * float(zeta[2])  # c1 xi3: the shear of the rotation part
+    return float(zeta[3]) / (2 * s1), r, float(zeta[4]) / (2 * s2)
 
 
 def min_energy_velocity_body(p: np.ndarray, x: np.ndarray, zeta: np.ndarray) -> np.ndarray:
@@ -63,12 +81,32 @@ def min_energy_velocity_body(p: np.ndarray, x: np.ndarray, zeta: np.ndarray) -> 
     Returns:
         (M, 2) nu_i*.
     """
-    s1, s2 = max(float(x[3]), S_FLOOR), max(float(x[4]), S_FLOOR)
-    r = (s1 - s2) / (s1 + s2) * float(zeta[2])  # c1 xi3: the shear of the rotation part
-    # nu_i* = xi12 + A p_i with the symmetric A = [[sigma1/(2 s1), c1 xi3],
-    # [c1 xi3, sigma2/(2 s2)]]: one small matrix product for all robots
-    a = np.array([[float(zeta[3]) / (2 * s1), r], [r, float(zeta[4]) / (2 * s2)]])
-    return p @ a + zeta[:2]
+    a11, a12, a22 = nu_star_matrix(x, zeta)
+    # one small matrix product for all robots (A is symmetric)
+    return p @ np.array([[a11, a12], [a12, a22]]) + zeta[:2]
+
+
+def convergence_matrix(x: np.ndarray, zeta: np.ndarray, n: int
+                       ) -> tuple[float, float, float, float, float]:
+    """The terms of a_i = b + B p_i (MATH.md section 5, (14)).
+
+    B = kappa [[2 sigma1, xi3/(s1-s2)], [xi3/(s1-s2), 2 sigma2]], kappa = 1/(N-1), and
+    b = xi12 / N.  Inside the guard band zeta[2] is already 0, so the 1/(s1-s2) term
+    vanishes.
+
+    Args:
+        x: (5,) abstract state of the group.
+        zeta: (5,) commanded body-frame abstract velocity.
+        n: number of robots N in the group.
+
+    Returns:
+        (B11, B12, B22, b1, b2) as floats (see :func:`nu_star_matrix`).
+    """
+    kappa = 1.0 / (n - 1)
+    xi3 = float(zeta[2])
+    r = kappa * xi3 / (float(x[3]) - float(x[4])) if xi3 != 0.0 else 0.0
+    return (2 * kappa * float(zeta[3]), r, 2 * kappa * float(zeta[4]),
+            float(zeta[0]) / n, float(zeta[1]) / n)
 
 
 def convergence_rows(p: np.ndarray, x: np.ndarray, zeta: np.ndarray, n: int) -> np.ndarray:
@@ -90,13 +128,8 @@ def convergence_rows(p: np.ndarray, x: np.ndarray, zeta: np.ndarray, n: int) -> 
     Returns:
         (M, 2) rows a_i (body frame).  The inertial row is R(theta) a_i.
     """
-    kappa = 1.0 / (n - 1)
-    gap = float(x[3]) - float(x[4])
-    r = kappa * float(zeta[2]) / gap if zeta[2] != 0.0 else 0.0
-    # a_i = xi12/N + B p_i with the symmetric B = kappa [[2 sigma1, xi3/(s1-s2)],
-    # [xi3/(s1-s2), 2 sigma2]]
-    b = np.array([[2 * kappa * float(zeta[3]), r], [r, 2 * kappa * float(zeta[4])]])
-    return p @ b + zeta[:2] / n
+    b11, b12, b22, b1, b2 = convergence_matrix(x, zeta, n)
+    return p @ np.array([[b11, b12], [b12, b22]]) + np.array([b1, b2])
 
 
 def _to_inertial(v: np.ndarray, theta: float) -> np.ndarray:

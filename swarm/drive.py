@@ -19,6 +19,8 @@ __all__ = [
     "speed_set",
     "saturate",
     "integrate_unicycle",
+    "unicycle_step",
+    "reference_point_of",
 ]
 
 
@@ -105,3 +107,25 @@ def integrate_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: f
     out[:, 1] = pose[:, 1] + chord * np.sin(mid)
     out[:, 2] = psi1
     return out
+
+
+def unicycle_step(x: float, y: float, psi: float, v: float, omega: float, dt: float
+                  ) -> tuple[float, float, float]:
+    """:func:`integrate_unicycle` for one robot on floats (an agent's body, every tick).
+
+    The same exact arc, written for one pose: numpy's per-call overhead on a (1, 3)
+    array costs an agent more than the arithmetic.
+
+    Returns:
+        (x, y, psi) after dt (psi not wrapped).
+    """
+    dpsi = omega * dt
+    half = 0.5 * dpsi
+    chord = v * dt if abs(dpsi) < 1e-9 else 2.0 * v / omega * math.sin(half)
+    mid = psi + half
+    return x + chord * math.cos(mid), y + chord * math.sin(mid), psi + dpsi
+
+
+def reference_point_of(pose, offset: float) -> tuple[float, float]:
+    """:func:`reference_point` of one pose (x, y, psi), on floats."""
+    return pose[0] + offset * math.cos(pose[2]), pose[1] + offset * math.sin(pose[2])

@@ -136,9 +136,10 @@ class SafetyQP:
         if safety_normals.shape != (m, 2) or safety_bounds.shape != (m,):
             raise ValueError("safety rows must be (M, 2) with bounds (M,)")
         # piqp's update() does not check sizes and solves a wrong problem on a bad shape
-        if np.shape(u_star) != (2,) or (a is not None and np.shape(a) != (2,)) or \
-                np.shape(box_rows) != (2, 2) or np.shape(box_half) != (2,):
+        if len(u_star) != 2 or (a is not None and len(a) != 2) or \
+                np.shape(box_rows) != (2, 2) or len(box_half) != 2:
             raise ValueError("u_star and a must be (2,), box_rows (2, 2), box_half (2,)")
+        u0, u1 = float(u_star[0]), float(u_star[1])
         if m > self.max_rows:
             m = self.max_rows
         G, hl, hu = self._G, self._hl, self._hu
@@ -146,20 +147,18 @@ class SafetyQP:
         # multipliers of the rows stay O(1) however far the goal is and the exact-penalty
         # weights above them hold: a slack is then used only when the hard problem is
         # infeasible.
-        sigma = max(1.0, math.hypot(u_star[0], u_star[1]))
+        sigma = max(1.0, math.hypot(u0, u1))
         update_p = sigma != self._sigma
         if update_p:
             self._sigma = sigma
             self._P[0, 0] = self._P[1, 1] = 2.0 / sigma
-        self._c[0] = -2.0 * u_star[0] / sigma
-        self._c[1] = -2.0 * u_star[1] / sigma
-        if a is not None:
-            na = math.hypot(a[0], a[1])
-        else:
-            na = 0.0
+        self._c[0] = -2.0 * u0 / sigma
+        self._c[1] = -2.0 * u1 / sigma
+        a0, a1 = (0.0, 0.0) if a is None else (float(a[0]), float(a[1]))
+        na = math.hypot(a0, a1)
         if na > 1e-12:
-            G[0, 0] = a[0] / na
-            G[0, 1] = a[1] / na
+            G[0, 0] = a0 / na
+            G[0, 1] = a1 / na
             hl[0] = 0.0
         else:
             G[0, 0] = G[0, 1] = 0.0

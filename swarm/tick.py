@@ -13,11 +13,12 @@ activation radius (section 6, note (b)), the QP with the exact speed set U
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.control import commanded_zeta, convergence_rows, min_energy_velocity_body
+from swarm.control import commanded_zeta, convergence_matrix, nu_star_matrix
 from swarm.drive import drive_to_velocity, saturate, speed_set, velocity_to_drive
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import QPReport, SafetyQP
@@ -99,7 +100,7 @@ def safety_rows(
     if neighbours.ids.shape[0] == 0:
         return _NO_ROWS
     # effective extrapolation time: the capped age for moving robots, 0 for static bodies
-    w = np.clip(neighbours.ages, 0.0, control.max_extrapolation_s)
+    w = np.minimum(np.maximum(neighbours.ages, 0.0), control.max_extrapolation_s)
     w[neighbours.static] = 0.0
     d = q - (neighbours.positions + neighbours.velocities * w[:, None])
     dist = np.hypot(d[:, 0], d[:, 1])
@@ -191,34 +192,42 @@ def control_tick(
     Returns:
         The TickResult; ``v``/``omega`` are within the speed limits.
     """
-    psi = float(pose[2])
+    # The per-robot path works on floats: numpy's call overhead on 2-vectors is most of a
+    # tick's cost, and a robot wakes with cold caches every period.  The law's
+    # coefficients come from the same functions as the vectorised forms.
+    x0, y0, psi = float(pose[0]), float(pose[1]), float(pose[2])
+    l_off = robot.offset_m
     cpsi, spsi = math.cos(psi), math.sin(psi)
-    q = np.array([pose[0] + robot.offset_m * cpsi, pose[1] + robot.offset_m * spsi])
-    theta = float(abstract[2])
+    qx, qy = x0 + l_off * cpsi, y0 + l_off * spsi
+    mu1, mu2, theta = float(abstract[0]), float(abstract[1]), float(abstract[2])
     c, s = math.cos(theta), math.sin(theta)
     zeta = commanded_zeta(abstract, goal, gains)
-    d = q - abstract[:2]
-    p = np.array([[c * d[0] + s * d[1], -s * d[0] + c * d[1]]])
-    nu_star = min_energy_velocity_body(p, abstract, zeta)[0]
-    a_body = convergence_rows(p, abstract, zeta, n_group)[0]
-    u_star = np.array([c * nu_star[0] - s * nu_star[1], s * nu_star[0] + c * nu_star[1]])
-    a_in = np.array([c * a_body[0] - s * a_body[1], s * a_body[0] + c * a_body[1]])
-    normals, bounds, sel = safety_rows(q, neighbours, robot, control, dt)
+    dx, dy = qx - mu1, qy - mu2
+    px, py = c * dx + s * dy, -s * dx + c * dy  # body coordinates p_i
+    a11, a12, a22 = nu_star_matrix(abstract, zeta)
+    z0, z1 = float(zeta[0]), float(zeta[1])
+    nsx, nsy = z0 + a11 * px + a12 * py, z1 + a12 * px + a22 * py
+    b11, b12, b22, b1, b2 = convergence_matrix(abstract, zeta, n_group)
+    abx, aby = b1 + b11 * px + b12 * py, b2 + b12 * px + b22 * py
+    usx, usy = c * nsx - s * nsy, s * nsx + c * nsy  # to the inertial frame
+    aix, aiy = c * abx - s * aby, s * abx + c * aby
+    normals, bounds, sel = safety_rows(np.array([qx, qy]), neighbours, robot, control, dt)
     n_rows = normals.shape[0]
     if walls is not None and walls.shape[0]:
-        wn, wb = wall_rows(q, walls, robot, control, dt)
+        wn, wb = wall_rows(np.array([qx, qy]), walls, robot, control, dt)
         if wn.shape[0]:  # walls first: they are never dropped for lack of rows
             normals, bounds = np.vstack((wn, normals)), np.concatenate((wb, bounds))
-    box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, robot.offset_m)
-    u_qp, report = qp.solve(u_star, a_in, normals, bounds, box_rows, box_half)
-    v, omega = velocity_to_drive(u_qp, psi, robot.offset_m)
-    v, omega = saturate(v, omega, robot.v_max_mps, robot.omega_max_radps)
-    u = drive_to_velocity(v, omega, psi, robot.offset_m)
-    nu = np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
+    box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, l_off)
+    u_qp, report = qp.solve((usx, usy), (aix, aiy), normals, bounds, box_rows, box_half)
+    v, omega = velocity_to_drive(u_qp, psi, l_off)
+    v, omega = saturate(float(v), float(omega), robot.v_max_mps, robot.omega_max_radps)
+    u = drive_to_velocity(v, omega, psi, l_off)
+    ux, uy = float(u[0]), float(u[1])
     return TickResult(
-        v, omega, u, u_star, nu, nu_star, report, n_rows,
+        v, omega, u, np.array([usx, usy]),
+        np.array([c * ux + s * uy, -s * ux + c * uy]), np.array([nsx, nsy]), report, n_rows,
         _live_age(neighbours, sel),
-        float(a_in @ u), bool(a_in @ u_star < 0.0),
+        aix * ux + aiy * uy, bool(aix * usx + aiy * usy < 0.0),
         "run" if report.status != "fallback" else "fallback",
     )
 
@@ -228,15 +237,8 @@ def _live_age(neighbours: Neighbours, sel: np.ndarray) -> float:
     that matters."""
     if sel.size == 0:
         return -1.0
-    a = neighbours.ages[sel][~neighbours.static[sel]]
-    return _median(a) if a.size else -1.0
-
-
-def _median(a: np.ndarray) -> float:
-    """Median of a short array (np.median costs ~50 us of overhead per call)."""
-    b = np.sort(a)
-    k = b.shape[0]
-    return float(b[k // 2]) if k % 2 else 0.5 * float(b[k // 2 - 1] + b[k // 2])
+    ages = neighbours.ages[sel][~neighbours.static[sel]].tolist()
+    return float(statistics.median(ages)) if ages else -1.0
 
 
 _STOP_REPORT = QPReport("solved", True, False, False, 0, False, 0.0, 0.0, 0)

@@ -13,8 +13,10 @@ from swarm.drive import (
     drive_to_velocity,
     integrate_unicycle,
     reference_point,
+    reference_point_of,
     saturate,
     speed_set,
+    unicycle_step,
     velocity_to_drive,
 )
 
@@ -79,6 +81,21 @@ def test_integrate_unicycle_matches_a_fine_euler_integration():
         ref = _euler(pose, v, w, dt, 20000)
         # Euler's global error is O(h): about v w dt^2 / (2 steps) here
         assert np.abs(exact - ref).max() <= 1e-4 * max(1.0, dt * dt)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_angle, _speed, st.one_of(st.just(0.0), st.floats(-1e-11, 1e-11), _speed),
+       st.floats(0.0, 2.0))
+def test_unicycle_step_is_integrate_unicycle_for_one_robot(psi, v, w, dt):
+    pose = np.array([[0.3, -1.2, psi]])
+    ref = integrate_unicycle(pose, np.array([v]), np.array([w]), dt)[0]
+    assert np.allclose(unicycle_step(0.3, -1.2, psi, v, w, dt), ref, atol=1e-12, rtol=1e-12)
+
+
+def test_reference_point_of_one_pose_matches_the_vectorised_form():
+    poses = np.random.default_rng(3).uniform(-3, 3, (20, 3))
+    for pose, ref in zip(poses, reference_point(poses, 0.15), strict=True):
+        assert np.allclose(reference_point_of(tuple(pose), 0.15), ref, atol=1e-14)
 
 
 def test_integrate_unicycle_straight_and_composable():
