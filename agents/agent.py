@@ -26,7 +26,7 @@ from swarm.drive import reference_point_of, unicycle_step
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import SafetyQP
 from swarm.tick import Neighbours, control_tick, stop_tick
-from swarm.wire import keys, robot_state_msg
+from swarm.wire import encode_brief, keys, robot_state_msg
 
 __all__ = ["AgentConfig", "run_agent", "NeighbourTable"]
 
@@ -77,7 +77,7 @@ class Outbox:
         self.latency_s, self.jitter_s, self.loss = latency_s, jitter_s, loss
         self.rng = rng
         self.lost = 0
-        self._heap: list[tuple[float, int, str, dict]] = []
+        self._heap: list[tuple[float, int, str, dict, bytes | None]] = []
         self._n = 0
         self._cond = threading.Condition()
         self._closed = False
@@ -86,18 +86,19 @@ class Outbox:
             self._thread = threading.Thread(target=self._run, name="outbox", daemon=True)
             self._thread.start()
 
-    def send(self, key: str, msg: dict) -> None:
+    def send(self, key: str, msg: dict, attachment: bytes | None = None) -> None:
         if self.loss > 0 and self.rng.random() < self.loss:
             self.lost += 1
             return
         if self._thread is None:
-            self.bus.put(key, msg)
+            self.bus.put(key, msg, attachment)
             return
         delay = self.latency_s + (self.rng.uniform(-self.jitter_s, self.jitter_s)
                                   if self.jitter_s > 0 else 0.0)
         with self._cond:
             self._n += 1
-            heapq.heappush(self._heap, (time.monotonic() + max(0.0, delay), self._n, key, msg))
+            heapq.heappush(self._heap, (time.monotonic() + max(0.0, delay), self._n, key, msg,
+                                        attachment))
             self._cond.notify()
 
     def _run(self) -> None:
@@ -109,8 +110,8 @@ class Outbox:
                     self._cond.wait(timeout)
                 if self._closed:
                     return
-                _, _, key, msg = heapq.heappop(self._heap)
-            self.bus.put(key, msg)
+                _, _, key, msg, attachment = heapq.heappop(self._heap)
+            self.bus.put(key, msg, attachment)
 
     def close(self) -> None:
         with self._cond:
@@ -399,15 +400,16 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             msg["pid"] = pid
             msg["invalid"] = bus.invalid.total
             msg["lost"] = outbox.lost
+            brief = encode_brief(cfg.rid, group, now_ns, q, res.u)  # what neighbours read
             if cfg.scope == "cells":
                 c = cell_of(q, cfg.cell_m)
                 if c != my_cell:
                     # tell the robots of the old cell where we went (they drop us), then
                     # publish in the new one and listen around it
-                    outbox.send(state_key, msg)
+                    outbox.send(state_key, msg, brief)
                     my_cell = rescope(q)
                     state_key = keys.robot_state(prefix, cfg.rid, my_cell)
-            outbox.send(state_key, msg)
+            outbox.send(state_key, msg, brief)
         outbox.close()
         return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,
                 "pose": list(pose)}

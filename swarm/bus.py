@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import socket
 import threading
 import time
@@ -21,9 +22,15 @@ from typing import Any
 
 import zenoh
 
-from swarm.wire import DecodeCounter, WireError, decode, encode, kind_of_key
+from swarm.wire import DecodeCounter, WireError, decode, decode_brief, encode, kind_of_key
 
 __all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT"]
+
+# Zenoh's runtimes start two worker threads each for receiving and for application
+# tasks.  With dozens of robot processes on a few cores, one each costs less: about 20 %
+# less receive CPU measured at N = 20, 20 Hz (bench/bench_emulator.py).  The runtimes
+# read this when the first session opens; a ZENOH_RUNTIME set by the user wins.
+os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1), app: (worker_threads: 1))")
 
 DEFAULT_PORT = 7447
 _ENCODING = zenoh.Encoding("application/msgpack")
@@ -152,17 +159,23 @@ class Bus:
             return False
 
     # -- publishing -----------------------------------------------------------------
-    def put(self, key: str, msg: dict) -> None:
-        """Publish a message dict on a key (never raises: a lost hub loses the message)."""
-        self.put_bytes(key, encode(msg))
+    def put(self, key: str, msg: dict, attachment: bytes | None = None) -> None:
+        """Publish a message dict on a key (never raises: a lost hub loses the message).
 
-    def put_bytes(self, key: str, data: bytes) -> None:
+        ``attachment``: a robot state's neighbour brief (:func:`swarm.wire.encode_brief`).
+        """
+        self.put_bytes(key, encode(msg), attachment)
+
+    def put_bytes(self, key: str, data: bytes, attachment: bytes | None = None) -> None:
         pub = self._publishers.get(key)
         try:
             if pub is None:
                 pub = self.session.declare_publisher(key, encoding=_ENCODING)
                 self._publishers[key] = pub
-            pub.put(data)
+            if attachment is None:
+                pub.put(data)
+            else:
+                pub.put(data, attachment=attachment)
         except Exception as exc:
             _log.debug("put %s: %s", key, exc)
 
@@ -186,7 +199,7 @@ class Bus:
             try:
                 if k is None:
                     raise WireError("unknown key")
-                msg = decode(sample.payload.to_bytes(), k, key)
+                msg = _decode_sample(sample, k, key)
             except WireError as err:
                 self.invalid.drop(k or "unknown", err)
                 return
@@ -302,6 +315,16 @@ class Bus:
         return out
 
 
+def _decode_sample(sample: zenoh.Sample, kind: str, key: str) -> dict:
+    """Decode one sample; for ``robot_state_brief`` from its attachment when it has one
+    (49 bytes instead of the whole map, :data:`swarm.wire.BRIEF`)."""
+    if kind == "robot_state_brief":
+        att = sample.attachment
+        if att is not None:
+            return decode_brief(att.to_bytes(), key)
+    return decode(sample.payload.to_bytes(), kind, key)
+
+
 class Drained:
     """A ring-buffered subscription (see :meth:`Bus.subscribe_drained`)."""
 
@@ -330,7 +353,7 @@ class Drained:
             try:
                 if kind is None:
                     raise WireError("unknown key")
-                msg = decode(sample.payload.to_bytes(), kind, key)
+                msg = _decode_sample(sample, kind, key)
             except Exception as err:
                 self.bus.invalid.drop(kind or "unknown", err)
                 continue

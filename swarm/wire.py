@@ -14,6 +14,7 @@ Units are in the field names: ``t_ns`` (sender wall clock, ns), ``_m``, ``_mps``
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter
 from typing import Any
 
@@ -21,7 +22,7 @@ import msgpack
 
 __all__ = [
     "SCHEMA_VERSION", "WireError", "keys", "encode", "decode", "KINDS", "kind_of_key",
-    "JSON_SCHEMAS", "DecodeCounter",
+    "JSON_SCHEMAS", "DecodeCounter", "encode_brief", "decode_brief", "BRIEF",
 ]
 
 SCHEMA_VERSION = 1
@@ -309,6 +310,46 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
         if kind in ("abstract", "goal", "members") and parts[-2] != str(m["group"]):
             raise WireError(f"group {m['group']} does not match key {key}")
     return m
+
+
+#: The neighbour brief: a robot state's attachment with only what a neighbour or the
+#: observer reads (little-endian: schema u8, id u32, group i32, t_ns i64, P x y f64,
+#: u x y f64; 49 bytes).  It repeats fields of the msgpack payload so that the N x k
+#: receivers of each state decode 49 bytes instead of the whole map; a state without
+#: it is decoded from its payload.
+BRIEF = struct.Struct("<BIiqdddd")
+
+
+def encode_brief(rid: int, group: int, t_ns: int, p, u) -> bytes:
+    """The attachment of a robot state message (see :data:`BRIEF`)."""
+    return BRIEF.pack(SCHEMA_VERSION, rid, group, t_ns, float(p[0]), float(p[1]),
+                      float(u[0]), float(u[1]))
+
+
+def decode_brief(data: bytes, key: str | None = None) -> dict:
+    """Decode and validate a neighbour brief; raises WireError if it does not fit.
+
+    Returns the fields of a ``robot_state_brief`` message: id, group, t_ns, p, u.  With
+    ``key``, the id in the key must match.
+    """
+    if len(data) != BRIEF.size:
+        raise WireError(f"brief: expected {BRIEF.size} bytes, got {len(data)}")
+    ver, rid, group, t_ns, px, py, ux, uy = BRIEF.unpack(data)
+    if ver != SCHEMA_VERSION:
+        raise WireError(f"brief: schema version {ver} is not {SCHEMA_VERSION}")
+    if rid > MAX_ID or not -1 <= group <= MAX_ID or t_ns < 0:
+        raise WireError("brief: id, group or t_ns out of range")
+    for v in (px, py, ux, uy):
+        if not math.isfinite(v) or abs(v) > _MAX_ABS:
+            raise WireError("brief: non-finite or out of range")
+    if key is not None:
+        parts = key.split("/")
+        if len(parts) >= 7 and parts[-3] == "cell":
+            parts = parts[:-3]
+        if len(parts) < 2 or parts[-2] != str(rid):
+            raise WireError(f"id {rid} does not match key {key}")
+    return {"schema": SCHEMA_VERSION, "id": rid, "group": group, "t_ns": t_ns,
+            "p": [px, py], "u": [ux, uy]}
 
 
 class DecodeCounter:

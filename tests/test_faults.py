@@ -19,7 +19,7 @@ from helpers_proc import EXAMPLES, end_process, launch_summary, swarm_cmd, wait_
 from launch.faults import FaultError, parse_fault_args
 from swarm.bus import Bus, free_port, wait_for_port
 from swarm.mcaplog import read_messages
-from swarm.wire import SCHEMA_VERSION, encode
+from swarm.wire import BRIEF, SCHEMA_VERSION, encode, encode_brief
 
 pytestmark = pytest.mark.reliability
 
@@ -135,6 +135,13 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted(tmp_path):
                     for data in _hostile_payloads(rng, 1) + [spoof]:
                         bus.put_bytes(key, data)
                         sent += 1
+                # robot states with a bad neighbour brief attached (what agents and the
+                # observer read first): random bytes, NaN, another robot's id
+                for att in (bytes(rng.integers(0, 256, 49, dtype=np.uint8)),
+                            BRIEF.pack(SCHEMA_VERSION, 1, 0, 1, math.nan, 0.0, 0.0, 0.0),
+                            encode_brief(2, 0, time.time_ns(), (0.0, 0.0), (0.0, 0.0))):
+                    bus.put_bytes("swarm/robot/1/state", spoof, attachment=att)
+                    sent += 1
                 time.sleep(0.05)
         rc = proc.wait(180)
     finally:

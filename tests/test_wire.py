@@ -18,12 +18,15 @@ from swarm.scenario import EXAMPLES_DIR, load_scenario
 from swarm.tick import NO_NEIGHBOURS, control_tick
 from swarm.twin import run_twin
 from swarm.wire import (
+    BRIEF,
     JSON_SCHEMAS,
     MAX_ID,
     SCHEMA_VERSION,
     WireError,
     decode,
+    decode_brief,
     encode,
+    encode_brief,
     keys,
     kind_of_key,
     robot_state_msg,
@@ -255,3 +258,46 @@ def test_every_message_the_twin_publishes_decodes():
     s = run_twin(sc, sink=sink, stop_when_converged=False).summary
     assert counts["robot_state"] == s["robot_ticks"]
     assert counts["abstract"] > 0 and counts["goal"] >= 1
+
+
+def test_brief_round_trip_matches_the_payload_fields():
+    m = _robot_state()
+    brief = encode_brief(m["id"], m["group"], m["t_ns"], m["p"], m["u"])
+    assert len(brief) == BRIEF.size == 49
+    got = decode_brief(brief, keys.robot_state("swarm", m["id"], (2, -1)))
+    want = decode(encode(m), "robot_state_brief", keys.robot_state("swarm", m["id"]))
+    for k in ("id", "group", "t_ns", "p", "u"):
+        assert got[k] == want[k]
+
+
+@pytest.mark.parametrize("fields", [
+    (SCHEMA_VERSION + 1, 3, 0, 1, 0.0, 0.0, 0.0, 0.0),  # another schema
+    (SCHEMA_VERSION, MAX_ID + 1, 0, 1, 0.0, 0.0, 0.0, 0.0),  # id out of range
+    (SCHEMA_VERSION, 3, -2, 1, 0.0, 0.0, 0.0, 0.0),  # group below -1
+    (SCHEMA_VERSION, 3, 0, -5, 0.0, 0.0, 0.0, 0.0),  # time before the epoch
+    (SCHEMA_VERSION, 3, 0, 1, math.nan, 0.0, 0.0, 0.0),
+    (SCHEMA_VERSION, 3, 0, 1, 0.0, 0.0, math.inf, 0.0),
+    (SCHEMA_VERSION, 3, 0, 1, 0.0, 2e6, 0.0, 0.0),
+])
+def test_bad_briefs_are_refused(fields):
+    with pytest.raises(WireError):
+        decode_brief(BRIEF.pack(*fields))
+
+
+def test_brief_with_another_id_than_its_key_is_refused():
+    brief = encode_brief(4, 0, 1, (0.0, 0.0), (0.0, 0.0))
+    assert decode_brief(brief, keys.robot_state("swarm", 4))["id"] == 4
+    with pytest.raises(WireError):
+        decode_brief(brief, keys.robot_state("swarm", 5))
+    with pytest.raises(WireError):
+        decode_brief(brief, keys.robot_state("swarm", 5, (0, 0)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=80))
+def test_random_attachments_give_wire_error_only(data):
+    try:
+        m = decode_brief(data, keys.robot_state("swarm", 3))
+    except WireError:
+        return
+    assert m["id"] == 3 and all(math.isfinite(v) for v in m["p"] + m["u"])
