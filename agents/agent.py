@@ -25,7 +25,7 @@ from swarm.bus import Bus, stop_on_signals
 from swarm.drive import reference_point_of, unicycle_step
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import SafetyQP
-from swarm.tick import Neighbours, control_tick, stop_tick
+from swarm.tick import NO_NEIGHBOURS, Neighbours, control_tick, stop_tick
 from swarm.wire import encode_brief, keys, robot_state_msg
 
 __all__ = ["AgentConfig", "run_agent", "NeighbourTable"]
@@ -122,85 +122,61 @@ class Outbox:
 
 
 class NeighbourTable:
-    """Latest state of every other robot, in preallocated arrays keyed by id.
+    """Latest state of every other robot, keyed by id.
 
-    Written by the subscriber callback (one slot per robot id), read by the
-    control loop; a lock keeps a row's fields consistent.
+    Written by the drain of the state subscriptions, read by the control loop once per
+    tick; a lock keeps a row consistent.  Rows are plain tuples (an update is one dict
+    store); :meth:`snapshot` builds the arrays the tick needs.
     """
 
-    def __init__(self, own_id: int, capacity: int = 64) -> None:
+    def __init__(self, own_id: int) -> None:
         self.own_id = own_id
-        self._slot: dict[int, int] = {}
-        self.ids = np.zeros(capacity, dtype=np.int64)
-        self.p = np.zeros((capacity, 2))
-        self.u = np.zeros((capacity, 2))
-        self.t_ns = np.zeros(capacity, dtype=np.int64)
-        self.dead = np.zeros(capacity, dtype=bool)
-        self.n = 0
+        # id -> (px, py, ux, uy, t_ns, dead)
+        self._rows: dict[int, tuple[float, float, float, float, int, bool]] = {}
         self.lock = threading.Lock()
 
-    def _grow(self) -> None:
-        cap = self.ids.shape[0] * 2
-        for name in ("ids", "p", "u", "t_ns", "dead"):
-            old = getattr(self, name)
-            new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
-            new[: old.shape[0]] = old
-            setattr(self, name, new)
+    @property
+    def n(self) -> int:
+        return len(self._rows)
 
     def update(self, rid: int, p: list[float], u: list[float], t_ns: int) -> None:
         if rid == self.own_id:
             return
         with self.lock:
-            s = self._slot.get(rid)
-            if s is None:
-                if self.n >= self.ids.shape[0]:
-                    self._grow()
-                s = self.n
-                self._slot[rid] = s
-                self.ids[s] = rid
-                self.n += 1
-            elif t_ns <= self.t_ns[s]:
+            old = self._rows.get(rid)
+            if old is not None and t_ns <= old[4]:
                 return  # out of order
-            self.p[s] = p
-            self.u[s] = u
-            self.t_ns[s] = t_ns
-            self.dead[s] = False
+            self._rows[rid] = (p[0], p[1], u[0], u[1], t_ns, False)
 
     def remove(self, rid: int) -> None:
         """Forget a robot (it left the cells this robot listens to)."""
         with self.lock:
-            s = self._slot.pop(rid, None)
-            if s is None:
-                return
-            last = self.n - 1
-            if s != last:  # move the last row into the hole
-                moved = int(self.ids[last])
-                for arr in (self.ids, self.p, self.u, self.t_ns, self.dead):
-                    arr[s] = arr[last]
-                self._slot[moved] = s
-            self.n -= 1
+            self._rows.pop(rid, None)
 
     def prune_outside(self, inside) -> None:
         """Forget every robot whose last position fails ``inside(p)``."""
         with self.lock:
-            gone = [int(self.ids[k]) for k in range(self.n) if not inside(self.p[k])]
-        for rid in gone:
-            self.remove(rid)
+            for rid in [r for r, row in self._rows.items() if not inside(row[:2])]:
+                del self._rows[rid]
 
     def mark_dead(self, rid: int) -> None:
         """Liveliness lost: the body stays where it stopped, as a static obstacle."""
         with self.lock:
-            s = self._slot.get(rid)
-            if s is not None:
-                self.dead[s] = True
+            row = self._rows.get(rid)
+            if row is not None:
+                self._rows[rid] = (*row[:5], True)
 
     def snapshot(self, now_ns: int, stale_s: float) -> Neighbours:
+        """The neighbours as arrays; a dead robot or one silent for ``stale_s`` is static."""
         with self.lock:
-            n = self.n
-            ages = (now_ns - self.t_ns[:n]) * 1e-9
-            static = self.dead[:n] | (ages > stale_s)
-            return Neighbours(self.ids[:n].copy(), self.p[:n].copy(), self.u[:n].copy(),
-                              ages, static)
+            items = list(self._rows.items())
+        if not items:
+            return NO_NEIGHBOURS
+        ids = np.array([rid for rid, _ in items], dtype=np.int64)
+        pu = np.array([row[:4] for _, row in items])
+        ages = np.array([(now_ns - row[4]) * 1e-9 for _, row in items])
+        static = np.array([row[5] for _, row in items]) | (ages > stale_s)
+        return Neighbours(ids, pu[:, :2], pu[:, 2:], ages, static)
 
 
 class _Latest:

@@ -1,0 +1,68 @@
+"""The agent's neighbour table and its cell scoping (agents/agent.py), without Zenoh."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.agent import NeighbourTable, block_of, cell_of
+
+S = 1_000_000_000  # one second in ns
+
+
+def test_snapshot_holds_the_newest_state_of_each_other_robot():
+    t = NeighbourTable(own_id=0)
+    t.update(0, [9.0, 9.0], [0.0, 0.0], 5 * S)  # its own state: ignored
+    t.update(1, [1.0, 2.0], [0.1, 0.0], 1 * S)
+    t.update(2, [3.0, 4.0], [0.0, 0.2], 1 * S)
+    t.update(1, [1.5, 2.5], [0.2, 0.0], 2 * S)  # newer: replaces
+    t.update(1, [7.0, 7.0], [0.0, 0.0], 1 * S + 1)  # older than what it holds: dropped
+    nb = t.snapshot(3 * S, stale_s=5.0)
+    order = np.argsort(nb.ids)
+    assert nb.ids[order].tolist() == [1, 2]
+    assert np.allclose(nb.positions[order], [[1.5, 2.5], [3.0, 4.0]])
+    assert np.allclose(nb.velocities[order], [[0.2, 0.0], [0.0, 0.2]])
+    assert np.allclose(nb.ages[order], [1.0, 2.0])
+    assert not nb.static.any()
+
+
+def test_dead_and_silent_robots_are_static_bodies_until_they_speak_again():
+    t = NeighbourTable(own_id=7)
+    t.update(1, [0.0, 0.0], [0.3, 0.0], 10 * S)
+    t.update(2, [1.0, 0.0], [0.0, 0.3], 10 * S)
+    t.mark_dead(1)
+    t.mark_dead(99)  # unknown: nothing happens
+    nb = t.snapshot(10 * S + S // 2, stale_s=1.0)
+    static = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))
+    assert static == {1: True, 2: False}
+    nb = t.snapshot(12 * S, stale_s=1.0)  # 2 s of silence: both static
+    assert nb.static.all()
+    t.update(1, [0.1, 0.0], [0.3, 0.0], 12 * S)  # it is back
+    nb = t.snapshot(12 * S, stale_s=1.0)
+    static = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))
+    assert static == {1: False, 2: True}
+
+
+def test_remove_and_prune_forget_robots_outside_the_cells():
+    t = NeighbourTable(own_id=0)
+    for rid, x in ((1, 0.5), (2, 1.5), (3, 4.5)):
+        t.update(rid, [x, 0.5], [0.0, 0.0], S)
+    block = block_of(cell_of((0.2, 0.2), 1.0))
+    t.prune_outside(lambda p: cell_of(p, 1.0) in block)
+    assert sorted(t.snapshot(S, 1.0).ids.tolist()) == [1, 2]
+    t.remove(2)
+    t.remove(42)
+    assert t.snapshot(S, 1.0).ids.tolist() == [1]
+    assert t.n == 1
+
+
+def test_empty_table_gives_no_neighbours():
+    nb = NeighbourTable(own_id=0).snapshot(S, 1.0)
+    assert nb.ids.shape == (0,) and nb.positions.shape == (0, 2)
+
+
+def test_a_block_of_cells_sees_one_cell_size_in_every_direction():
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        p = rng.uniform(-5, 5, 2)
+        q = p + rng.uniform(-1.0, 1.0, 2) * 0.999  # within one cell size on each axis
+        assert cell_of(q, 1.0) in block_of(cell_of(p, 1.0))
