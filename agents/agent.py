@@ -309,7 +309,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         else:
             cell_subs[(0, 0)] = bus.subscribe_drained(keys.robot_states(prefix),
                                                       "robot_state_brief")
-        bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract")
+        bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract_brief")
         bus.subscribe(f"{prefix}/group/*/goal", on_goal, "goal")
         bus.subscribe(f"{prefix}/group/*/members", on_members, "members")
         bus.subscribe(f"{prefix}/event/*", on_event, "event")

@@ -215,7 +215,9 @@ def _validate_robot_state_brief(m: dict) -> None:
     _vec(m, "u", 2)
 
 
-def _validate_abstract(m: dict) -> None:
+def _validate_abstract_brief(m: dict) -> dict:
+    """The fields a robot uses (group, seq, t_ns, x, n): a robot never reads the member
+    list, whose check grows with N, at the observer's rate."""
     _int(m, "group", 0, MAX_ID)
     _int(m, "seq")
     _int(m, "t_ns")
@@ -224,7 +226,12 @@ def _validate_abstract(m: dict) -> None:
         raise WireError("x: needs s1 >= s2 >= 0")
     if not -math.pi / 2 - 1e-9 <= x[2] <= math.pi / 2 + 1e-9:
         raise WireError("x: theta must be in (-pi/2, pi/2]")
-    n = _int(m, "n", 3, MAX_ID)
+    _int(m, "n", 3, MAX_ID)
+    return m
+
+
+def _validate_abstract(m: dict) -> None:
+    n = _validate_abstract_brief(m)["n"]
     if len(_ids(m, "members")) != n:
         raise WireError("members: length must equal n")
     if "lat_in_ms" in m:
@@ -272,6 +279,7 @@ def _validate_control(m: dict) -> None:
 _VALIDATORS = {
     "robot_state": _validate_robot_state,
     "robot_state_brief": _validate_robot_state_brief,
+    "abstract_brief": _validate_abstract_brief,
     "abstract": _validate_abstract,
     "goal": _validate_goal,
     "members": _validate_members,
@@ -307,7 +315,8 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
             parts = parts[:-3]
         if state and parts[-2] != str(m["id"]):
             raise WireError(f"id {m['id']} does not match key {key}")
-        if kind in ("abstract", "goal", "members") and parts[-2] != str(m["group"]):
+        if kind in ("abstract", "abstract_brief", "goal", "members") and \
+                parts[-2] != str(m["group"]):
             raise WireError(f"group {m['group']} does not match key {key}")
     return m
 

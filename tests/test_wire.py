@@ -301,3 +301,18 @@ def test_random_attachments_give_wire_error_only(data):
     except WireError:
         return
     assert m["id"] == 3 and all(math.isfinite(v) for v in m["p"] + m["u"])
+
+
+def test_abstract_brief_skips_only_the_member_list():
+    m = copy.deepcopy(VALID["abstract"])
+    key = keys.abstract("swarm", m["group"])
+    assert decode(encode(m), "abstract_brief", key)["x"] == m["x"]
+    m["members"] = "not a list"  # a robot never reads it
+    assert decode(encode(m), "abstract_brief", key)["n"] == m["n"]
+    with pytest.raises(WireError):
+        decode(encode(m), "abstract", key)
+    for field, bad in (("x", [0, 0, 0, -1.0, 2.0]), ("n", 2), ("t_ns", -1), ("group", "0")):
+        with pytest.raises(WireError):
+            decode(encode({**VALID["abstract"], field: bad}), "abstract_brief", key)
+    with pytest.raises(WireError):  # another group's key
+        decode(encode(VALID["abstract"]), "abstract_brief", keys.abstract("swarm", 9))
