@@ -55,6 +55,7 @@ class Child:
     proc: subprocess.Popen | None = None
     log: object | None = None
     killed_on_purpose: bool = False
+    killed_at_stop: bool = False  # it did not end within the grace time after SIGTERM
 
 
 class Launcher:
@@ -165,11 +166,24 @@ class Launcher:
                 try:
                     c.proc.wait(timeout=max(0.05, end - time.monotonic()))
                 except subprocess.TimeoutExpired:
+                    c.killed_at_stop = True
                     c.proc.kill()
                     c.proc.wait(timeout=5)
         for c in self.children:
             if c.log is not None:
                 c.log.close()
+
+
+def exit_report(children: list[Child]) -> dict:
+    """How the children ended: ``crashed`` (ended on their own with an error, not killed
+    on purpose by a fault), their ``exit_codes`` (negative: the signal), and
+    ``killed_at_stop`` (still running 5 s after SIGTERM at the end)."""
+    ended = [c for c in children if c.proc is not None and not c.killed_on_purpose]
+    crashed = [c for c in ended if not c.killed_at_stop
+               and c.proc.returncode not in (0, -signal.SIGTERM, None)]
+    return {"crashed": [f"{c.role}-{c.ident}" for c in crashed],
+            "exit_codes": {f"{c.role}-{c.ident}": c.proc.returncode for c in crashed},
+            "killed_at_stop": [f"{c.role}-{c.ident}" for c in ended if c.killed_at_stop]}
 
 
 class _Monitor:
@@ -424,10 +438,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
         launcher.stop_all()
         restore_signals()
     summary["agents_started"] = len(set(launcher.agent_pids()))
-    crashed = [f"{c.role}-{c.ident}" for c in launcher.children
-               if c.proc is not None and not c.killed_on_purpose
-               and c.proc.returncode not in (0, -signal.SIGTERM, None)]
-    summary["crashed"] = crashed
+    summary.update(exit_report(launcher.children))
     summary["stopped_because"] = reason
     if opts.record:
         summary["record"] = opts.record
