@@ -310,9 +310,13 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             cell_subs[(0, 0)] = bus.subscribe_drained(keys.robot_states(prefix),
                                                       "robot_state_brief")
         bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract_brief")
-        bus.subscribe(f"{prefix}/group/*/goal", on_goal, "goal")
-        bus.subscribe(f"{prefix}/group/*/members", on_members, "members")
-        bus.subscribe(f"{prefix}/event/*", on_event, "event")
+        # goals, membership and events are read at the tick: a Python callback costs a
+        # thread hand-over per message (zenoh-python runs each on a thread of its own);
+        # the abstract state keeps one, so that its receive time is measured
+        mission_subs = [(bus.subscribe_drained(f"{prefix}/group/*/goal", "goal", 64), on_goal),
+                        (bus.subscribe_drained(f"{prefix}/group/*/members", "members", 64),
+                         on_members),
+                        (bus.subscribe_drained(f"{prefix}/event/*", "event", 256), on_event)]
         bus.watch_alive("agent", on_alive)
         bus.queryable(keys.robot_bid(prefix, cfg.rid), on_bid)
         bus.declare_alive("agent", cfg.rid)
@@ -347,6 +351,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             now_ns = time.time_ns()
             for sub in list(cell_subs.values()):  # neighbours' states, queued since last tick
                 sub.drain(on_state)
+            for sub, handler in mission_subs:
+                sub.drain(handler)
             ab = latest.abstract.get(group)
             gl = latest.goal.get(group)
             age_abs = -1.0 if ab is None else (now_ns - ab[2]) * 1e-9
