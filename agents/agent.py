@@ -3,9 +3,11 @@
 The process owns the robot's emulated body (a unicycle integrated exactly
 between ticks), its clock (own rate and phase) and its state: the latest
 abstract state and goal of its group and the latest state of every other
-robot.  Each tick it calls :func:`swarm.tick.control_tick`, the same function
-as the twin, and publishes its state.  Zenoh callbacks only store what they
-receive; the loop sleeps until the next tick (never polls).
+robot.  Each tick it drains what arrived since the last one (neighbour states as
+their 49-byte briefs, goals, membership, events), calls
+:func:`swarm.tick.control_tick`, the same function as the twin, and publishes its
+state.  Only the abstract state comes through a callback, which stores it and its
+receive time; the loop sleeps until the next tick (never polls).
 """
 
 from __future__ import annotations

@@ -98,15 +98,19 @@ def _lat(s: dict, key: str, q: str) -> float:
 
 def row(label: str, s: dict) -> str:
     r = s.get("achieved_rate_hz") or {}
-    rss = s["rss_mb"] or [float("nan")]
+    rss = [v for v in s["rss_mb"] if v == v]  # NaN: read after the process ended
+    rss_med = float(np.median(rss)) if rss else float("nan")
+    rss_max = max(rss) if rss else float("nan")
     up, down = _lat(s, "robot_to_observer", "median"), _lat(s, "observer_to_robot", "median")
     up99, down99 = _lat(s, "robot_to_observer", "p99"), _lat(s, "observer_to_robot", "p99")
     return (f"{label:22} {s['processes']:>5} {r.get('min', 0):>6.1f} {r.get('median', 0):>6.1f} "
             f"{r.get('max', 0):>6.1f} {100 * (s.get('ticks_on_time') or 0):>6.1f} "
             f"{up:>6.2f} {down:>6.2f} {up + down:>6.2f} {up99 + down99:>7.2f} "
-            f"{np.nanmedian(rss):>6.1f} {np.nanmax(rss):>6.1f} "
+            f"{rss_med:>6.1f} {rss_max:>6.1f} "
             f"{100 * s['cpu_per_agent']:>6.1f} {s['cpu_agents_total']:>6.2f} "
-            f"{s.get('missed_ticks', 0):>6}")
+            f"{s.get('missed_ticks', 0):>6}"
+            + ("" if s.get("stopped_because") == "duration" else
+               f"  (stopped: {s.get('stopped_because')})"))
 
 
 HEAD = (f"{'run':22} {'procs':>5} {'r_min':>6} {'r_med':>6} {'r_max':>6} {'ontime%':>6} "
