@@ -4,10 +4,10 @@ The process owns the robot's emulated body (a unicycle integrated exactly
 between ticks), its clock (own rate and phase) and its state: the latest
 abstract state and goal of its group and the latest state of every other
 robot.  Each tick it drains what arrived since the last one (neighbour states as
-their 49-byte briefs, goals, membership, events), calls
+their 49-byte briefs, the abstract state, goals, membership, events), calls
 :func:`swarm.tick.control_tick`, the same function as the twin, and publishes its
-state.  Only the abstract state comes through a callback, which stores it and its
-receive time; the loop sleeps until the next tick (never polls).
+state.  A latency probe receives the abstract state through a callback instead, to
+time its arrival; the loop sleeps until the next tick (never polls).
 """
 
 from __future__ import annotations
@@ -52,6 +52,9 @@ class AgentConfig:
     walls: np.ndarray | None = None  # (E, 4) obstacle edges: safety rows of their own
     scope: str = "all"  # "all": every robot's state; "cells": only the 3 x 3 cells around
     cell_m: float = 1.0  # cell size for "cells" (>= the activation reach, about 0.85 m)
+    # a latency probe receives the abstract state through a callback, to time its arrival
+    # (the one-way observer -> robot latency); the others read it at the tick
+    latency_probe: bool = False
 
 
 def cell_of(p: np.ndarray, cell_m: float) -> tuple[int, int]:
@@ -228,7 +231,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         old = latest.abstract.get(g)
         if old is None or m["t_ns"] > old[2]:
             latest.abstract[g] = (np.asarray(m["x"], dtype=float), m["n"], m["t_ns"])
-        if len(latest.lat_abstract_ms) < 10000:
+        if cfg.latency_probe and len(latest.lat_abstract_ms) < 10000:
             latest.lat_abstract_ms.append(max(0.0, (recv_ns - m["t_ns"]) * 1e-6))
 
     def on_goal(key: str, m: dict, recv_ns: int) -> None:
@@ -311,14 +314,18 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         else:
             cell_subs[(0, 0)] = bus.subscribe_drained(keys.robot_states(prefix),
                                                       "robot_state_brief")
-        bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract_brief")
-        # goals, membership and events are read at the tick: a Python callback costs a
-        # thread hand-over per message (zenoh-python runs each on a thread of its own);
-        # the abstract state keeps one, so that its receive time is measured
+        # goals, membership, events and (except on a latency probe) the abstract state are
+        # read at the tick: a Python callback costs a thread hand-over per message
+        # (zenoh-python runs each on a thread of its own)
         mission_subs = [(bus.subscribe_drained(f"{prefix}/group/*/goal", "goal", 64), on_goal),
                         (bus.subscribe_drained(f"{prefix}/group/*/members", "members", 64),
                          on_members),
                         (bus.subscribe_drained(f"{prefix}/event/*", "event", 256), on_event)]
+        if cfg.latency_probe:
+            bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract_brief")
+        else:
+            mission_subs.append((bus.subscribe_drained(f"{prefix}/group/*/abstract",
+                                                       "abstract_brief", 16), on_abstract))
         bus.watch_alive("agent", on_alive)
         bus.queryable(keys.robot_bid(prefix, cfg.rid), on_bid)
         bus.declare_alive("agent", cfg.rid)

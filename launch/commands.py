@@ -107,7 +107,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
                       connect=tuple(connect), latency_s=net.latency_ms / 1e3,
                       jitter_s=net.jitter_ms / 1e3, loss=net.loss, seed=sc.seed,
                       walls=obstacle_edges(sc.obstacles), scope=args.scope,
-                      cell_m=args.cell,
+                      cell_m=args.cell, latency_probe=args.latency_probe,
                       group=next(g for g, spec in enumerate(sc.group_specs())
                                  if args.id in spec.robots))
     run_agent(cfg)
@@ -149,7 +149,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     opts = LaunchOptions(scenario=sc, scenario_args=_scenario_passthrough(args), port=args.port,
                          prefix=args.prefix, headless=args.headless, faults=plan,
                          log_dir=None if args.logs is None else Path(args.logs), record=record,
-                         extra_agent_args=["--scope", scope])
+                         extra_agent_args=["--scope", scope], probe_every=args.probe_every)
     summary = run_launch(opts)
     summary["scope"] = scope
     write_json(args.json, summary)
@@ -227,6 +227,11 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="what each robot receives: every robot's state (all), or only the "
                         "states in the 3 x 3 cells of 1 m around it (cells); auto: cells above "
                         "20 robots")
+    p.add_argument("--probe-every", type=_int_at_least(1), default=5, metavar="K",
+                   help="robots 0, K, 2K, ... time the arrival of each abstract state, for "
+                        "net_latency_ms.observer_to_robot (default 5; 1: every robot). A "
+                        "probe pays a thread hand-over per message; the others read the "
+                        "abstract state at their tick")
     f = p.add_argument_group("fault injection (times in seconds after the start)")
     _net_fault_options(f)
     f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",
@@ -267,6 +272,9 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--cell", type=_positive_float, default=1.0, metavar="M",
                    help="cell size in metres for --scope cells (default 1; at least the "
                         "activation reach, about 0.85 m with the paper's robots)")
+    p.add_argument("--latency-probe", action="store_true",
+                   help="receive the abstract state through a callback and report its "
+                        "one-way latency (lat_abstract_ms in the state messages)")
     _net_options(p)
     _net_fault_options(p)
     p.set_defaults(func=cmd_agent)

@@ -45,6 +45,7 @@ class LaunchOptions:
     stop_when_converged: bool = True
     sampler: Callable[[Launcher, float], None] | None = None  # called ~4 Hz while running
     record: str | None = None  # MCAP file the recorder writes (None: no recorder)
+    probe_every: int = 5  # robots 0, K, 2K, ... are latency probes (swarm agent --latency-probe)
 
 
 @dataclass
@@ -101,8 +102,9 @@ class Launcher:
         self.spawn("supervisor", "0", ["supervisor", *o.scenario_args, *common,
                                        "--start-timeout", str(o.start_timeout_s)])
         for i in range(o.scenario.robots):
+            probe = ["--latency-probe"] if i % max(1, o.probe_every) == 0 else []
             self.spawn("agent", str(i), ["agent", *o.scenario_args, "--id", str(i), *common,
-                                         *o.faults.net_for(i).agent_args(),
+                                         *o.faults.net_for(i).agent_args(), *probe,
                                          *o.extra_agent_args])
 
     def find(self, role: str, ident: str) -> Child | None:

@@ -39,6 +39,24 @@ def test_four_robots_converge_as_separate_processes(tmp_path):
     assert s["robots"] == 4
     assert s["crashed"] == []
     assert s["qp"]["ticks"] > 100
+    # robot 0 is a latency probe (every 5th robot by default): the hop is timed
+    assert s["net_latency_ms"]["observer_to_robot"]["p99"] >= 0
+
+
+def test_only_latency_probes_time_the_abstract_state(tmp_path):
+    from swarm.mcaplog import read_messages
+
+    log = tmp_path / "run.mcap"
+    rc, s = launch_summary(tmp_path, str(EXAMPLES / "paper-4-robots.toml"), "--record",
+                           str(log), "--probe-every", "2", "--duration", "8")
+    assert s["processes"] == 4 and s["crashed"] == []
+    timed: dict[int, int] = {}
+    for _, _kind, m, _, _ in read_messages(log, kinds={"robot_state"}):
+        timed[m["id"]] = timed.get(m["id"], 0) + (m.get("lat_abstract_ms", -1.0) >= 0)
+    assert set(timed) == {0, 1, 2, 3}
+    assert timed[0] > 10 and timed[2] > 10  # probes: robots 0 and 2
+    assert timed[1] == 0 and timed[3] == 0  # the others read it at their tick
+    assert s["net_latency_ms"]["observer_to_robot"]["median"] >= 0
 
 
 def test_twenty_robots_converge_without_collision(tmp_path):
