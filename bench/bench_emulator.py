@@ -8,9 +8,9 @@ Each row is a real ``swarm launch`` (hub, observer, supervisor, recorder off, N 
 processes) run for a fixed window without stopping at convergence.  Figures:
 
 - one-way network latency robot -> observer and observer -> robot (receive time minus
-  the sender's wall clock, medians and p99 of what the processes measured), and their
-  sum: the latency of the robot -> observer -> robot path without the observer's wait
-  for its next tick;
+  the sender's wall clock, medians and p99 of what the observer and the latency probes,
+  robots 0, 5, 10, ..., measured), and their sum: the latency of the robot -> observer
+  -> robot path without the observer's wait for its next tick;
 - achieved rate (min / median / max over robots) and the fraction of ticks within 10 %
   of their period (target >= 95 %);
 - RSS per agent (VmRSS, median and max) and CPU per agent (utime + stime over the
