@@ -211,10 +211,11 @@ def control_tick(
     abx, aby = b1 + b11 * px + b12 * py, b2 + b12 * px + b22 * py
     usx, usy = c * nsx - s * nsy, s * nsx + c * nsy  # to the inertial frame
     aix, aiy = c * abx - s * aby, s * abx + c * aby
-    normals, bounds, sel = safety_rows(np.array([qx, qy]), neighbours, robot, control, dt)
+    q = np.array([qx, qy])
+    normals, bounds, sel = safety_rows(q, neighbours, robot, control, dt)
     n_rows = normals.shape[0]
     if walls is not None and walls.shape[0]:
-        wn, wb = wall_rows(np.array([qx, qy]), walls, robot, control, dt)
+        wn, wb = wall_rows(q, walls, robot, control, dt)
         if wn.shape[0]:  # walls first: they are never dropped for lack of rows
             normals, bounds = np.vstack((wn, normals)), np.concatenate((wb, bounds))
     box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, l_off)
