@@ -25,6 +25,7 @@ from swarm.scenario import EXAMPLES_DIR
 from swarm.wire import kind_of_key
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from helpers_proc import end_process  # noqa: E402
 from test_mcap import sample_messages  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -39,18 +40,6 @@ def _spawn(*args: str, log: Path | None = None) -> subprocess.Popen:
                             env=env)
 
 
-def _end(proc: subprocess.Popen | None) -> None:
-    """End a child by its PID (SIGTERM, then SIGKILL)."""
-    if proc is None or proc.poll() is not None:
-        return
-    proc.terminate()
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=10)
-
-
 @pytest.fixture(scope="module")
 def hub():
     port = free_port()
@@ -59,7 +48,7 @@ def hub():
         assert wait_for_port("127.0.0.1", port, 20.0), "the hub did not listen"
         yield f"tcp/127.0.0.1:{port}"
     finally:
-        _end(proc)
+        end_process(proc)
 
 
 def _wait_alive(bus: Bus, role: str, deadline_s: float = 20.0) -> None:
@@ -96,7 +85,7 @@ def test_recorder_stores_every_message_and_finishes_on_sigint(hub, tmp_path):
         rec.send_signal(signal.SIGINT)
         assert _wait_exit(rec) == 0
     finally:
-        _end(rec)
+        end_process(rec)
     assert not is_truncated(path)
     raw = read_raw(path)
     assert raw.counts() == dict(sent)  # exact, per channel
@@ -136,7 +125,7 @@ def test_sigkilled_recorder_file_recovers(hub, tmp_path):
             rec.send_signal(signal.SIGKILL)
             assert _wait_exit(rec) == -signal.SIGKILL
     finally:
-        _end(rec)
+        end_process(rec)
     assert is_truncated(path)
     out = tmp_path / "killed.recovered.mcap"
     saved = recover(path, out)
@@ -175,8 +164,9 @@ def test_replay_republishes_the_log_with_its_timing(hub, tmp_path):
         rec.send_signal(signal.SIGINT)
         assert _wait_exit(rec) == 0
     finally:
-        _end(rep)
-        _end(rec)
+        if rep is not None:
+            end_process(rep)
+        end_process(rec)
     orig = read_raw(twin)
     got = read_raw(again)
     # the same messages under the new prefix, bytes as they were
@@ -199,7 +189,7 @@ def test_launch_records_and_analyze_agrees(tmp_path):
     try:
         rc = proc.wait(timeout=120)
     finally:
-        _end(proc)
+        end_process(proc)
     assert rc == 0, (tmp_path / "launch.log").read_text()[-2000:]
     live = json.loads(js.read_text())
     assert live["record"] == str(log)
