@@ -194,19 +194,10 @@ class Bus:
 
         def on_sample(sample: zenoh.Sample) -> None:
             recv_ns = time.time_ns()
-            key = str(sample.key_expr)
-            k = kind or kind_of_key(key)
-            try:
-                if k is None:
-                    raise WireError("unknown key")
-                msg = _decode_sample(sample, k, key)
-            except WireError as err:
-                self.invalid.drop(k or "unknown", err)
+            got = self._receive(sample, kind)
+            if got is None:
                 return
-            except Exception as err:  # a payload that cannot even be read
-                self.invalid.drop(k or "unknown", err)
-                return
-            self.received += 1
+            key, msg = got
             try:
                 callback(key, msg, recv_ns)
             except Exception:  # a bug in a handler must not kill Zenoh's thread
@@ -215,6 +206,21 @@ class Bus:
         sub = self.session.declare_subscriber(key_expr, on_sample)
         self._keep.append(sub)
         return sub
+
+    def _receive(self, sample: zenoh.Sample, kind: str | None) -> tuple[str, dict] | None:
+        """(key, message) of a sample that decodes and validates; otherwise None, dropped
+        and counted.  ``kind`` None: taken from the key."""
+        key = str(sample.key_expr)
+        k = kind or kind_of_key(key)
+        try:
+            if k is None:
+                raise WireError("unknown key")
+            msg = _decode_sample(sample, k, key)
+        except Exception as err:  # WireError, or a payload that cannot even be read
+            self.invalid.drop(k or "unknown", err)
+            return None
+        self.received += 1
+        return key, msg
 
     def subscribe_drained(self, key_expr: str, kind: str | None,
                           capacity: int = 1024) -> Drained:
@@ -348,17 +354,9 @@ class Drained:
             if sample is None:
                 break
             n += 1
-            key = str(sample.key_expr)
-            kind = self.kind or kind_of_key(key)
-            try:
-                if kind is None:
-                    raise WireError("unknown key")
-                msg = _decode_sample(sample, kind, key)
-            except Exception as err:
-                self.bus.invalid.drop(kind or "unknown", err)
-                continue
-            self.bus.received += 1
-            callback(key, msg, time.time_ns())
+            got = self.bus._receive(sample, self.kind)
+            if got is not None:
+                callback(got[0], got[1], time.time_ns())
         return n
 
 
