@@ -83,11 +83,18 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
 KINDS = ("robot_state", "abstract", "goal", "members", "event", "control")
 
 
-def kind_of_key(key: str) -> str | None:
-    """The message kind a key expression carries (None if it is not ours)."""
+def _key_parts(key: str) -> list[str]:
+    """The levels of a key, without the cell suffix of a scoped robot state
+    (``.../robot/{id}/state/cell/{cx}/{cy}`` reads as ``.../robot/{id}/state``)."""
     parts = key.split("/")
     if len(parts) >= 7 and parts[-4] == "state" and parts[-3] == "cell":
-        parts = parts[:-3]  # .../robot/{id}/state/cell/{cx}/{cy}
+        return parts[:-3]
+    return parts
+
+
+def kind_of_key(key: str) -> str | None:
+    """The message kind a key expression carries (None if it is not ours)."""
+    parts = _key_parts(key)
     if len(parts) >= 4 and parts[-3] == "robot" and parts[-1] == "state":
         return "robot_state"
     if len(parts) >= 4 and parts[-3] == "group" and parts[-1] in ("abstract", "goal", "members"):
@@ -309,11 +316,8 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
     except Exception as exc:  # never let a hostile payload escape as another error type
         raise WireError(f"invalid ({exc.__class__.__name__})") from None
     if key is not None:
-        parts = key.split("/")
-        state = kind.startswith("robot_state")
-        if state and len(parts) >= 7 and parts[-3] == "cell":
-            parts = parts[:-3]
-        if state and parts[-2] != str(m["id"]):
+        parts = _key_parts(key)
+        if kind.startswith("robot_state") and parts[-2] != str(m["id"]):
             raise WireError(f"id {m['id']} does not match key {key}")
         if kind in ("abstract", "abstract_brief", "goal", "members") and \
                 parts[-2] != str(m["group"]):
@@ -352,9 +356,7 @@ def decode_brief(data: bytes, key: str | None = None) -> dict:
         if not math.isfinite(v) or abs(v) > _MAX_ABS:
             raise WireError("brief: non-finite or out of range")
     if key is not None:
-        parts = key.split("/")
-        if len(parts) >= 7 and parts[-3] == "cell":
-            parts = parts[:-3]
+        parts = _key_parts(key)
         if len(parts) < 2 or parts[-2] != str(rid):
             raise WireError(f"id {rid} does not match key {key}")
     return {"schema": SCHEMA_VERSION, "id": rid, "group": group, "t_ns": t_ns,
