@@ -70,14 +70,9 @@ def _scenario_passthrough(args: argparse.Namespace) -> list[str]:
 # --- roles -----------------------------------------------------------------------------
 
 def cmd_hub(args: argparse.Namespace) -> int:
-    import signal
-    import threading
+    from swarm.bus import run_hub, stop_on_signals
 
-    from swarm.bus import run_hub
-
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     if not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
     print(f"hub listening on tcp/{args.host}:{args.port}", file=sys.stderr, flush=True)
