@@ -24,7 +24,7 @@ import numpy as np
 
 from swarm.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.bus import Bus, stop_on_signals
-from swarm.drive import reference_point_of, unicycle_step
+from swarm.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import SafetyQP
 from swarm.tick import NO_NEIGHBOURS, Neighbours, control_tick, stop_tick
@@ -343,7 +343,11 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             wait = next_tick - time.monotonic()
             if wait > 0 and stop.wait(wait):
                 break
+            # one reading of each clock per tick, side by side: every later time of the
+            # tick is this wall clock plus monotonic time elapsed, so that a state's t_ns
+            # and the body's integration can never disagree
             now = time.monotonic()
+            now_ns = time.time_ns()
             if end is not None and now >= end:
                 break
             # skip ticks we are too late for (a late tick is worse than a missed one)
@@ -357,7 +361,6 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                 pose = unicycle_step(*pose, cmd[0], cmd[1], now - last_tick_mono)
             dt_actual = 0.0 if last_tick_mono is None else now - last_tick_mono
             last_tick_mono = now
-            now_ns = time.time_ns()
             for sub in list(cell_subs.values()):  # neighbours' states, queued since last tick
                 sub.drain(on_state)
             for sub, handler in mission_subs:
@@ -378,10 +381,17 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                                    qp, max(period, dt_actual), cfg.walls)
             cmd = (res.v, res.omega)
             seq += 1
-            q = reference_point_of(pose, robot.offset_m)
+            # the state is sent as of the moment of sending, not of the start of the tick:
+            # its t_ns is then the time of the state it carries, and receive minus t_ns is
+            # the network latency alone (the tick's computation is not in it)
+            busy_s = time.monotonic() - now
+            sent_ns = now_ns + round(busy_s * 1e9)
+            pose_s, q, u_s = body_state_after(pose, res.v, res.omega, robot.offset_m, busy_s)
             own_p[0] = q
-            msg = robot_state_msg(cfg.rid, seq, now_ns, group, pose, q, res, period,
+            msg = robot_state_msg(cfg.rid, seq, sent_ns, group, pose_s, q, res, period,
                                   dt_actual, age_abs, res.neighbour_age_s)
+            msg["u"] = [u_s[0], u_s[1]]
+            msg["tick_ms"] = (sent_ns - now_ns) * 1e-6
             la, ln = latest.lat_abstract_ms, latest.lat_neighbour_ms
             msg["lat_abstract_ms"] = float(statistics.median(la)) if la else -1.0
             msg["lat_neighbour_ms"] = float(statistics.median(ln)) if ln else -1.0
@@ -391,7 +401,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             msg["pid"] = pid
             msg["invalid"] = bus.invalid.total
             msg["lost"] = outbox.lost
-            brief = encode_brief(cfg.rid, group, now_ns, q, res.u)  # what neighbours read
+            brief = encode_brief(cfg.rid, group, sent_ns, q, u_s)  # what neighbours read
             if cfg.scope == "cells":
                 c = cell_of(q, cfg.cell_m)
                 if c != my_cell:

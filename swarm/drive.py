@@ -21,6 +21,7 @@ __all__ = [
     "integrate_unicycle",
     "unicycle_step",
     "reference_point_of",
+    "body_state_after",
 ]
 
 
@@ -129,3 +130,28 @@ def unicycle_step(x: float, y: float, psi: float, v: float, omega: float, dt: fl
 def reference_point_of(pose, offset: float) -> tuple[float, float]:
     """:func:`reference_point` of one pose (x, y, psi), on floats."""
     return pose[0] + offset * math.cos(pose[2]), pose[1] + offset * math.sin(pose[2])
+
+
+def body_state_after(pose, v: float, omega: float, offset: float, dt: float
+                     ) -> tuple[tuple[float, float, float], tuple[float, float],
+                                tuple[float, float]]:
+    """The body dt seconds after ``pose`` under a constant (v, omega) (MATH.md section 8).
+
+    An agent computes its command at the start of a tick and sends its state when the
+    computation is done; this is its state at the moment of sending, so that the time
+    stamp of the message is the time of the state it carries.  On floats.
+
+    Args:
+        pose: (x, y, psi) of the axle.
+        v, omega: the wheel commands driven since ``pose``.
+        offset: l > 0 in metres.
+        dt: seconds (>= 0).
+
+    Returns:
+        ((x, y, psi), P (x, y), Pdot (x, y)): the pose, its reference point and the
+        inertial velocity of the reference point, all at ``pose`` + dt.
+    """
+    x, y, psi = unicycle_step(pose[0], pose[1], pose[2], v, omega, dt)
+    c, s = math.cos(psi), math.sin(psi)
+    return ((x, y, psi), (x + offset * c, y + offset * s),
+            (c * v - offset * s * omega, s * v + offset * c * omega))

@@ -193,7 +193,7 @@ def _validate_robot_state(m: dict) -> None:
     _num(m, "age_neighbour_s", -1.0, 1e9)
     _int(m, "neighbours", 0, MAX_ID)
     _bool(m, "nu_star_violates")
-    for k in ("lat_abstract_ms", "lat_neighbour_ms"):  # optional: measured by agents
+    for k in ("lat_abstract_ms", "lat_neighbour_ms", "tick_ms"):  # optional, agents
         if k in m:
             _num(m, k, -1.0, 1e9)
     for k in ("missed", "invalid", "pid", "lost"):

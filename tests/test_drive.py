@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarm.drive import (
+    body_state_after,
     drive_to_velocity,
     integrate_unicycle,
     reference_point,
@@ -96,6 +97,20 @@ def test_reference_point_of_one_pose_matches_the_vectorised_form():
     poses = np.random.default_rng(3).uniform(-3, 3, (20, 3))
     for pose, ref in zip(poses, reference_point(poses, 0.15), strict=True):
         assert np.allclose(reference_point_of(tuple(pose), 0.15), ref, atol=1e-14)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_angle, _speed, st.one_of(st.just(0.0), _speed), _offset, st.floats(0.0, 0.5))
+def test_body_state_after_is_the_pose_its_point_and_its_velocity_dt_later(psi, v, w, off, dt):
+    pose = (0.3, -1.2, psi)
+    ref = integrate_unicycle(np.array([pose]), np.array([v]), np.array([w]), dt)[0]
+    got_pose, got_p, got_u = body_state_after(pose, v, w, off, dt)
+    assert np.allclose(got_pose, ref, atol=1e-12, rtol=1e-12)
+    assert np.allclose(got_p, reference_point(ref, off), atol=1e-12)
+    # the velocity of P at the new heading, not at the old one
+    assert np.allclose(got_u, drive_to_velocity(v, w, ref[2], off), atol=1e-12)
+    if dt == 0.0:
+        assert np.allclose(got_p, reference_point(np.array(pose), off), atol=1e-15)
 
 
 def test_integrate_unicycle_straight_and_composable():

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 
+import numpy as np
 import pytest
 from helpers_proc import (
     EXAMPLES,
@@ -57,6 +58,45 @@ def test_only_latency_probes_time_the_abstract_state(tmp_path):
     assert timed[0] > 10 and timed[2] > 10  # probes: robots 0 and 2
     assert timed[1] == 0 and timed[3] == 0  # the others read it at their tick
     assert s["net_latency_ms"]["observer_to_robot"]["median"] >= 0
+
+
+def test_a_robot_state_is_its_body_at_the_moment_of_sending(tmp_path):
+    """A state's pose is the body at its t_ns, the moment of sending, not at the start of
+    the tick that computed it: from one state the next is the exact arc of the old
+    command until the next tick and of the new one for the tick's computation
+    (tick_ms).  Stamped at the start of the tick, each state would be off by v * tick_ms."""
+    from swarm.drive import body_state_after
+    from swarm.mcaplog import read_messages
+    from swarm.scenario import load_scenario
+
+    log = tmp_path / "run.mcap"
+    rc, s = launch_summary(tmp_path, str(EXAMPLES / "paper-4-robots.toml"), "--record",
+                           str(log), "--duration", "8")
+    assert s["processes"] == 4 and s["crashed"] == []
+    off = load_scenario(EXAMPLES / "paper-4-robots.toml").robot.offset_m
+    last: dict[int, dict] = {}
+    errors, shifts = [], []
+    for _, _kind, m, _, _ in read_messages(log, kinds={"robot_state"}):
+        a = last.get(m["id"])
+        last[m["id"]] = m
+        if a is None or m["seq"] != a["seq"] + 1 or a["seq"] < 2:
+            continue
+        tick_s = m["tick_ms"] * 1e-3
+        assert 0.0 <= tick_s < 0.5
+        at_tick, _, _ = body_state_after(a["pose"], a["v_mps"], a["omega_radps"], off,
+                                         (m["t_ns"] - a["t_ns"]) * 1e-9 - tick_s)
+        pose, p, u = body_state_after(at_tick, m["v_mps"], m["omega_radps"], off, tick_s)
+        errors.append(max(abs(pose[0] - m["pose"][0]), abs(pose[1] - m["pose"][1]),
+                          abs(p[0] - m["p"][0]), abs(p[1] - m["p"][1]),
+                          abs(u[0] - m["u"][0]), abs(u[1] - m["u"][1])))
+        shifts.append(abs(m["v_mps"]) * tick_s)
+    assert len(errors) > 100
+    # two clock reads side by side per tick: now and then a preemption between them
+    # (microseconds, at <= 0.3 m/s) is the whole error
+    assert float(np.percentile(errors, 90)) < 2e-6
+    assert float(np.median(errors)) < 5e-7
+    # states stamped at the start of their tick would be off by this much, each
+    assert float(np.median(shifts)) > 2e-5
 
 
 def test_twenty_robots_converge_without_collision(tmp_path):
