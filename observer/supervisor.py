@@ -127,12 +127,13 @@ def run_supervisor(
             (alive.add if up else alive.discard)(ident)
 
     def on_abstract(key: str, m: dict, recv_ns: int) -> None:
-        with lock:
-            latest_x[m["group"]] = np.asarray(m["x"], dtype=float)
+        latest_x[m["group"]] = np.asarray(m["x"], dtype=float)
 
     with Bus(prefix, connect=connect) as bus:
         bus.watch_alive("agent", on_alive)
-        bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract")
+        # read at the loop (5 Hz), not in a callback per message: the abstract state
+        # reaches every robot at once, and a Python wake-up here would compete with them
+        abstract_sub = bus.subscribe_drained(f"{prefix}/group/*/abstract", "abstract", 256)
         bus.declare_alive("supervisor", 0)
         t_wait = time.monotonic()
         n_alive = 0
@@ -169,8 +170,7 @@ def run_supervisor(
                     "schema": SCHEMA_VERSION, "group": gid, "seq": seq, "t_ns": time.time_ns(),
                     "members": list(mem)})
                 if not mem:
-                    with lock:
-                        latest_x.pop(gid, None)
+                    latest_x.pop(gid, None)
             publish_goals([gid for gid, mem in changes if mem])
 
         event("start", f"mission started with {n_alive} of {expected} robots alive",
@@ -180,8 +180,8 @@ def run_supervisor(
         auctions = 0
         while not stop.wait(max(0.0, next_pub - time.monotonic())):
             next_pub += GOAL_PERIOD_S
-            with lock:
-                xs = dict(latest_x)
+            abstract_sub.drain(on_abstract)
+            xs = dict(latest_x)
             changed, mchanges, request = mission.update(time.monotonic() - t0, xs)
             if mchanges:
                 event("merge", "groups merged", groups=len(mchanges) - 1)

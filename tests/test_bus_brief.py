@@ -59,3 +59,34 @@ def test_states_are_read_from_their_brief_or_else_their_payload():
     finally:
         end_process(hub)
 
+
+
+def test_a_subscribe_handler_runs_on_the_thread_that_read_the_sample():
+    """No hand-over to a Python thread of zenoh-python's own (one more wake-up per
+    message on the latency path): the handler runs on Zenoh's receive thread."""
+    import threading
+
+    port = free_port()
+    hub = subprocess.Popen(swarm_cmd("hub", "--port", str(port)), stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    try:
+        assert wait_for_port("127.0.0.1", port, 20.0)
+        ep = [f"tcp/127.0.0.1:{port}"]
+        with Bus("t", connect=ep) as rx, Bus("t", connect=ep) as tx:
+            threads: list[str] = []
+
+            def handler(_k: str, _m: dict, _t: int) -> None:
+                tid = threading.get_native_id()
+                with open(f"/proc/self/task/{tid}/comm") as f:
+                    threads.append(f.read().strip())
+
+            rx.subscribe(keys.robot_states("t"), handler, "robot_state_brief")
+            msg = {"schema": SCHEMA_VERSION, "id": 1, "t_ns": 0, "group": 0,
+                   "p": [0.0, 0.0], "u": [0.0, 0.0]}
+            assert wait_until(lambda: (tx.put(keys.robot_state("t", 1),
+                                              {**msg, "t_ns": time.time_ns()}),
+                                       bool(threads))[-1], 20.0)
+            # Zenoh names its receive runtime's workers rx-0, rx-1, ...
+            assert all(name.startswith("rx-") for name in threads), threads
+    finally:
+        end_process(hub)
