@@ -315,8 +315,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             cell_subs[(0, 0)] = bus.subscribe_drained(keys.robot_states(prefix),
                                                       "robot_state_brief")
         # goals, membership, events and (except on a latency probe) the abstract state are
-        # read at the tick: a Python callback costs a thread hand-over per message
-        # (zenoh-python runs each on a thread of its own)
+        # read at the tick: a Python callback per message takes the GIL and decodes on
+        # Zenoh's thread each time, where draining does them all at once, hot
         mission_subs = [(bus.subscribe_drained(f"{prefix}/group/*/goal", "goal", 64), on_goal),
                         (bus.subscribe_drained(f"{prefix}/group/*/members", "members", 64),
                          on_members),

@@ -14,7 +14,10 @@ processes) run for a fixed window without stopping at convergence.  Figures:
 - achieved rate (min / median / max over robots) and the fraction of ticks within 10 %
   of their period (target >= 95 %);
 - RSS per agent (VmRSS, median and max) and CPU per agent (utime + stime over the
-  window), read from /proc by PID.
+  window), read from /proc by PID;
+- the whole machine over the window from /proc/stat: busy % of both cores, and steal %,
+  the time the hypervisor gave our virtual CPUs to another guest (a noisy neighbour:
+  latency figures from a run with steal above a few % are not comparable).
 
 The machine is shared: compare rows of one run, not runs of different days.
 """
@@ -56,6 +59,12 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def _cpu_times() -> list[int]:
+    """The machine's cpu line of /proc/stat: user nice system idle iowait irq softirq
+    steal (in clock ticks)."""
+    return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+
+
 def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> dict:
     sc = load_scenario("paper-20-robots").with_overrides(
         robots=n, seed=seed, rate_hz=(rate, rate) if rate else None,
@@ -64,17 +73,20 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
             "--duration", str(window_s + 5.0)]
     if rate:
         args += ["--rate", f"{rate}:{rate}"]
-    samples: dict = {"cpu0": None, "cpu1": None, "t0": 0.0, "t1": 0.0, "rss": []}
+    samples: dict = {"cpu0": None, "cpu1": None, "t0": 0.0, "t1": 0.0, "rss": [],
+                     "stat0": None, "stat1": None}
 
     def sampler(launcher, elapsed: float) -> None:
         pids = launcher.agent_pids()
         if samples["cpu0"] is None and elapsed >= 3.0:  # after start-up transients
             samples["cpu0"] = {p: _cpu_s(p) for p in pids}
             samples["t0"] = time.monotonic()
+            samples["stat0"] = _cpu_times()
         elif samples["cpu0"] is not None and elapsed <= window_s + 3.0:
             samples["cpu1"] = {p: _cpu_s(p) for p in pids}
             samples["t1"] = time.monotonic()
             samples["rss"] = [_rss_mb(p) for p in pids]
+            samples["stat1"] = _cpu_times()
 
     opts = LaunchOptions(scenario=sc, scenario_args=args, headless=True,
                          stop_when_converged=False, sampler=sampler,
@@ -88,6 +100,16 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
     s["cpu_per_agent"] = float(np.median(cpu)) if cpu else float("nan")
     s["cpu_agents_total"] = float(np.sum(cpu)) if cpu else float("nan")
     s["rss_mb"] = samples["rss"]
+    # the machine's whole load over the window, and the time the hypervisor gave our
+    # virtual CPUs to someone else (steal): a noisy neighbour shows up here
+    a, b = samples["stat0"], samples["stat1"]
+    if a and b:
+        d = [y - x for x, y in zip(a, b, strict=True)]
+        total = max(1, sum(d))
+        s["machine_busy"] = 1.0 - (d[3] + d[4]) / total
+        s["steal"] = d[7] / total
+    else:
+        s["machine_busy"] = s["steal"] = float("nan")
     return s
 
 
@@ -108,14 +130,15 @@ def row(label: str, s: dict) -> str:
             f"{up:>6.2f} {down:>6.2f} {up + down:>6.2f} {up99 + down99:>7.2f} "
             f"{rss_med:>6.1f} {rss_max:>6.1f} "
             f"{100 * s['cpu_per_agent']:>6.1f} {s['cpu_agents_total']:>6.2f} "
-            f"{s.get('missed_ticks', 0):>6}"
+            f"{s.get('missed_ticks', 0):>6} {100 * s['machine_busy']:>5.0f} "
+            f"{100 * s['steal']:>5.1f}"
             + ("" if s.get("stopped_because") == "duration" else
                f"  (stopped: {s.get('stopped_because')})"))
 
 
 HEAD = (f"{'run':22} {'procs':>5} {'r_min':>6} {'r_med':>6} {'r_max':>6} {'ontime%':>6} "
         f"{'r->o':>6} {'o->r':>6} {'r-o-r':>6} {'p99sum':>7} {'rssMB':>6} {'rssMx':>6} "
-        f"{'cpu%':>6} {'cores':>6} {'missed':>6}")
+        f"{'cpu%':>6} {'cores':>6} {'missed':>6} {'busy%':>5} {'steal':>5}")
 
 
 def main() -> None:

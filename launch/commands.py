@@ -225,8 +225,8 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--probe-every", type=_int_at_least(1), default=5, metavar="K",
                    help="robots 0, K, 2K, ... time the arrival of each abstract state, for "
                         "net_latency_ms.observer_to_robot (default 5; 1: every robot). A "
-                        "probe pays a thread hand-over per message; the others read the "
-                        "abstract state at their tick")
+                        "probe runs Python for each message as it arrives; the others "
+                        "read the abstract state at their tick")
     f = p.add_argument_group("fault injection (times in seconds after the start)")
     _net_fault_options(f)
     f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",

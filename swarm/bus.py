@@ -234,9 +234,9 @@ class Bus:
 
         No Python callback runs per sample: Zenoh queues samples (keeping the newest
         ``capacity``), and :meth:`Drained.drain` decodes and validates them when the
-        control loop asks, once per tick.  A callback per sample costs a thread wake-up
-        (about 90 us of CPU, DESIGN.md section 9); with every robot receiving every
-        other robot's state that dominates an agent's CPU.
+        control loop asks, once per tick.  A Python callback per sample takes the GIL
+        and decodes on Zenoh's thread each time (DESIGN.md section 9); with every robot
+        receiving every other robot's state that dominates an agent's CPU.
         """
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
         self._keep.append(sub)
