@@ -203,6 +203,7 @@ class _Monitor:
         self.t0_ns = 0
         self.lat_abstract: list[float] = []
         self.lat_neighbour: list[float] = []
+        self.tick_ms: list[float] = []
         self.lat_in: list[float] = []
         self.missed: dict[int, int] = {}
         self.agent_invalid: dict[int, int] = {}
@@ -234,6 +235,8 @@ class _Monitor:
                     self.lat_abstract.append(m["lat_abstract_ms"])
                 if m.get("lat_neighbour_ms", -1) >= 0:
                     self.lat_neighbour.append(m["lat_neighbour_ms"])
+                if "tick_ms" in m:
+                    self.tick_ms.append(m["tick_ms"])
                 self.missed[m["id"]] = m.get("missed", 0)
                 if "pid" in m:
                     self.pids.add(m["pid"])
@@ -421,6 +424,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     "observer_to_robot": _stat(mon.lat_abstract),
                     "robot_to_robot": _stat(mon.lat_neighbour),
                 }
+                # each tick's computation in the agents, from its start to sending
+                summary["tick_ms"] = _stat(mon.tick_ms)
                 summary["missed_ticks"] = int(sum(mon.missed.values()))
                 summary["processes"] = len(mon.pids)  # agent processes seen publishing
                 summary["messages_invalid"] = int(sum(mon.agent_invalid.values())) + \

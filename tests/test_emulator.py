@@ -42,6 +42,9 @@ def test_four_robots_converge_as_separate_processes(tmp_path):
     assert s["qp"]["ticks"] > 100
     # robot 0 is a latency probe (every 5th robot by default): the hop is timed
     assert s["net_latency_ms"]["observer_to_robot"]["p99"] >= 0
+    # each tick's computation, as the robots measured it: more than nothing, well
+    # within the shortest period (robots run at 8 to 15 Hz: 67 ms)
+    assert 0 < s["tick_ms"]["median"] <= s["tick_ms"]["p99"] < 60
 
 
 def test_only_latency_probes_time_the_abstract_state(tmp_path):
