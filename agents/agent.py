@@ -322,7 +322,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                          on_members),
                         (bus.subscribe_drained(f"{prefix}/event/*", "event", 256), on_event)]
         if cfg.latency_probe:
-            bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract_brief")
+            bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract_brief",
+                          direct=True)
         else:
             mission_subs.append((bus.subscribe_drained(f"{prefix}/group/*/abstract",
                                                        "abstract_brief", 16), on_abstract))

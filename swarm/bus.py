@@ -185,11 +185,20 @@ class Bus:
         key_expr: str,
         callback: Callable[[str, dict, int], None],
         kind: str | None = None,
+        direct: bool = False,
     ) -> Any:
         """Subscribe; ``callback(key, msg, recv_ns)`` gets only valid messages.
 
         ``kind`` is the message kind to validate against; by default it is
         taken from each sample's key (:func:`swarm.wire.kind_of_key`).
+
+        ``direct``: run the handler on the Zenoh thread that read the sample, not on
+        the Python thread zenoh-python hands each sample to by default.  That saves a
+        wake-up per message, for a few messages a second on the latency path (a latency
+        probe's abstract state: 7 of 10 paired runs faster at N = 20, 20 Hz).  It is
+        wrong for a busy subscription: that thread then waits for the GIL for every
+        message and reads nothing meanwhile.  The observer's 1,000 states a second at
+        N = 100 queued up to 150 ms median behind it, against 80 ms handed over.
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -203,13 +212,8 @@ class Bus:
             except Exception:  # a bug in a handler must not kill Zenoh's thread
                 _log.exception("handler for %s failed", key)
 
-        # run on the thread that read the sample (indirect=False): by default zenoh-python
-        # hands each sample to a Python thread of its own, one more wake-up per message
-        # on the latency path (7 of 10 paired runs faster, median robot -> observer ->
-        # robot 2.35 against 2.68 ms at N = 20, 20 Hz).  The handler holds that thread
-        # while it waits for the GIL, so handlers stay short: decode, validate, store.
         sub = self.session.declare_subscriber(
-            key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
+            key_expr, zenoh.handlers.Callback(on_sample, indirect=not direct))
         self._keep.append(sub)
         return sub
 

@@ -61,9 +61,10 @@ def test_states_are_read_from_their_brief_or_else_their_payload():
 
 
 
-def test_a_subscribe_handler_runs_on_the_thread_that_read_the_sample():
-    """No hand-over to a Python thread of zenoh-python's own (one more wake-up per
-    message on the latency path): the handler runs on Zenoh's receive thread."""
+def test_a_direct_handler_runs_on_the_thread_that_read_the_sample():
+    """direct=True: no hand-over to a Python thread of zenoh-python's own (one more
+    wake-up per message on the latency path), the handler runs on Zenoh's receive
+    thread; by default it is handed over."""
     import threading
 
     port = free_port()
@@ -73,20 +74,27 @@ def test_a_subscribe_handler_runs_on_the_thread_that_read_the_sample():
         assert wait_for_port("127.0.0.1", port, 20.0)
         ep = [f"tcp/127.0.0.1:{port}"]
         with Bus("t", connect=ep) as rx, Bus("t", connect=ep) as tx:
-            threads: list[str] = []
+            threads: dict[int, list[str]] = {1: [], 2: []}
 
-            def handler(_k: str, _m: dict, _t: int) -> None:
+            def handler(_k: str, m: dict, _t: int) -> None:
                 tid = threading.get_native_id()
                 with open(f"/proc/self/task/{tid}/comm") as f:
-                    threads.append(f.read().strip())
+                    threads[m["id"]].append(f.read().strip())
 
-            rx.subscribe(keys.robot_states("t"), handler, "robot_state_brief")
-            msg = {"schema": SCHEMA_VERSION, "id": 1, "t_ns": 0, "group": 0,
+            rx.subscribe(keys.robot_state("t", 1), handler, "robot_state_brief", direct=True)
+            rx.subscribe(keys.robot_state("t", 2), handler, "robot_state_brief")
+            msg = {"schema": SCHEMA_VERSION, "t_ns": 0, "group": 0,
                    "p": [0.0, 0.0], "u": [0.0, 0.0]}
-            assert wait_until(lambda: (tx.put(keys.robot_state("t", 1),
-                                              {**msg, "t_ns": time.time_ns()}),
-                                       bool(threads))[-1], 20.0)
+
+            def send_both() -> bool:
+                for rid in (1, 2):
+                    tx.put(keys.robot_state("t", rid), {**msg, "id": rid,
+                                                        "t_ns": time.time_ns()})
+                return bool(threads[1]) and bool(threads[2])
+
+            assert wait_until(send_both, 20.0)
             # Zenoh names its receive runtime's workers rx-0, rx-1, ...
-            assert all(name.startswith("rx-") for name in threads), threads
+            assert all(name.startswith("rx-") for name in threads[1]), threads
+            assert not any(name.startswith("rx-") for name in threads[2]), threads
     finally:
         end_process(hub)
