@@ -392,7 +392,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             msg = robot_state_msg(cfg.rid, seq, sent_ns, group, pose_s, q, res, period,
                                   dt_actual, age_abs, res.neighbour_age_s)
             msg["u"] = [u_s[0], u_s[1]]
-            msg["tick_ms"] = (sent_ns - now_ns) * 1e-6
+            msg["tick_ms"] = busy_s * 1e3
             la, ln = latest.lat_abstract_ms, latest.lat_neighbour_ms
             msg["lat_abstract_ms"] = float(statistics.median(la)) if la else -1.0
             msg["lat_neighbour_ms"] = float(statistics.median(ln)) if ln else -1.0
