@@ -315,8 +315,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             cell_subs[(0, 0)] = bus.subscribe_drained(keys.robot_states(prefix),
                                                       "robot_state_brief")
         # goals, membership, events and (except on a latency probe) the abstract state are
-        # read at the tick: a Python callback per message takes the GIL and decodes on
-        # Zenoh's thread each time, where draining does them all at once, hot
+        # read at the tick: a Python callback per message costs a thread hand-over and a
+        # decode each time, where draining does them all at once, hot
         mission_subs = [(bus.subscribe_drained(f"{prefix}/group/*/goal", "goal", 64), on_goal),
                         (bus.subscribe_drained(f"{prefix}/group/*/members", "members", 64),
                          on_members),
@@ -390,8 +390,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             pose_s, q, u_s = body_state_after(pose, res.v, res.omega, robot.offset_m, busy_s)
             own_p[0] = q
             msg = robot_state_msg(cfg.rid, seq, sent_ns, group, pose_s, q, res, period,
-                                  dt_actual, age_abs, res.neighbour_age_s)
-            msg["u"] = [u_s[0], u_s[1]]
+                                  dt_actual, age_abs, res.neighbour_age_s, u_s)
             msg["tick_ms"] = busy_s * 1e3
             la, ln = latest.lat_abstract_ms, latest.lat_neighbour_ms
             msg["lat_abstract_ms"] = float(statistics.median(la)) if la else -1.0

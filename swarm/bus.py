@@ -6,7 +6,9 @@ prefix, and the codec (:mod:`swarm.wire`).  Every received payload is decoded
 and validated here; what fails is dropped and counted in ``Bus.invalid``, so a
 malformed message never reaches a callback, let alone the math.
 
-Callbacks run on Zenoh's threads: they only decode, validate and store.
+Callbacks run on the Python thread zenoh-python hands each sample to, or with
+``direct=True`` on Zenoh's own receive thread: either way they only decode, validate
+and store.
 """
 
 from __future__ import annotations
@@ -238,8 +240,8 @@ class Bus:
 
         No Python callback runs per sample: Zenoh queues samples (keeping the newest
         ``capacity``), and :meth:`Drained.drain` decodes and validates them when the
-        control loop asks, once per tick.  A Python callback per sample takes the GIL
-        and decodes on Zenoh's thread each time (DESIGN.md section 9); with every robot
+        control loop asks, once per tick.  A Python callback per sample costs a thread
+        hand-over and a decode each time (DESIGN.md section 9); with every robot
         receiving every other robot's state that dominates an agent's CPU.
         """
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))

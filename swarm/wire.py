@@ -424,15 +424,19 @@ JSON_SCHEMAS: dict[str, dict] = {
 
 def robot_state_msg(
     rid: int, seq: int, t_ns: int, group: int, pose, p, tick, period_s: float, dt_s: float,
-    age_abstract_s: float, age_neighbour_s: float,
+    age_abstract_s: float, age_neighbour_s: float, u=None,
 ) -> dict:
-    """Build a robot state message from a :class:`swarm.tick.TickResult`."""
+    """Build a robot state message from a :class:`swarm.tick.TickResult`.
+
+    ``pose``, ``p`` and ``u`` are the body at ``t_ns``; ``u`` None: the tick's own
+    (the twin, whose states are sent at the tick)."""
     r = tick.report
+    u = tick.u if u is None else u
     return {
         "schema": SCHEMA_VERSION, "id": rid, "seq": seq, "t_ns": t_ns, "group": group,
         "pose": [float(pose[0]), float(pose[1]), float(pose[2])],
         "p": [float(p[0]), float(p[1])],
-        "u": [float(tick.u[0]), float(tick.u[1])],
+        "u": [float(u[0]), float(u[1])],
         "u_star": [float(tick.u_star[0]), float(tick.u_star[1])],
         "nu": [float(tick.nu[0]), float(tick.nu[1])],
         "nu_star": [float(tick.nu_star[0]), float(tick.nu_star[1])],
