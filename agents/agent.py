@@ -145,13 +145,20 @@ class NeighbourTable:
         return len(self._rows)
 
     def update(self, rid: int, p: list[float], u: list[float], t_ns: int) -> None:
+        self.update_fields((rid, 0, t_ns, p[0], p[1], u[0], u[1]))
+
+    def update_fields(self, f: tuple) -> None:
+        """Store a brief's fields ``(id, group, t_ns, px, py, ux, uy)``
+        (:func:`swarm.wire.unpack_brief`); an older state than the stored one is
+        ignored."""
+        rid, t_ns = f[0], f[2]
         if rid == self.own_id:
             return
         with self.lock:
             old = self._rows.get(rid)
             if old is not None and t_ns <= old[4]:
                 return  # out of order
-            self._rows[rid] = (p[0], p[1], u[0], u[1], t_ns, False)
+            self._rows[rid] = (f[3], f[4], f[5], f[6], t_ns, False)
 
     def remove(self, rid: int) -> None:
         """Forget a robot (it left the cells this robot listens to)."""
@@ -218,13 +225,16 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
     def inside_block(p) -> bool:
         return not block or cell_of(p, cfg.cell_m) in block
 
-    def on_state(key: str, m: dict, recv_ns: int) -> None:
-        if cfg.scope == "cells" and not inside_block(m["p"]):
-            table.remove(m["id"])  # it left our cells (its last message says where to)
+    drain_ns = [0]  # when the current drain began: a drained state's time of use
+
+    def on_state(f: tuple) -> None:
+        rid, t_ns = f[0], f[2]  # (id, group, t_ns, px, py, ux, uy): a neighbour brief
+        if block and cell_of(f[3:5], cfg.cell_m) not in block:
+            table.remove(rid)  # it left our cells (its last message says where to)
             return
-        table.update(m["id"], m["p"], m["u"], m["t_ns"])
-        if m["id"] != cfg.rid and len(latest.lat_neighbour_ms) < 10000:
-            latest.lat_neighbour_ms.append(max(0.0, (recv_ns - m["t_ns"]) * 1e-6))
+        table.update_fields(f)
+        if rid != cfg.rid and len(latest.lat_neighbour_ms) < 10000:
+            latest.lat_neighbour_ms.append(max(0.0, (drain_ns[0] - t_ns) * 1e-6))
 
     def on_abstract(key: str, m: dict, recv_ns: int) -> None:
         g = m["group"]
@@ -304,7 +314,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                         f"{prefix}/robot/*/state/cell/{cc[0]}/{cc[1]}", "robot_state_brief")
                 for cc in set(cell_subs) - new:
                     old = cell_subs.pop(cc)
-                    old.drain(on_state)  # what it still holds is news too
+                    old.drain_briefs(on_state)  # what it still holds is news too
                     bus.unsubscribe(old.sub)
                 block = new
                 table.prune_outside(inside_block)
@@ -362,8 +372,9 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                 pose = unicycle_step(*pose, cmd[0], cmd[1], now - last_tick_mono)
             dt_actual = 0.0 if last_tick_mono is None else now - last_tick_mono
             last_tick_mono = now
+            drain_ns[0] = now_ns
             for sub in list(cell_subs.values()):  # neighbours' states, queued since last tick
-                sub.drain(on_state)
+                sub.drain_briefs(on_state)
             for sub, handler in mission_subs:
                 sub.drain(handler)
             ab = latest.abstract.get(group)

@@ -24,7 +24,15 @@ from typing import Any
 
 import zenoh
 
-from swarm.wire import DecodeCounter, WireError, decode, decode_brief, encode, kind_of_key
+from swarm.wire import (
+    DecodeCounter,
+    WireError,
+    decode,
+    decode_brief,
+    encode,
+    kind_of_key,
+    unpack_brief,
+)
 
 __all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT"]
 
@@ -369,6 +377,40 @@ class Drained:
             got = self.bus._receive(sample, self.kind)
             if got is not None:
                 callback(got[0], got[1], time.time_ns())
+        return n
+
+
+    def drain_briefs(self, callback: Callable[[tuple], None]) -> int:
+        """Drain a robot-state subscription as neighbour briefs; returns how many samples.
+
+        ``callback(fields)`` gets ``(id, group, t_ns, px, py, ux, uy)``
+        (:func:`swarm.wire.unpack_brief`) of each valid sample, in arrival order: the
+        path of every agent's neighbour states, which builds no message dict.  A state
+        without a brief is decoded from its payload; what does not fit is dropped and
+        counted, as by :meth:`drain`.
+        """
+        bus, n = self.bus, 0
+        while True:
+            try:
+                sample = self.sub.try_recv()
+            except Exception:  # the subscriber is gone (session closing)
+                break
+            if sample is None:
+                break
+            n += 1
+            key = str(sample.key_expr)
+            try:
+                att = sample.attachment
+                if att is not None:
+                    fields = unpack_brief(att.to_bytes(), key)
+                else:
+                    m = decode(sample.payload.to_bytes(), "robot_state_brief", key)
+                    fields = (m["id"], m["group"], m["t_ns"], *m["p"], *m["u"])
+            except Exception as err:  # WireError, or a payload that cannot even be read
+                bus.invalid.drop("robot_state_brief", err)
+                continue
+            bus.received += 1
+            callback(fields)
         return n
 
 

@@ -22,7 +22,7 @@ import msgpack
 
 __all__ = [
     "SCHEMA_VERSION", "WireError", "keys", "encode", "decode", "KINDS", "kind_of_key",
-    "JSON_SCHEMAS", "DecodeCounter", "encode_brief", "decode_brief", "BRIEF",
+    "JSON_SCHEMAS", "DecodeCounter", "encode_brief", "decode_brief", "unpack_brief", "BRIEF",
 ]
 
 SCHEMA_VERSION = 1
@@ -339,26 +339,37 @@ def encode_brief(rid: int, group: int, t_ns: int, p, u) -> bytes:
                       float(u[0]), float(u[1]))
 
 
-def decode_brief(data: bytes, key: str | None = None) -> dict:
-    """Decode and validate a neighbour brief; raises WireError if it does not fit.
+def unpack_brief(data: bytes, key: str | None = None
+                 ) -> tuple[int, int, int, float, float, float, float]:
+    """Unpack and validate a neighbour brief; raises WireError if it does not fit.
 
-    Returns the fields of a ``robot_state_brief`` message: id, group, t_ns, p, u.  With
-    ``key``, the id in the key must match.
+    Returns ``(id, group, t_ns, px, py, ux, uy)``: what a neighbour reads of a robot
+    state, as plain values (the per-message path of every agent's drain, which builds
+    no dict).  With ``key``, the id in the key must match: ``.../robot/{id}/state``,
+    with or without the cell suffix.
     """
     if len(data) != BRIEF.size:
         raise WireError(f"brief: expected {BRIEF.size} bytes, got {len(data)}")
-    ver, rid, group, t_ns, px, py, ux, uy = BRIEF.unpack(data)
+    ver, rid, group, t_ns, px, py, ux, uy = fields = BRIEF.unpack(data)
     if ver != SCHEMA_VERSION:
         raise WireError(f"brief: schema version {ver} is not {SCHEMA_VERSION}")
     if rid > MAX_ID or not -1 <= group <= MAX_ID or t_ns < 0:
         raise WireError("brief: id, group or t_ns out of range")
-    for v in (px, py, ux, uy):
-        if not math.isfinite(v) or abs(v) > _MAX_ABS:
-            raise WireError("brief: non-finite or out of range")
+    # one chained test: NaN fails every comparison, so this rejects NaN, inf and huge
+    if not (abs(px) <= _MAX_ABS and abs(py) <= _MAX_ABS and abs(ux) <= _MAX_ABS
+            and abs(uy) <= _MAX_ABS):
+        raise WireError("brief: non-finite or out of range")
     if key is not None:
         parts = _key_parts(key)
         if len(parts) < 2 or parts[-2] != str(rid):
             raise WireError(f"id {rid} does not match key {key}")
+    return fields[1:]
+
+
+def decode_brief(data: bytes, key: str | None = None) -> dict:
+    """Decode and validate a neighbour brief into a message dict (see
+    :func:`unpack_brief`): the fields of a ``robot_state_brief``, id, group, t_ns, p, u."""
+    rid, group, t_ns, px, py, ux, uy = unpack_brief(data, key)
     return {"schema": SCHEMA_VERSION, "id": rid, "group": group, "t_ns": t_ns,
             "p": [px, py], "u": [ux, uy]}
 

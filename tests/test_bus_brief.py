@@ -30,14 +30,22 @@ def hub_endpoint():
         end_process(hub)
 
 
-def test_states_are_read_from_their_brief_or_else_their_payload(hub_endpoint):
+@pytest.mark.parametrize("reader", ["drain", "drain_briefs"])
+def test_states_are_read_from_their_brief_or_else_their_payload(hub_endpoint, reader):
+    """Both readers of a drained subscription: message dicts (``drain``) and the agents'
+    plain fields (``drain_briefs``) keep and drop the same samples."""
     ep = hub_endpoint
     with Bus("t", connect=ep) as rx, Bus("t", connect=ep) as tx:
         got: dict[int, dict] = {}
         inbox = rx.subscribe_drained(keys.robot_states("t"), "robot_state_brief")
 
         def drain() -> None:
-            inbox.drain(lambda _k, m, _t: got.__setitem__(m["id"], m))
+            if reader == "drain":
+                inbox.drain(lambda _k, m, _t: got.__setitem__(m["id"], m))
+            else:
+                inbox.drain_briefs(lambda f: got.__setitem__(
+                    f[0], {"id": f[0], "group": f[1], "t_ns": f[2], "p": [f[3], f[4]],
+                           "u": [f[5], f[6]]}))
 
         def state(rid: int, p: list[float]) -> dict:
             return {"schema": SCHEMA_VERSION, "id": rid, "t_ns": time.time_ns(),

@@ -30,6 +30,7 @@ from swarm.wire import (
     keys,
     kind_of_key,
     robot_state_msg,
+    unpack_brief,
 )
 
 
@@ -278,10 +279,23 @@ def test_brief_round_trip_matches_the_payload_fields():
     (SCHEMA_VERSION, 3, 0, 1, math.nan, 0.0, 0.0, 0.0),
     (SCHEMA_VERSION, 3, 0, 1, 0.0, 0.0, math.inf, 0.0),
     (SCHEMA_VERSION, 3, 0, 1, 0.0, 2e6, 0.0, 0.0),
+    (SCHEMA_VERSION, 3, 0, 1, 0.0, 0.0, 0.0, -math.inf),
+    (SCHEMA_VERSION, 3, 0, 1, -2e6, 0.0, 0.0, 0.0),
 ])
-def test_bad_briefs_are_refused(fields):
+@pytest.mark.parametrize("reader", [decode_brief, unpack_brief])
+def test_bad_briefs_are_refused(fields, reader):
     with pytest.raises(WireError):
-        decode_brief(BRIEF.pack(*fields))
+        reader(BRIEF.pack(*fields))
+
+
+def test_unpack_brief_gives_the_fields_of_decode_brief():
+    brief = encode_brief(7, 2, 123, (1.5, -2.0), (0.25, -0.5))
+    key = keys.robot_state("swarm", 7, (1, -1))
+    assert unpack_brief(brief, key) == (7, 2, 123, 1.5, -2.0, 0.25, -0.5)
+    m = decode_brief(brief, key)
+    assert (m["id"], m["group"], m["t_ns"], *m["p"], *m["u"]) == unpack_brief(brief, key)
+    with pytest.raises(WireError):
+        unpack_brief(brief, keys.robot_state("swarm", 8, (1, -1)))
 
 
 def test_brief_with_another_id_than_its_key_is_refused():
