@@ -213,6 +213,8 @@ class _Monitor:
         self.drop_pending: dict[int, int] = {}  # robot id -> t_ns of its drop
         self.drop_detected_s: dict[int, float] = {}
         self.component_invalid: dict[str, int] = {}
+        self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
+        self.monitor_last_error = ""
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
         from swarm.wire import kind_of_key
@@ -331,6 +333,48 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, mon: _Monitor, prefix: 
     console.print(f"fault: {f.describe()}", highlight=False)
 
 
+#: How much lower the launcher's bookkeeping runs than the processes it starts.
+MONITOR_NICE = 10
+
+
+def lower_thread_priority(by: int) -> bool:
+    """Raise the calling thread's nice value by ``by`` (at most to 19); True if done.
+
+    Only on Linux, where a nice value belongs to a thread (``setpriority`` with the
+    thread's id); elsewhere it would lower the whole process, and nothing is done.
+    Processes this thread starts afterwards would inherit the value, so a thread that
+    starts processes must not call this.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
+        return True
+    except OSError:
+        return False
+
+
+def _monitor(inbox, mon: _Monitor, halt: threading.Event) -> None:
+    """Drain the launcher's subscription into the monitor a few times a second, until
+    ``halt``.
+
+    It runs on a thread of its own at a lower priority (:data:`MONITOR_NICE`): the
+    summary's bookkeeping, a thousand robot states a second at N = 100, waits while a
+    robot's control loop needs the CPU.  The main thread, which starts, signals and
+    restarts processes, keeps the launcher's own priority, and so do they.
+    """
+    lower_thread_priority(MONITOR_NICE)
+    while True:
+        try:
+            inbox.drain(mon.on_message, budget_s=0.5)
+        except Exception as exc:  # a bug in the bookkeeping: say so, keep monitoring
+            mon.monitor_errors += 1
+            mon.monitor_last_error = f"{type(exc).__name__}: {exc}"
+        if halt.wait(0.25):
+            return
+
+
 def run_launch(opts: LaunchOptions, console=None) -> dict:
     """Run one launch to the end; returns the summary dict."""
     from rich.console import Console
@@ -350,6 +394,10 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             # the monitor drains its queue a few times a second: no wake-up per message
             inbox = bus.subscribe_drained(f"{opts.prefix}/**", None, capacity=1 << 17)
             bus.watch_alive("agent", mon.on_alive)
+            halt = threading.Event()
+            monitor = threading.Thread(target=_monitor, args=(inbox, mon, halt),
+                                       name="monitor", daemon=True)
+            monitor.start()
             live = None
             if not opts.headless:
                 live = Live(console=console, refresh_per_second=4, transient=False)
@@ -357,9 +405,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             try:
                 t_start_wait = time.monotonic()
                 failed = False
-                while not mon.started.is_set():
-                    inbox.drain(mon.on_message, budget_s=0.5)
-                    if stop.wait(0.1):
+                while not mon.started.wait(0.1):
+                    if stop.is_set():
                         reason = "interrupted"
                         failed = True
                         break
@@ -382,7 +429,6 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     if stop.wait(0.25):
                         reason = "interrupted"
                         break
-                    inbox.drain(mon.on_message, budget_s=0.5)
                     elapsed = time.monotonic() - t_run
                     with mon.lock:
                         done = mon.builder is not None and mon.builder.converged()
@@ -412,6 +458,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             finally:
                 if live is not None:
                     live.stop()
+                halt.set()
+                monitor.join(5.0)
             inbox.drain(mon.on_message, budget_s=2.0)  # what arrived since the last look
             with mon.lock:
                 builder = mon.builder
@@ -435,6 +483,9 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     **{k: int(v) for k, v in mon.component_invalid.items()},
                     "launcher": bus.invalid.total, "launcher_last": bus.invalid.last_error}
                 summary["messages_lost"] = int(sum(mon.lost.values()))
+                if mon.monitor_errors:
+                    summary["monitor_errors"] = {"count": mon.monitor_errors,
+                                                 "last": mon.monitor_last_error}
                 summary["faults"] = opts.faults.describe()
                 summary["dropped"] = opts.faults.dropped_ids
                 summary["frozen"] = sorted({f.target for f in opts.faults.timed

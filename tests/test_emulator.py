@@ -136,6 +136,22 @@ def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
     assert a["port"] != b["port"]
 
 
+def _nice(tid: int) -> int:
+    """The nice value of a thread or process (Linux /proc stat, field 19)."""
+    with open(f"/proc/{tid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[16])
+
+
+def _thread_nices(pid: int) -> list[int]:
+    out = []
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out.append(_nice(int(t)))
+        except OSError:
+            pass
+    return out
+
+
 def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
     proc = subprocess.Popen(
         swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record",
@@ -148,6 +164,13 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
         assert wait_until(lambda: len(children_of(proc.pid)) >= 7, 60.0), children_of(proc.pid)
         kids = children_of(proc.pid)
         assert all(pid_running(k) for k in kids)
+        # the launcher's bookkeeping runs on a thread 10 nice levels down; the processes
+        # it started, and the thread that starts them, keep the launcher's priority
+        base = _nice(proc.pid)
+        if base <= 9:
+            assert wait_until(lambda: base + 10 in _thread_nices(proc.pid), 30.0), \
+                _thread_nices(proc.pid)
+            assert all(_nice(k) == base for k in kids), [_nice(k) for k in kids]
         os.kill(proc.pid, signal.SIGINT)
         assert proc.wait(30) == 1  # interrupted: not converged
         assert wait_until(lambda: not any(pid_running(k) for k in kids), 10.0)
