@@ -55,6 +55,8 @@ class AgentConfig:
     # a latency probe receives the abstract state through a callback, to time its arrival
     # (the one-way observer -> robot latency); the others read it at the tick
     latency_probe: bool = False
+    # Zenoh's threads run this many nice levels below the control loop (swarm.sched)
+    io_nice: int = 5
 
 
 def cell_of(p: np.ndarray, cell_m: float) -> tuple[int, int]:
@@ -340,6 +342,9 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         bus.watch_alive("agent", on_alive)
         bus.queryable(keys.robot_bid(prefix, cfg.rid), on_bid)
         bus.declare_alive("agent", cfg.rid)
+        # what Zenoh receives waits in a ring for the tick anyway: on a busy machine the
+        # control loop gets the CPU first
+        bus.lower_io_priority(cfg.io_nice)
         state_key = keys.robot_state(prefix, cfg.rid,
                                      my_cell if cfg.scope == "cells" else None)
         pid = os.getpid()

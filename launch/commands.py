@@ -103,6 +103,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
                       jitter_s=net.jitter_ms / 1e3, loss=net.loss, seed=sc.seed,
                       walls=obstacle_edges(sc.obstacles), scope=args.scope,
                       cell_m=args.cell, latency_probe=args.latency_probe,
+                      io_nice=args.io_nice,
                       group=next(g for g, spec in enumerate(sc.group_specs())
                                  if args.id in spec.robots))
     run_agent(cfg)
@@ -270,6 +271,9 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--latency-probe", action="store_true",
                    help="receive the abstract state through a callback and report its "
                         "one-way latency (lat_abstract_ms in the state messages)")
+    p.add_argument("--io-nice", type=_int_at_least(0), default=5, metavar="N",
+                   help="run Zenoh's threads N nice levels below the control loop (Linux; "
+                        "default 5, 0: same level)")
     _net_options(p)
     _net_fault_options(p)
     p.set_defaults(func=cmd_agent)

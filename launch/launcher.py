@@ -25,6 +25,7 @@ from launch.faults import FaultPlan, TimedFault
 from swarm.abstraction import abstract_error
 from swarm.bus import Bus, free_port, install_stop_handlers, wait_for_port
 from swarm.scenario import Scenario
+from swarm.sched import lower_priority
 from swarm.summary import SummaryBuilder
 from swarm.tick import obstacle_edges
 
@@ -337,24 +338,6 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, mon: _Monitor, prefix: 
 MONITOR_NICE = 10
 
 
-def lower_thread_priority(by: int) -> bool:
-    """Raise the calling thread's nice value by ``by`` (at most to 19); True if done.
-
-    Only on Linux, where a nice value belongs to a thread (``setpriority`` with the
-    thread's id); elsewhere it would lower the whole process, and nothing is done.
-    Processes this thread starts afterwards would inherit the value, so a thread that
-    starts processes must not call this.
-    """
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
-        return True
-    except OSError:
-        return False
-
-
 def _monitor(inbox, mon: _Monitor, halt: threading.Event) -> None:
     """Drain the launcher's subscription into the monitor a few times a second, until
     ``halt``.
@@ -364,7 +347,7 @@ def _monitor(inbox, mon: _Monitor, halt: threading.Event) -> None:
     robot's control loop needs the CPU.  The main thread, which starts, signals and
     restarts processes, keeps the launcher's own priority, and so do they.
     """
-    lower_thread_priority(MONITOR_NICE)
+    lower_priority(MONITOR_NICE)
     while True:
         try:
             inbox.drain(mon.on_message, budget_s=0.5)

@@ -24,6 +24,7 @@ from typing import Any
 
 import zenoh
 
+from swarm.sched import lower_priority, thread_names
 from swarm.wire import (
     DecodeCounter,
     WireError,
@@ -41,6 +42,9 @@ __all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT"]
 # less receive CPU measured at N = 20, 20 Hz (bench/bench_emulator.py).  The runtimes
 # read this when the first session opens; a ZENOH_RUNTIME set by the user wins.
 os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1), app: (worker_threads: 1))")
+
+#: Zenoh's runtime pools (zenoh-runtime's ZRuntime); their threads are named "{pool}-{i}".
+_ZENOH_POOLS = frozenset({"app", "acc", "tx", "rx", "net"})
 
 DEFAULT_PORT = 7447
 _ENCODING = zenoh.Encoding("application/msgpack")
@@ -148,6 +152,23 @@ class Bus:
             except Exception as exc:  # closing must never raise on the way out
                 _log.debug("close: %s", exc)
             self._session = None
+
+    def lower_io_priority(self, by: int) -> int:
+        """Raise the nice value of Zenoh's own threads in this process by ``by``
+        (:mod:`swarm.sched`; Linux only); returns how many threads.
+
+        These are the runtime's workers, named after their pools (``rx-0``, ``tx-0``,
+        ``app-0``, ``net-0``, ...).  A robot calls it once its session is open: what
+        Zenoh receives waits in a ring for the next tick anyway, and on a busy machine
+        the control loop then gets the CPU first.  At N = 100 and 10 Hz that kept
+        97.4-97.9 % of ticks on time in three runs, against 90.5-94.9 % without.
+        """
+        n = 0
+        for tid, name in thread_names().items():
+            pool, _, idx = name.partition("-")
+            if pool in _ZENOH_POOLS and idx.isdigit() and lower_priority(by, tid):
+                n += 1
+        return n
 
     def __enter__(self) -> Bus:
         return self.open()

@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from helpers_proc import (
 )
 
 from swarm.bus import free_port
+from swarm.sched import thread_names
 
 pytestmark = pytest.mark.slow
 
@@ -144,9 +146,9 @@ def _nice(tid: int) -> int:
 
 def _thread_nices(pid: int) -> list[int]:
     out = []
-    for t in os.listdir(f"/proc/{pid}/task"):
+    for t in thread_names(pid):
         try:
-            out.append(_nice(int(t)))
+            out.append(_nice(t))
         except OSError:
             pass
     return out
@@ -171,6 +173,17 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
             assert wait_until(lambda: base + 10 in _thread_nices(proc.pid), 30.0), \
                 _thread_nices(proc.pid)
             assert all(_nice(k) == base for k in kids), [_nice(k) for k in kids]
+            # in each robot, Zenoh's threads (rx-0, tx-0, ...) run 5 below its control loop
+            agents = [k for k in kids if b"agent" in Path(f"/proc/{k}/cmdline").read_bytes()]
+            assert len(agents) == 4
+
+            def zenoh_nices(pid: int) -> list[int]:
+                return [_nice(t) for t, name in thread_names(pid).items()
+                        if name.split("-")[0] in ("rx", "tx", "app", "net")]
+
+            assert wait_until(lambda: all(zenoh_nices(a) and set(zenoh_nices(a)) == {base + 5}
+                                          for a in agents), 30.0), \
+                [zenoh_nices(a) for a in agents]
         os.kill(proc.pid, signal.SIGINT)
         assert proc.wait(30) == 1  # interrupted: not converged
         assert wait_until(lambda: not any(pid_running(k) for k in kids), 10.0)

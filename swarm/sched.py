@@ -1,0 +1,54 @@
+"""Thread priorities: the one place the project sets a nice value (Linux only).
+
+A nice value on Linux belongs to a thread: ``setpriority(PRIO_PROCESS, tid, ...)``
+with a thread id changes that thread alone.  Elsewhere the same call would change the
+whole process, so nothing is done there.  Raising a nice value needs no privilege;
+lowering it again does, so a thread that starts processes must not be lowered (they
+would inherit its value).
+
+Who runs lower, and why (README, "Processes"): a robot's Zenoh threads run 5 below its
+control loop, the launcher's bookkeeping 10 below the processes it starts.  On a busy
+machine the control loops then get the CPU first; on an idle one nothing changes.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+
+__all__ = ["lower_priority", "thread_names", "nice_of"]
+
+
+def lower_priority(by: int, tid: int | None = None) -> bool:
+    """Raise the nice value of thread ``tid`` (default: the calling thread) by ``by``,
+    at most to 19.  True if done; False off Linux or if the thread is gone."""
+    if by <= 0 or not sys.platform.startswith("linux"):
+        return False
+    tid = threading.get_native_id() if tid is None else tid
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
+        return True
+    except OSError:
+        return False
+
+
+def thread_names(pid: int | str = "self") -> dict[int, str]:
+    """Thread id -> name (``comm``) of the threads of a process (Linux /proc; else {})."""
+    out: dict[int, str] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for t in tids:
+        try:
+            with open(f"/proc/{pid}/task/{t}/comm") as f:
+                out[int(t)] = f.read().strip()
+        except (OSError, ValueError):
+            pass
+    return out
+
+
+def nice_of(tid: int) -> int:
+    """The nice value of a thread or process (Linux)."""
+    return os.getpriority(os.PRIO_PROCESS, tid)

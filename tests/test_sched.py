@@ -1,0 +1,57 @@
+"""Thread priorities (swarm/sched.py): a nice value changes one thread, not its process."""
+
+from __future__ import annotations
+
+import sys
+import threading
+
+import pytest
+
+from swarm.sched import lower_priority, nice_of, thread_names
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
+                                reason="per-thread nice values are Linux's")
+
+
+def test_lowering_a_thread_leaves_the_others_alone():
+    main = threading.get_native_id()
+    before = nice_of(main)
+    seen: dict[str, int] = {}
+
+    def worker() -> None:
+        tid = threading.get_native_id()
+        seen["before"] = nice_of(tid)
+        seen["done"] = lower_priority(3)
+        seen["after"] = nice_of(tid)
+        seen["again"] = lower_priority(0)  # nothing to do
+        seen["tid"] = tid
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen["done"] and not seen["again"]
+    assert seen["after"] == min(19, seen["before"] + 3)
+    assert nice_of(main) == before
+
+
+def test_a_lowered_thread_can_lower_another_by_its_id():
+    ready, release = threading.Event(), threading.Event()
+    tid: list[int] = []
+
+    def idle() -> None:
+        tid.append(threading.get_native_id())
+        ready.set()
+        release.wait(10)
+
+    t = threading.Thread(target=idle, name="idle")
+    t.start()
+    try:
+        assert ready.wait(10)
+        before = nice_of(tid[0])
+        assert tid[0] in thread_names()
+        assert lower_priority(2, tid[0])
+        assert nice_of(tid[0]) == min(19, before + 2)
+    finally:
+        release.set()
+        t.join()
+    assert not lower_priority(1, tid[0])  # the thread is gone
