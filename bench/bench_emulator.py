@@ -65,6 +65,9 @@ def _cpu_times() -> list[int]:
     return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
 
 
+IO_NICE: list[str] = []  # --io-nice N for the agents, when given on the command line
+
+
 def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> dict:
     sc = load_scenario("paper-20-robots").with_overrides(
         robots=n, seed=seed, rate_hz=(rate, rate) if rate else None,
@@ -90,7 +93,7 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
 
     opts = LaunchOptions(scenario=sc, scenario_args=args, headless=True,
                          stop_when_converged=False, sampler=sampler,
-                         extra_agent_args=["--scope", scope])
+                         extra_agent_args=["--scope", scope, *IO_NICE])
     from rich.console import Console
 
     s = run_launch(opts, console=Console(file=open(os.devnull, "w")))  # noqa: SIM115
@@ -147,7 +150,11 @@ def main() -> None:
     ap.add_argument("--only", choices=("latency", "scale", "twin"))
     ap.add_argument("--window", type=float, default=20.0, help="seconds measured per run")
     ap.add_argument("--scan", type=int, nargs="+", default=[20, 50, 75, 100])
+    ap.add_argument("--io-nice", type=int, metavar="N",
+                    help="the agents' --io-nice (default: theirs, 5; 0 compares without)")
     args = ap.parse_args()
+    if args.io_nice is not None:
+        IO_NICE[:] = ["--io-nice", str(args.io_nice)]
     if args.only in (None, "latency"):
         print("latency and rates (ms; cpu% of one core per agent; cores: all agents)")
         print(HEAD)
