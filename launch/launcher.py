@@ -338,19 +338,23 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, mon: _Monitor, prefix: 
 MONITOR_NICE = 10
 
 
-def _monitor(inbox, mon: _Monitor, halt: threading.Event) -> None:
-    """Drain the launcher's subscription into the monitor a few times a second, until
-    ``halt``.
+def _monitor(inbox, mon: _Monitor, halt: threading.Event,
+             render: Callable[[], None] | None = None) -> None:
+    """Drain the launcher's subscription into the monitor a few times a second, and
+    redraw the dashboard (``render``) after each drain, until ``halt``.
 
     It runs on a thread of its own at a lower priority (:data:`MONITOR_NICE`): the
-    summary's bookkeeping, a thousand robot states a second at N = 100, waits while a
-    robot's control loop needs the CPU.  The main thread, which starts, signals and
-    restarts processes, keeps the launcher's own priority, and so do they.
+    summary's bookkeeping, a thousand robot states a second at N = 100, and the
+    dashboard (a tenth of a core at N = 20) wait while a robot's control loop needs the
+    CPU.  The main thread, which starts, signals and restarts processes, keeps the
+    launcher's own priority, and so do they.
     """
     lower_priority(MONITOR_NICE)
     while True:
         try:
             inbox.drain(mon.on_message, budget_s=0.5)
+            if render is not None:
+                render()
         except Exception as exc:  # a bug in the bookkeeping: say so, keep monitoring
             mon.monitor_errors += 1
             mon.monitor_last_error = f"{type(exc).__name__}: {exc}"
@@ -378,13 +382,21 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             inbox = bus.subscribe_drained(f"{opts.prefix}/**", None, capacity=1 << 17)
             bus.watch_alive("agent", mon.on_alive)
             halt = threading.Event()
-            monitor = threading.Thread(target=_monitor, args=(inbox, mon, halt),
+            live = None
+            render = None
+            t_run_at: list[float] = []  # when the run began (the dashboard's clock)
+            if not opts.headless:
+                # drawn by the monitor thread, at its lower priority, not by rich's own
+                live = Live(console=console, auto_refresh=False, transient=False)
+                live.start()
+
+                def render() -> None:
+                    if t_run_at:
+                        live.update(_dashboard(mon, sc, time.monotonic() - t_run_at[0]),
+                                    refresh=True)
+            monitor = threading.Thread(target=_monitor, args=(inbox, mon, halt, render),
                                        name="monitor", daemon=True)
             monitor.start()
-            live = None
-            if not opts.headless:
-                live = Live(console=console, refresh_per_second=4, transient=False)
-                live.start()
             try:
                 t_start_wait = time.monotonic()
                 failed = False
@@ -406,6 +418,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                             n = len(mon.alive)
                         console.print(f"starting: {n}/{sc.robots} agents alive", end="\r")
                 t_run = time.monotonic()
+                t_run_at.append(t_run)
                 last_line = 0.0
                 schedule = list(opts.faults.timed)
                 while not failed:
@@ -425,9 +438,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                         break
                     while schedule and schedule[0].t_s <= elapsed:
                         _inject(schedule.pop(0), launcher, bus, mon, opts.prefix, console)
-                    if live is not None:
-                        live.update(_dashboard(mon, sc, elapsed))
-                    elif time.monotonic() - last_line > 1.0:
+                    # (the monitor thread draws the dashboard; headless, a line a second)
+                    if live is None and time.monotonic() - last_line > 1.0:
                         last_line = time.monotonic()
                         with mon.lock:
                             g = mon.groups.get(0)
@@ -439,10 +451,10 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                             txt = f"|err| {float(np.linalg.norm(e)):.3f}"
                         console.print(f"t={elapsed:6.1f} s  {n} agents  {txt}", highlight=False)
             finally:
-                if live is not None:
-                    live.stop()
                 halt.set()
                 monitor.join(5.0)
+                if live is not None:
+                    live.stop()
             inbox.drain(mon.on_message, budget_s=2.0)  # what arrived since the last look
             with mon.lock:
                 builder = mon.builder

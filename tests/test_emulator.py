@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 from pathlib import Path
@@ -194,3 +195,27 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
         for k in kids:
             if pid_running(k):
                 os.kill(k, signal.SIGKILL)
+
+
+def test_the_dashboard_is_drawn_while_the_robots_run():
+    """The monitor thread draws the dashboard (groups, robots, the run's clock) as the run
+    goes, not only at the end, and its bookkeeping fails on no message."""
+    import io
+
+    from rich.console import Console
+
+    from launch.launcher import LaunchOptions, run_launch
+    from swarm.scenario import load_scenario
+
+    path = str(EXAMPLES / "paper-4-robots.toml")
+    sc = load_scenario(path).with_overrides(duration_s=60.0)
+    buf = io.StringIO()
+    s = run_launch(LaunchOptions(scenario=sc, scenario_args=[path, "--duration", "60"]),
+                   console=Console(file=buf, force_terminal=True, width=120))
+    assert s["converged"], s
+    assert "monitor_errors" not in s
+    out = buf.getvalue()
+    clocks = {float(t) for t in re.findall(r"paper-4-robots: t = +([0-9.]+) s", out)}
+    assert len(clocks) >= 10  # redrawn a few times a second, with the time running
+    assert max(clocks) >= 0.8 * s["time_to_converge_s"]
+    assert "abs age ms" in out and "|err|" in out

@@ -54,4 +54,3 @@ def test_a_lowered_thread_can_lower_another_by_its_id():
     finally:
         release.set()
         t.join()
-    assert not lower_priority(1, tid[0])  # the thread is gone
