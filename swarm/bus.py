@@ -19,7 +19,7 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import zenoh
@@ -378,6 +378,21 @@ class Drained:
     def __init__(self, bus: Bus, sub: Any, kind: str | None) -> None:
         self.bus, self.sub, self.kind = bus, sub, kind  # kind None: from each key
 
+    def _queued(self, limit: int = 100000, budget_s: float | None = None) -> Iterator[Any]:
+        """The queued samples, oldest first: at most ``limit``, and for at most
+        ``budget_s`` seconds (checked every 64 samples)."""
+        end = None if budget_s is None else time.monotonic() + budget_s
+        n = 0
+        while n < limit and (end is None or (n & 63) or time.monotonic() < end):
+            try:
+                sample = self.sub.try_recv()
+            except Exception:  # the subscriber is gone (session closing)
+                return
+            if sample is None:
+                return
+            n += 1
+            yield sample
+
     def drain(self, callback: Callable[[str, dict, int], None], limit: int = 100000,
               budget_s: float | None = None) -> int:
         """Decode, validate and hand over the queued samples; returns how many.
@@ -385,21 +400,13 @@ class Drained:
         Stops after ``limit`` samples or ``budget_s`` seconds, so that a caller that
         cannot keep up still gets its loop back (the ring then drops the oldest).
         """
-        end = None if budget_s is None else time.monotonic() + budget_s
         n = 0
-        while n < limit and (end is None or (n & 63) or time.monotonic() < end):
-            try:
-                sample = self.sub.try_recv()
-            except Exception:  # the subscriber is gone (session closing)
-                break
-            if sample is None:
-                break
+        for sample in self._queued(limit, budget_s):
             n += 1
             got = self.bus._receive(sample, self.kind)
             if got is not None:
                 callback(got[0], got[1], time.time_ns())
         return n
-
 
     def drain_briefs(self, callback: Callable[[tuple], None]) -> int:
         """Drain a robot-state subscription as neighbour briefs; returns how many samples.
@@ -411,13 +418,7 @@ class Drained:
         counted, as by :meth:`drain`.
         """
         bus, n = self.bus, 0
-        while True:
-            try:
-                sample = self.sub.try_recv()
-            except Exception:  # the subscriber is gone (session closing)
-                break
-            if sample is None:
-                break
+        for sample in self._queued():
             n += 1
             key = str(sample.key_expr)
             try:
