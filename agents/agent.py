@@ -345,6 +345,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         # what Zenoh receives waits in a ring for the tick anyway: on a busy machine the
         # control loop gets the CPU first
         bus.lower_io_priority(cfg.io_nice)
+        renice_at = time.monotonic() + 2.0  # and again, for Zenoh threads started since
         state_key = keys.robot_state(prefix, cfg.rid,
                                      my_cell if cfg.scope == "cells" else None)
         pid = os.getpid()
@@ -427,6 +428,9 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                     my_cell = rescope(q)
                     state_key = keys.robot_state(prefix, cfg.rid, my_cell)
             outbox.send(state_key, msg, brief)
+            if now >= renice_at:  # after sending: off the latency path
+                bus.lower_io_priority(cfg.io_nice)
+                renice_at = now + 2.0
         outbox.close()
         return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,
                 "pose": list(pose)}

@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from swarm.sched import lower_priority, thread_names
+from swarm.sched import nice_at_least, nice_of, thread_names
 from swarm.wire import (
     DecodeCounter,
     WireError,
@@ -154,19 +154,24 @@ class Bus:
             self._session = None
 
     def lower_io_priority(self, by: int) -> int:
-        """Raise the nice value of Zenoh's own threads in this process by ``by``
-        (:mod:`swarm.sched`; Linux only); returns how many threads.
+        """Put Zenoh's own threads in this process ``by`` nice levels below the calling
+        thread (:mod:`swarm.sched`; Linux only); returns how many threads it changed.
 
-        These are the runtime's workers, named after their pools (``rx-0``, ``tx-0``,
-        ``app-0``, ``net-0``, ...).  A robot calls it once its session is open: what
-        Zenoh receives waits in a ring for the next tick anyway, and on a busy machine
-        the control loop then gets the CPU first.  At N = 100 and 10 Hz that kept
+        These are the runtime's threads, named after their pools (``rx-0``, ``tx-0``,
+        ``app-0``, ``net-0``, ...): the workers, which live as long as the session, and
+        blocking threads, which come and go.  Idempotent, so a robot calls it at start
+        and again every few seconds, for the threads started since.  What Zenoh
+        receives waits in a ring for the next tick anyway, and on a busy machine the
+        control loop then gets the CPU first.  At N = 100 and 10 Hz that kept
         97.4-97.9 % of ticks on time in three runs, against 90.5-94.9 % without.
         """
+        if by <= 0:
+            return 0
+        target = nice_of(threading.get_native_id()) + by
         n = 0
         for tid, name in thread_names().items():
             pool, _, idx = name.partition("-")
-            if pool in _ZENOH_POOLS and idx.isdigit() and lower_priority(by, tid):
+            if pool in _ZENOH_POOLS and idx.isdigit() and nice_at_least(target, tid):
                 n += 1
         return n
 

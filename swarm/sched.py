@@ -17,7 +17,7 @@ import os
 import sys
 import threading
 
-__all__ = ["lower_priority", "thread_names", "nice_of"]
+__all__ = ["lower_priority", "nice_at_least", "thread_names", "nice_of"]
 
 
 def lower_priority(by: int, tid: int | None = None) -> bool:
@@ -28,6 +28,21 @@ def lower_priority(by: int, tid: int | None = None) -> bool:
     tid = threading.get_native_id() if tid is None else tid
     try:
         os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
+        return True
+    except OSError:
+        return False
+
+
+def nice_at_least(value: int, tid: int) -> bool:
+    """Make thread ``tid``'s nice value at least ``value`` (at most 19); True if it was
+    changed.  Idempotent: a thread already at or above it is left alone."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        value = min(19, value)
+        if os.getpriority(os.PRIO_PROCESS, tid) >= value:
+            return False
+        os.setpriority(os.PRIO_PROCESS, tid, value)
         return True
     except OSError:
         return False

@@ -174,13 +174,14 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
             assert wait_until(lambda: base + 10 in _thread_nices(proc.pid), 30.0), \
                 _thread_nices(proc.pid)
             assert all(_nice(k) == base for k in kids), [_nice(k) for k in kids]
-            # in each robot, Zenoh's threads (rx-0, tx-0, ...) run 5 below its control loop
+            # in each robot, Zenoh's workers (rx-0, tx-0, ...) run 5 below its control loop
+            # (its blocking threads come and go, and are lowered every 2 s)
             agents = [k for k in kids if b"agent" in Path(f"/proc/{k}/cmdline").read_bytes()]
             assert len(agents) == 4
 
             def zenoh_nices(pid: int) -> list[int]:
                 return [_nice(t) for t, name in thread_names(pid).items()
-                        if name.split("-")[0] in ("rx", "tx", "app", "net")]
+                        if name in ("rx-0", "tx-0", "app-0", "net-0")]
 
             assert wait_until(lambda: all(zenoh_nices(a) and set(zenoh_nices(a)) == {base + 5}
                                           for a in agents), 30.0), \

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from swarm.sched import lower_priority, nice_of, thread_names
+from swarm.sched import lower_priority, nice_at_least, nice_of, thread_names
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="per-thread nice values are Linux's")
@@ -54,3 +54,21 @@ def test_a_lowered_thread_can_lower_another_by_its_id():
     finally:
         release.set()
         t.join()
+
+
+def test_nice_at_least_is_idempotent():
+    out: dict[str, object] = {}
+
+    def worker() -> None:
+        tid = threading.get_native_id()
+        base = nice_of(tid)
+        out["first"] = nice_at_least(base + 2, tid)
+        out["second"] = nice_at_least(base + 2, tid)  # already there: left alone
+        out["lower"] = nice_at_least(base, tid)  # never raises the priority back
+        out["nice"], out["want"] = nice_of(tid), min(19, base + 2)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert out["first"] and not out["second"] and not out["lower"]
+    assert out["nice"] == out["want"]
