@@ -451,6 +451,13 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                             txt = f"|err| {float(np.linalg.norm(e)):.3f}"
                         console.print(f"t={elapsed:6.1f} s  {n} agents  {txt}", highlight=False)
             finally:
+                # the end of the run, recorded like any message: an analysis of the log
+                # stops here, before the processes are ended one by one
+                from swarm.wire import SCHEMA_VERSION, keys
+
+                bus.put(keys.event(opts.prefix, "stop"),
+                        {"schema": SCHEMA_VERSION, "t_ns": time.time_ns(), "kind": "stop",
+                         "text": f"launcher stopping: {reason}"})
                 halt.set()
                 monitor.join(5.0)
                 if live is not None:
