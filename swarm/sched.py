@@ -27,8 +27,7 @@ def lower_priority(by: int, tid: int | None = None) -> bool:
         return False
     tid = threading.get_native_id() if tid is None else tid
     try:
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
-        return True
+        return nice_at_least(nice_of(tid) + by, tid)
     except OSError:
         return False
 
