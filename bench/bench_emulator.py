@@ -3,6 +3,7 @@
     python bench/bench_emulator.py                 # the default set below
     python bench/bench_emulator.py --only scale    # just the N scan at 10 Hz
     python bench/bench_emulator.py --only twin     # twin vs emulator, time to converge
+                                                   # (--repeat K launches each, default 3)
 
 Each row is a real ``swarm launch`` (hub, observer, supervisor, recorder off, N agent
 processes) run for a fixed window without stopping at convergence.  Figures:
@@ -150,9 +151,15 @@ def main() -> None:
     ap.add_argument("--only", choices=("latency", "scale", "twin"))
     ap.add_argument("--window", type=float, default=20.0, help="seconds measured per run")
     ap.add_argument("--scan", type=int, nargs="+", default=[20, 50, 75, 100])
+    ap.add_argument("--repeat", type=int, default=3, metavar="K",
+                    help="launches per scenario and seed for --only twin (default 3): a "
+                         "launch's robots start in phases of their own, so one run is a "
+                         "draw; the twin is deterministic")
     ap.add_argument("--io-nice", type=int, metavar="N",
                     help="the agents' --io-nice (default: theirs, 5; 0 compares without)")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat needs an integer >= 1")
     if args.io_nice is not None:
         IO_NICE[:] = ["--io-nice", str(args.io_nice)]
     if args.only in (None, "latency"):
@@ -173,22 +180,26 @@ def main() -> None:
                 best = n
         print(f"largest N holding the target: {best}\n")
     if args.only in (None, "twin"):
-        print("time to converge, twin vs emulator, same scenario and seed")
-        print(f"{'scenario':18} {'seed':>4} {'twin s':>7} {'emu s':>7} {'ratio':>6}")
+        print("time to converge, twin vs emulator, same scenario and seed "
+              f"(emulator: {args.repeat} launches each; ratio: their median / twin)")
+        print(f"{'scenario':18} {'seed':>4} {'twin s':>7} {'emu med':>7} {'emu min':>7} "
+              f"{'emu max':>7} {'ratio':>6} {'max r':>6}")
+        from rich.console import Console
+
         for name in ("paper-4-robots", "paper-20-robots"):
             for seed in (1, 2):
                 sc = load_scenario(name).with_overrides(seed=seed)
                 tw = run_twin(sc).summary["time_to_converge_s"]
-                opts = LaunchOptions(scenario=sc, scenario_args=[name, "--seed", str(seed)],
-                                     headless=True)
-                from rich.console import Console
-
-                em = run_launch(opts, console=Console(file=open(os.devnull, "w")))  # noqa: SIM115
-                et = em["time_to_converge_s"]
-                ratio = et / tw if tw and et else float("nan")
-                print(f"{name:18} {seed:>4} {tw or float('nan'):>7.2f} "
-                      f"{et or float('nan'):>7.2f} {ratio:>6.2f}", flush=True)
-
+                ems = []
+                for _ in range(args.repeat):
+                    opts = LaunchOptions(scenario=sc, scenario_args=[name, "--seed", str(seed)],
+                                         headless=True)
+                    em = run_launch(opts, console=Console(file=open(os.devnull, "w")))  # noqa: SIM115
+                    ems.append(em["time_to_converge_s"] or float("nan"))  # nan: not converged
+                med = float(np.median(ems))
+                tw = tw or float("nan")
+                print(f"{name:18} {seed:>4} {tw:>7.2f} {med:>7.2f} {min(ems):>7.2f} "
+                      f"{max(ems):>7.2f} {med / tw:>6.2f} {max(ems) / tw:>6.2f}", flush=True)
 
 if __name__ == "__main__":
     main()
