@@ -173,6 +173,16 @@ class NeighbourTable:
             for rid in [r for r, row in self._rows.items() if not inside(row[:2])]:
                 del self._rows[rid]
 
+    def set_body(self, rid: int, px: float, py: float, t_ns: int) -> None:
+        """A silent body the observer reports (``{prefix}/bodies``): a static obstacle at
+        its last position, unless this robot holds a newer state of it."""
+        if rid == self.own_id:
+            return
+        with self.lock:
+            old = self._rows.get(rid)
+            if old is None or old[4] <= t_ns:
+                self._rows[rid] = (float(px), float(py), 0.0, 0.0, t_ns, True)
+
     def mark_dead(self, rid: int) -> None:
         """Liveliness lost: the body stays where it stopped, as a static obstacle."""
         with self.lock:
@@ -228,6 +238,18 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         return not block or cell_of(p, cfg.cell_m) in block
 
     drain_ns = [0]  # when the current drain began: a drained state's time of use
+    bodies: list[list] = []  # the observer's newest list of silent bodies [id, x, y, t_ns]
+
+    def apply_bodies() -> None:
+        """Keep the silent bodies in our cells as obstacles (on each list, and after each
+        move to other cells: a robot that never heard a body learns of it here)."""
+        for rid, x, y, t_ns in bodies:
+            if inside_block((x, y)):
+                table.set_body(rid, x, y, t_ns)
+
+    def on_bodies(key: str, m: dict, recv_ns: int) -> None:
+        bodies[:] = m["bodies"]
+        apply_bodies()
 
     def on_state(f: tuple) -> None:
         rid, t_ns = f[0], f[2]  # (id, group, t_ns, px, py, ux, uy): a neighbour brief
@@ -320,6 +342,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                     bus.unsubscribe(old.sub)
                 block = new
                 table.prune_outside(inside_block)
+                apply_bodies()
                 return c
 
             my_cell = rescope(reference_point_of(pose, robot.offset_m))
@@ -332,7 +355,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         mission_subs = [(bus.subscribe_drained(f"{prefix}/group/*/goal", "goal", 64), on_goal),
                         (bus.subscribe_drained(f"{prefix}/group/*/members", "members", 64),
                          on_members),
-                        (bus.subscribe_drained(f"{prefix}/event/*", "event", 256), on_event)]
+                        (bus.subscribe_drained(f"{prefix}/event/*", "event", 256), on_event),
+                        (bus.subscribe_drained(keys.bodies(prefix), "bodies", 4), on_bodies)]
         if cfg.latency_probe:
             bus.subscribe(f"{prefix}/group/*/abstract", on_abstract, "abstract_brief",
                           direct=True)

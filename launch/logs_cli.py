@@ -148,14 +148,12 @@ def _replay_prefix(raw, recorded: str | None) -> str | None:
     """The prefix the log was recorded under (metadata, else read off the keys)."""
     if recorded:
         return recorded
-    from swarm.wire import kind_of_key
+    from swarm.wire import prefix_of_key
 
     for topic in raw.topics:
-        kind = kind_of_key(topic)
-        if kind is None:
-            continue
-        strip = 3 if kind in ("robot_state", "abstract", "goal", "members") else 2
-        return "/".join(topic.split("/")[:-strip])
+        prefix = prefix_of_key(topic)
+        if prefix is not None:
+            return prefix
     return None
 
 

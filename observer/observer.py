@@ -3,6 +3,13 @@
 Keeps the newest state of each live robot (liveliness tokens), computes each
 group's abstract state at its own rate from its live, fresh members (never from
 fewer than 3) and publishes it.  It is the only source of the abstract state.
+
+It also tells where the silent bodies are: a robot that lost its token (killed, or
+frozen past its lease) stays where it stopped, an obstacle.  A robot that heard it
+keeps it as one; a robot that hears only the cells around it (``--scope cells``) and
+comes near it later never heard it.  So every ``BODIES_PERIOD_S`` the observer
+publishes the last position of each robot silent for ``BODY_GRACE_S`` on
+``{prefix}/bodies``.
 """
 
 from __future__ import annotations
@@ -17,7 +24,14 @@ from swarm.abstraction import abstract_state
 from swarm.bus import Bus, stop_on_signals
 from swarm.wire import SCHEMA_VERSION, keys
 
-__all__ = ["run_observer"]
+__all__ = ["run_observer", "BODY_GRACE_S", "BODIES_PERIOD_S"]
+
+#: A robot without a token for this long is a body.  Longer than the 0.2-1 s the
+#: clients take to declare their tokens again after a hub restart, when every token
+#: disappears at once (DESIGN.md section 9); the hub must have been up as long.
+BODY_GRACE_S = 2.0
+#: How often the list of bodies is published while there is one.
+BODIES_PERIOD_S = 0.5
 
 
 def run_observer(
@@ -35,6 +49,7 @@ def run_observer(
     lock = threading.Lock()
     states: dict[int, tuple[list[float], int, int]] = {}  # id -> (p, group, t_ns)
     alive: set[int] = set()  # robots holding a liveliness token
+    gone_since: dict[int, float] = {}  # robots that lost their token -> when (monotonic)
     lat_in: list[float] = []
     seqs: dict[int, int] = {}
     published = 0
@@ -51,13 +66,41 @@ def run_observer(
     def on_alive(ident: str, up: bool) -> None:
         if not ident.isdigit():
             return
+        rid = int(ident)
         with lock:
             if up:
-                alive.add(int(ident))
+                alive.add(rid)
+                gone_since.pop(rid, None)
             else:
-                alive.discard(int(ident))
+                alive.discard(rid)
+                gone_since.setdefault(rid, time.monotonic())
 
     period = 1.0 / rate_hz
+    bodies_seq = 0
+    next_bodies = 0.0
+    hub_up_since: float | None = None
+
+    def publish_bodies(bus: Bus, now: float) -> None:
+        """The silent bodies, if any, every BODIES_PERIOD_S, once the hub has been up
+        for BODY_GRACE_S (a hub restart takes every token away at once)."""
+        nonlocal bodies_seq, next_bodies, hub_up_since
+        if not bus.hub_connected():
+            hub_up_since = None
+            return
+        if hub_up_since is None:
+            hub_up_since = now
+        if now < next_bodies or now - hub_up_since < BODY_GRACE_S:
+            return
+        with lock:
+            bodies = [[rid, float(states[rid][0][0]), float(states[rid][0][1]), states[rid][2]]
+                      for rid, t in sorted(gone_since.items())
+                      if now - t >= BODY_GRACE_S and rid in states]
+        if bodies:
+            bodies_seq += 1
+            bus.put(keys.bodies(prefix), {"schema": SCHEMA_VERSION, "seq": bodies_seq,
+                                          "t_ns": time.time_ns(), "bodies": bodies})
+            next_bodies = now + BODIES_PERIOD_S
+
     with Bus(prefix, connect=connect) as bus:
         bus.subscribe(keys.robot_states(prefix), on_state, "robot_state_brief")
         bus.watch_alive("agent", on_alive)
@@ -96,4 +139,6 @@ def run_observer(
                     "members": [rid for rid, _ in members], "lat_in_ms": lat,
                     "invalid": bus.invalid.total})
                 published += 1
-        return {"published": published, "invalid": bus.invalid.total}
+            publish_bodies(bus, time.monotonic())
+        return {"published": published, "bodies_published": bodies_seq,
+                "invalid": bus.invalid.total}

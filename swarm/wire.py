@@ -22,11 +22,13 @@ import msgpack
 
 __all__ = [
     "SCHEMA_VERSION", "WireError", "keys", "encode", "decode", "KINDS", "kind_of_key",
+    "prefix_of_key",
     "JSON_SCHEMAS", "DecodeCounter", "encode_brief", "decode_brief", "unpack_brief", "BRIEF",
 ]
 
 SCHEMA_VERSION = 1
 MAX_ID = 1_000_000
+MAX_BODIES = 10_000  # silent bodies in one message
 _MAX_ABS = 1e6  # positions, velocities: anything larger is hostile or broken
 
 
@@ -67,6 +69,12 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{prefix}/group/{group}/members"
 
     @staticmethod
+    def bodies(prefix: str) -> str:
+        """The observer's list of silent bodies: robots that lost their liveliness token,
+        where they stopped (what a robot that never heard them needs to avoid them)."""
+        return f"{prefix}/bodies"
+
+    @staticmethod
     def alive(prefix: str, role: str, rid: int | str) -> str:
         return f"{prefix}/alive/{role}/{rid}"
 
@@ -80,7 +88,7 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{prefix}/control/{target}"
 
 
-KINDS = ("robot_state", "abstract", "goal", "members", "event", "control")
+KINDS = ("robot_state", "abstract", "goal", "members", "event", "control", "bodies")
 
 
 def _key_parts(key: str) -> list[str]:
@@ -103,7 +111,19 @@ def kind_of_key(key: str) -> str | None:
         return "event"
     if len(parts) >= 3 and parts[-2] == "control":
         return "control"
+    if len(parts) >= 2 and parts[-1] == "bodies":
+        return "bodies"
     return None
+
+
+def prefix_of_key(key: str) -> str | None:
+    """The prefix of one of our keys (``lab/a/robot/3/state/cell/0/1`` -> ``lab/a``), None
+    if the key is not ours."""
+    kind = kind_of_key(key)
+    if kind is None:
+        return None
+    levels = {"robot_state": 3, "abstract": 3, "goal": 3, "members": 3, "bodies": 1}
+    return "/".join(_key_parts(key)[:-levels.get(kind, 2)])
 
 
 def encode(msg: dict) -> bytes:
@@ -283,6 +303,26 @@ def _validate_control(m: dict) -> None:
     _str(m, "command")
 
 
+def _validate_bodies(m: dict) -> None:
+    _int(m, "t_ns")
+    _int(m, "seq")
+    v = m.get("bodies")
+    if not isinstance(v, (list, tuple)) or len(v) > MAX_BODIES:
+        raise WireError(f"bodies: expected a list of at most {MAX_BODIES}")
+    for b in v:
+        if not isinstance(b, (list, tuple)) or len(b) != 4:
+            raise WireError("bodies: expected [id, x, y, t_ns] items")
+        rid, x, y, t = b
+        if isinstance(rid, bool) or not isinstance(rid, int) or not 0 <= rid <= MAX_ID:
+            raise WireError(f"bodies: id must be an integer in [0, {MAX_ID}]")
+        if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t < 2**63:
+            raise WireError("bodies: t_ns must be a non-negative integer")
+        for c in (x, y):
+            if isinstance(c, bool) or not isinstance(c, (int, float)) or \
+                    not -_MAX_ABS <= c <= _MAX_ABS:  # NaN fails both comparisons
+                raise WireError("bodies: x, y must be finite numbers")
+
+
 _VALIDATORS = {
     "robot_state": _validate_robot_state,
     "robot_state_brief": _validate_robot_state_brief,
@@ -292,6 +332,7 @@ _VALIDATORS = {
     "members": _validate_members,
     "event": _validate_event,
     "control": _validate_control,
+    "bodies": _validate_bodies,
 }
 
 
@@ -430,6 +471,8 @@ JSON_SCHEMAS: dict[str, dict] = {
                   ["schema", "t_ns", "kind", "text"]),
     "control": _obj({"schema": {"const": SCHEMA_VERSION}, "t_ns": _I, "command": _S},
                     ["schema", "t_ns", "command"]),
+    "bodies": _obj({**_HEAD, "bodies": {"type": "array", "items": {
+        "type": "array", "prefixItems": [_I, _N, _N, _I], "minItems": 4, "maxItems": 4}}}),
 }
 
 

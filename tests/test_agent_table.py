@@ -42,6 +42,25 @@ def test_dead_and_silent_robots_are_static_bodies_until_they_speak_again():
     assert static == {1: False, 2: True}
 
 
+def test_a_body_the_observer_reports_is_static_unless_a_newer_state_is_held():
+    t = NeighbourTable(own_id=0)
+    t.set_body(0, 5.0, 5.0, S)  # its own id: ignored
+    t.set_body(1, 0.5, 0.5, 3 * S)  # never heard of: a static body at its last position
+    t.update(2, [1.0, 0.0], [0.3, 0.0], 5 * S)
+    t.set_body(2, 0.8, 0.0, 4 * S)  # older than the state held: that one stands
+    t.update(3, [2.0, 0.0], [0.0, 0.3], 4 * S)
+    t.set_body(3, 2.0, 0.0, 4 * S)  # its last state: now a body, with no velocity
+    nb = t.snapshot(5 * S, stale_s=10.0)
+    rows = {int(i): (p.tolist(), v.tolist(), bool(s))
+            for i, p, v, s in zip(nb.ids, nb.positions, nb.velocities, nb.static, strict=True)}
+    assert rows == {1: ([0.5, 0.5], [0.0, 0.0], True), 2: ([1.0, 0.0], [0.3, 0.0], False),
+                    3: ([2.0, 0.0], [0.0, 0.0], True)}
+    t.update(1, [0.6, 0.5], [0.1, 0.0], 6 * S)  # it speaks again: a robot, not a body
+    nb = t.snapshot(6 * S, stale_s=10.0)
+    assert dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True)) == \
+        {1: False, 2: False, 3: True}
+
+
 def test_remove_and_prune_forget_robots_outside_the_cells():
     t = NeighbourTable(own_id=0)
     for rid, x in ((1, 0.5), (2, 1.5), (3, 4.5)):

@@ -29,6 +29,7 @@ from swarm.wire import (
     encode_brief,
     keys,
     kind_of_key,
+    prefix_of_key,
     robot_state_msg,
     unpack_brief,
 )
@@ -54,6 +55,8 @@ VALID = {
     "members": {"schema": SCHEMA_VERSION, "group": 2, "seq": 1, "t_ns": 7, "members": [1, 2]},
     "event": {"schema": SCHEMA_VERSION, "t_ns": 9, "kind": "drop", "text": "robot 3 dropped"},
     "control": {"schema": SCHEMA_VERSION, "t_ns": 11, "command": "stop"},
+    "bodies": {"schema": SCHEMA_VERSION, "seq": 3, "t_ns": 13,
+               "bodies": [[4, 0.5, -1.25, 10**18], [9, -3.0, 2.0, 12]]},
 }
 DECODABLE = sorted(VALID)
 
@@ -160,6 +163,20 @@ BAD_FIELDS = [
     ("event", ("text",), "x" * 5000),
     ("event", ("kind",), 7),
     ("control", ("command",), b"stop"),
+    ("bodies", ("bodies",), "4 at 0.5, -1.25"),
+    ("bodies", ("bodies",), [[4, 0.5, -1.25]]),
+    ("bodies", ("bodies",), [[4, 0.5, -1.25, 12, 0]]),
+    ("bodies", ("bodies",), [[-1, 0.5, -1.25, 12]]),
+    ("bodies", ("bodies",), [[MAX_ID + 1, 0.5, -1.25, 12]]),
+    ("bodies", ("bodies",), [[True, 0.5, -1.25, 12]]),
+    ("bodies", ("bodies",), [[4, math.nan, -1.25, 12]]),
+    ("bodies", ("bodies",), [[4, 0.5, math.inf, 12]]),
+    ("bodies", ("bodies",), [[4, 1e300, 0.0, 12]]),
+    ("bodies", ("bodies",), [[4, "0.5", 0.0, 12]]),
+    ("bodies", ("bodies",), [[4, 0.5, 0.0, -12]]),
+    ("bodies", ("bodies",), [[4, 0.5, 0.0, 12.5]]),
+    ("bodies", ("bodies",), [[4, 0.5, 0.0, 12]] * 10_001),
+    ("bodies", ("seq",), -1),
 ]
 
 
@@ -241,9 +258,21 @@ def test_keys_and_kinds():
     assert kind_of_key(keys.members(p, 2)) == "members"
     assert kind_of_key(keys.event(p, "split")) == "event"
     assert kind_of_key(keys.control(p, "robot-3")) == "control"
+    assert kind_of_key(keys.bodies(p)) == "bodies"
     assert kind_of_key(keys.alive(p, "agent", 3)) is None
     assert kind_of_key("other/thing") is None
     assert keys.robot_state("lab/a", 7) == "lab/a/robot/7/state"
+
+
+def test_the_prefix_is_read_off_every_kind_of_key():
+    for prefix in ("swarm", "lab/a"):
+        for key in (keys.robot_state(prefix, 7), keys.robot_state(prefix, 7, (-2, 3)),
+                    keys.abstract(prefix, 0), keys.goal(prefix, 1), keys.members(prefix, 2),
+                    keys.event(prefix, "drop"), keys.control(prefix, "robot-3"),
+                    keys.bodies(prefix)):
+            assert prefix_of_key(key) == prefix, key
+    assert prefix_of_key(keys.alive("swarm", "agent", 3)) is None
+    assert prefix_of_key("other/thing") is None
 
 
 def test_every_message_the_twin_publishes_decodes():
