@@ -233,13 +233,17 @@ class _Monitor:
                 self.pending.clear()
                 self.started.set()
             if kind == "robot_state":
+                prev = self.robots.get(m["id"])
                 self.robots[m["id"]] = m
-                if m.get("lat_abstract_ms", -1) >= 0:
-                    self.lat_abstract.append(m["lat_abstract_ms"])
-                if m.get("lat_neighbour_ms", -1) >= 0:
-                    self.lat_neighbour.append(m["lat_neighbour_ms"])
-                if "tick_ms" in m:
-                    self.tick_ms.append(m["tick_ms"])
+                # a robot that moves to another cell (--scope cells) sends that state to
+                # the old cell too: its figures count once
+                if prev is None or prev["seq"] != m["seq"]:
+                    if m.get("lat_abstract_ms", -1) >= 0:
+                        self.lat_abstract.append(m["lat_abstract_ms"])
+                    if m.get("lat_neighbour_ms", -1) >= 0:
+                        self.lat_neighbour.append(m["lat_neighbour_ms"])
+                    if "tick_ms" in m:
+                        self.tick_ms.append(m["tick_ms"])
                 self.missed[m["id"]] = m.get("missed", 0)
                 if "pid" in m:
                     self.pids.add(m["pid"])

@@ -282,8 +282,8 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
             if t < t0 or t > t_end:
                 continue
             if kind == "robot_state":
-                feed_state(m)
-                by_robot[m["id"]].append(m)
+                if feed_state(m):  # not a copy sent to the old cell (see robot_state)
+                    by_robot[m["id"]].append(m)
             elif kind == "abstract":
                 feed_abstract(m)
                 abstracts[m["group"]].append(m)

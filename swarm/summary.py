@@ -22,6 +22,7 @@ SUMMARY_KEYS = (
 )
 
 _EXTRAPOLATE_CAP_S = 0.5
+_RECENT_SEQS = 64  # seqs per robot remembered to drop copies (a copy comes a tick or two later)
 
 
 def error_within(err: np.ndarray, tol: tuple[float, float, float]) -> bool:
@@ -78,6 +79,7 @@ class SummaryBuilder:
                        convergence_active=0, convergence_relaxed=0, safety_active=0,
                        safety_relaxed=0, nu_star_violates=0, watchdog_stops=0)
         self.ticks: dict[int, int] = {}
+        self._recent_seqs: dict[int, set[int]] = {}  # per robot: seqs fed lately
         self.first_t: dict[int, int] = {}
         self.last_t: dict[int, int] = {}
         self.timed_ticks = 0  # ticks with a measured period (dt_s > 0)
@@ -103,9 +105,21 @@ class SummaryBuilder:
             self._slot[rid] = s
         return s
 
-    def robot_state(self, m: dict) -> None:
-        """Feed one robot state message."""
+    def robot_state(self, m: dict) -> bool:
+        """Feed one robot state message; False (and nothing done) for a copy of one fed.
+
+        A robot that moves to another cell (``--scope cells``) sends that tick's state
+        to its old cell too, so that the robots there let it go: whoever hears every
+        cell gets it twice, perhaps with other messages between them (injected jitter).
+        """
         rid = m["id"]
+        seq = m["seq"]
+        recent = self._recent_seqs.setdefault(rid, set())
+        if seq in recent:
+            return False
+        recent.add(seq)
+        if len(recent) > 2 * _RECENT_SEQS:  # keep the newest
+            self._recent_seqs[rid] = set(sorted(recent)[-_RECENT_SEQS:])
         t_ns = m["t_ns"]
         self.t_last_ns = max(self.t_last_ns, t_ns)
         s = self._slot_of(rid)
@@ -150,9 +164,9 @@ class SummaryBuilder:
         mode = m["mode"]
         if mode == "watchdog":
             self.qp["watchdog_stops"] += 1
-            return
+            return True
         if mode != "run" and mode != "fallback":
-            return
+            return True
         qp = m["qp"]
         c = self.qp
         c["ticks"] += 1
@@ -173,6 +187,7 @@ class SummaryBuilder:
             self.age_abstract.append(m["age_abstract_s"])
         if m["age_neighbour_s"] >= 0 and m["neighbours"] > 0:
             self.age_neighbour.append(m["age_neighbour_s"])
+        return True
 
     def _ids(self) -> list[int]:
         ids = [0] * len(self._slot)

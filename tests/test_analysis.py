@@ -116,3 +116,22 @@ def test_cli_recover_and_export(twin_log, tmp_path, capsys):
     assert summary["qp"] == sim["qp"] and summary["converged"]
     assert main(["export", str(log), str(tmp_path / "j.mcap")]) == 0
     assert main(["export", str(tmp_path / "nope.mcap"), str(tmp_path / "k.mcap")]) == 2
+
+
+def test_a_state_sent_twice_is_counted_once_however_far_apart_its_copies_come(twin_log):
+    """A robot that moves to another cell sends that tick's state to its old cell too;
+    a summary that hears every cell gets both copies, maybe with others between."""
+    from swarm.mcaplog import read_messages
+    from swarm.summary import SummaryBuilder
+
+    log, _ = twin_log
+    states = [m for _, _, m, _, _ in read_messages(log, kinds=("robot_state",))]
+    once = SummaryBuilder(0.15, (0.05, 0.05, 0.05), 1.0, states[0]["t_ns"])
+    twice = SummaryBuilder(0.15, (0.05, 0.05, 0.05), 1.0, states[0]["t_ns"])
+    for m in states:
+        assert once.robot_state(m)
+    fed = [twice.robot_state(m) for m in states[:40]]
+    fed += [twice.robot_state(m) for m in states[20:]]  # 20 copies, 20 messages late
+    assert fed.count(False) == 20 and all(fed[:40])
+    assert twice.ticks == once.ticks and twice.qp == once.qp
+    assert twice.timed_ticks == once.timed_ticks and twice.on_time == once.on_time

@@ -33,6 +33,7 @@ def _launch(tmp_path, name: str, *extra: str) -> tuple[int, dict]:
 
 def test_four_robots_converge_as_separate_processes(tmp_path):
     rc, s = _launch(tmp_path, "paper-4-robots", "--duration", "60")
+    assert s["scope"] == "all"  # the default for up to 20 robots
     assert s["converged"], s
     assert rc == 0
     assert s["collisions"] == 0
@@ -108,6 +109,7 @@ def test_a_robot_state_is_its_body_at_the_moment_of_sending(tmp_path):
 def test_twenty_robots_converge_without_collision(tmp_path):
     # spatially scoped subscriptions (each robot hears only the cells around it)
     rc, s = _launch(tmp_path, "paper-20-robots", "--duration", "80", "--scope", "cells")
+    assert s["scope"] == "cells"
     assert s["converged"], s
     assert rc == 0
     assert s["collisions"] == 0

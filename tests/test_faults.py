@@ -124,7 +124,11 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted(tmp_path):
             bus.watch_alive("agent", on_alive)
             assert wait_until(lambda: len(alive) == 4, 60.0)
             rng = np.random.default_rng(7)
-            keys = ["swarm/robot/1/state", "swarm/robot/77/state", "swarm/group/0/abstract",
+            # robots hear the states of the cells around them (the four start in
+            # [-1, 1]^2), the observer every robot's state
+            keys = ["swarm/robot/1/state", "swarm/robot/77/state",
+                    "swarm/robot/1/state/cell/0/0", "swarm/robot/1/state/cell/-1/-1",
+                    "swarm/group/0/abstract",
                     "swarm/group/0/goal", "swarm/group/0/members", "swarm/event/start",
                     "swarm/group/5/abstract"]
             # a well-formed state published under another robot's key: spoofed, dropped
@@ -140,8 +144,9 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted(tmp_path):
                 for att in (bytes(rng.integers(0, 256, 49, dtype=np.uint8)),
                             BRIEF.pack(SCHEMA_VERSION, 1, 0, 1, math.nan, 0.0, 0.0, 0.0),
                             encode_brief(2, 0, time.time_ns(), (0.0, 0.0), (0.0, 0.0))):
-                    bus.put_bytes("swarm/robot/1/state", spoof, attachment=att)
-                    sent += 1
+                    for key in ("swarm/robot/1/state", "swarm/robot/1/state/cell/0/0"):
+                        bus.put_bytes(key, spoof, attachment=att)
+                        sent += 1
                 time.sleep(0.05)
         rc = proc.wait(180)
     finally:

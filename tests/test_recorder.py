@@ -183,9 +183,10 @@ def test_replay_republishes_the_log_with_its_timing(hub, tmp_path):
 def test_launch_records_and_analyze_agrees(tmp_path):
     port = free_port()
     log, js = tmp_path / "launch.mcap", tmp_path / "launch.json"
+    # robots that hear only their cells: a move to another cell sends a state twice
     proc = _spawn("launch", str(EXAMPLES_DIR / "paper-4-robots.toml"), "--headless",
                   "--record", str(log), "--json", str(js), "--port", str(port),
-                  log=tmp_path / "launch.log")
+                  "--scope", "cells", log=tmp_path / "launch.log")
     try:
         rc = proc.wait(timeout=120)
     finally:
@@ -198,15 +199,25 @@ def test_launch_records_and_analyze_agrees(tmp_path):
     for k in ("converged", "collisions", "robots"):
         assert summary[k] == live[k], k
     assert summary["time_to_converge_s"] == pytest.approx(live["time_to_converge_s"], abs=0.5)
-    # per robot: every state the robot published reached the log (seq without gaps)
-    seqs: dict[int, list[int]] = {}
-    for _k, _kind, m, _lt, _pt in read_messages(log, kinds=("robot_state",)):
-        seqs.setdefault(m["id"], []).append(m["seq"])
+    # per robot: every state the robot published reached the log (seq without gaps).  A
+    # robot that moved to another cell sent that tick's state to its old cell too: the
+    # same message under two cell keys, which the analysis counts once.
+    seqs: dict[int, dict[int, list[tuple[str, int]]]] = {}
+    for key, _kind, m, _lt, _pt in read_messages(log, kinds=("robot_state",)):
+        seqs.setdefault(m["id"], {}).setdefault(m["seq"], []).append((key, m["t_ns"]))
     assert sorted(seqs) == list(range(4))
-    for rid, s in seqs.items():
-        assert sorted(s) == list(range(min(s), max(s) + 1)), rid
-        assert len(set(s)) == len(s)
-        assert traces.robots[rid].seq.size <= len(s)
+    moves = 0
+    for rid, by_seq in seqs.items():
+        assert sorted(by_seq) == list(range(min(by_seq), max(by_seq) + 1)), rid
+        for copies in by_seq.values():
+            assert len(copies) <= 2
+            if len(copies) == 2:
+                moves += 1
+                (k1, t1), (k2, t2) = copies
+                assert t1 == t2 and k1 != k2 and "/cell/" in k1 and "/cell/" in k2
+        assert traces.robots[rid].seq.size <= len(by_seq)
+        assert len(set(traces.robots[rid].seq.tolist())) == traces.robots[rid].seq.size
+    assert moves > 0  # the four robots cross cells on their way to the goal
     # the launcher saw a subset of what the recorder stored (it stops listening first)
     assert live["qp"]["ticks"] <= summary["qp"]["ticks"] <= live["qp"]["ticks"] + 4 * 20
     assert traces.metadata["mode"] == "launch" and traces.metadata["robots"] == "4"
