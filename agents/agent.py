@@ -23,12 +23,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.auction import bid, slot_values, split_benefit, stochastic_choice
+from swarm.bodies import GoneTracker
 from swarm.bus import Bus, stop_on_signals
 from swarm.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.params import ControlParams, RobotParams
 from swarm.qp import SafetyQP
 from swarm.tick import NO_NEIGHBOURS, Neighbours, control_tick, stop_tick
-from swarm.wire import encode_brief, keys, robot_state_msg
+from swarm.wire import SCHEMA_VERSION, encode_brief, keys, robot_state_msg
 
 __all__ = ["AgentConfig", "run_agent", "NeighbourTable"]
 
@@ -134,12 +135,19 @@ class NeighbourTable:
     Written by the drain of the state subscriptions, read by the control loop once per
     tick; a lock keeps a row consistent.  Rows are plain tuples (an update is one dict
     store); :meth:`snapshot` builds the arrays the tick needs.
+
+    A row is live, ``GONE`` (its token went: a static obstacle, and kept when the robot
+    moves to other cells, since nobody may tell it again) or ``BODY`` (sure,
+    :class:`swarm.bodies.GoneTracker`, or from the observer's list).  A newer state
+    makes any row live again.
     """
+
+    LIVE, GONE, BODY = 0, 1, 2
 
     def __init__(self, own_id: int) -> None:
         self.own_id = own_id
-        # id -> (px, py, ux, uy, t_ns, dead)
-        self._rows: dict[int, tuple[float, float, float, float, int, bool]] = {}
+        # id -> (px, py, ux, uy, t_ns, LIVE | GONE | BODY)
+        self._rows: dict[int, tuple[float, float, float, float, int, int]] = {}
         self.lock = threading.Lock()
 
     @property
@@ -160,7 +168,7 @@ class NeighbourTable:
             old = self._rows.get(rid)
             if old is not None and t_ns <= old[4]:
                 return  # out of order
-            self._rows[rid] = (f[3], f[4], f[5], f[6], t_ns, False)
+            self._rows[rid] = (f[3], f[4], f[5], f[6], t_ns, 0)
 
     def remove(self, rid: int) -> None:
         """Forget a robot (it left the cells this robot listens to)."""
@@ -168,27 +176,51 @@ class NeighbourTable:
             self._rows.pop(rid, None)
 
     def prune_outside(self, inside) -> None:
-        """Forget every robot whose last position fails ``inside(p)``."""
+        """Forget every live robot whose last position fails ``inside(p)``; bodies and
+        robots whose token went are kept."""
         with self.lock:
-            for rid in [r for r, row in self._rows.items() if not inside(row[:2])]:
+            for rid in [r for r, row in self._rows.items()
+                        if row[5] == self.LIVE and not inside(row[:2])]:
                 del self._rows[rid]
 
     def set_body(self, rid: int, px: float, py: float, t_ns: int) -> None:
-        """A silent body the observer reports (``{prefix}/bodies``): a static obstacle at
-        its last position, unless this robot holds a newer state of it."""
+        """A body the observer reports (``{prefix}/bodies``): a static obstacle at its
+        last position, unless this robot holds a newer state of it."""
         if rid == self.own_id:
             return
         with self.lock:
             old = self._rows.get(rid)
             if old is None or old[4] <= t_ns:
-                self._rows[rid] = (float(px), float(py), 0.0, 0.0, t_ns, True)
+                self._rows[rid] = (float(px), float(py), 0.0, 0.0, t_ns, self.BODY)
 
     def mark_dead(self, rid: int) -> None:
         """Liveliness lost: the body stays where it stopped, as a static obstacle."""
         with self.lock:
             row = self._rows.get(rid)
-            if row is not None:
-                self._rows[rid] = (*row[:5], True)
+            if row is not None and row[5] == self.LIVE:
+                self._rows[rid] = (*row[:5], self.GONE)
+
+    def mark_alive(self, rid: int) -> None:
+        """Its token is back (after a hub restart every token goes and comes back): a
+        robot whose token went is live again; a body stays one until it speaks."""
+        with self.lock:
+            row = self._rows.get(rid)
+            if row is not None and row[5] == self.GONE:
+                self._rows[rid] = (*row[:5], self.LIVE)
+
+    def confirm_bodies(self, ids) -> None:
+        """Rows of these robots (sure to be bodies) become bodies."""
+        with self.lock:
+            for rid in ids:
+                row = self._rows.get(rid)
+                if row is not None and row[5] != self.BODY:
+                    self._rows[rid] = (row[0], row[1], 0.0, 0.0, row[4], self.BODY)
+
+    def bodies(self) -> list[list]:
+        """``[id, x, y, t_ns]`` of the rows that are bodies (what the observer asks)."""
+        with self.lock:
+            return [[rid, row[0], row[1], row[4]] for rid, row in sorted(self._rows.items())
+                    if row[5] == self.BODY]
 
     def snapshot(self, now_ns: int, stale_s: float) -> Neighbours:
         """The neighbours as arrays; a dead robot or one silent for ``stale_s`` is static."""
@@ -199,7 +231,7 @@ class NeighbourTable:
         ids = np.array([rid for rid, _ in items], dtype=np.int64)
         pu = np.array([row[:4] for _, row in items])
         ages = np.array([(now_ns - row[4]) * 1e-9 for _, row in items])
-        static = np.array([row[5] for _, row in items]) | (ages > stale_s)
+        static = np.array([row[5] != 0 for _, row in items]) | (ages > stale_s)
         return Neighbours(ids, pu[:, :2], pu[:, 2:], ages, static)
 
 
@@ -320,9 +352,18 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
         rep["slot"], rep["bid"] = int(slot), float(price)
         return rep
 
+    gone = GoneTracker()
+
     def on_alive(ident: str, alive: bool) -> None:
-        if not alive and ident.isdigit():
-            table.mark_dead(int(ident))
+        if not ident.isdigit():
+            return
+        rid = int(ident)
+        gone.token(rid, alive, time.monotonic())
+        (table.mark_alive if alive else table.mark_dead)(rid)
+
+    def on_bodies_asked(req: dict) -> dict:
+        return {"schema": SCHEMA_VERSION, "seq": 0, "t_ns": time.time_ns(),
+                "bodies": table.bodies()}
 
     with Bus(prefix, connect=list(cfg.connect)) as bus:
         cell_subs: dict[tuple[int, int], object] = {}
@@ -365,11 +406,13 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
                                                        "abstract_brief", 16), on_abstract))
         bus.watch_alive("agent", on_alive)
         bus.queryable(keys.robot_bid(prefix, cfg.rid), on_bid)
+        bus.queryable(keys.robot_bodies(prefix, cfg.rid), on_bodies_asked)
         bus.declare_alive("agent", cfg.rid)
         # what Zenoh receives waits in a ring for the tick anyway: on a busy machine the
         # control loop gets the CPU first
         bus.lower_io_priority(cfg.io_nice)
         renice_at = time.monotonic() + 2.0  # and again, for Zenoh threads started since
+        bodies_at = time.monotonic()
         state_key = keys.robot_state(prefix, cfg.rid,
                                      my_cell if cfg.scope == "cells" else None)
         pid = os.getpid()
@@ -455,6 +498,10 @@ def run_agent(cfg: AgentConfig, stop: threading.Event | None = None,
             if now >= renice_at:  # after sending: off the latency path
                 bus.lower_io_priority(cfg.io_nice)
                 renice_at = now + 2.0
+            if now >= bodies_at:  # robots whose token went long enough ago: bodies
+                gone.hub(bus.hub_connected(), now)
+                table.confirm_bodies(gone.bodies(now))
+                bodies_at = now + 0.5
         outbox.close()
         return {"ticks": seq, "missed": missed, "invalid": bus.invalid.total,
                 "pose": list(pose)}

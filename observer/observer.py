@@ -8,8 +8,10 @@ It also tells where the silent bodies are: a robot that lost its token (killed, 
 frozen past its lease) stays where it stopped, an obstacle.  A robot that heard it
 keeps it as one; a robot that hears only the cells around it (``--scope cells``) and
 comes near it later never heard it.  So every ``BODIES_PERIOD_S`` the observer
-publishes the last position of each robot silent for ``BODY_GRACE_S`` on
-``{prefix}/bodies``.
+publishes the last position of each body (:class:`swarm.bodies.GoneTracker`) on
+``{prefix}/bodies``.  An observer that starts (or restarts) after a robot died never
+heard of it: it asks the robots what bodies they hold (``{prefix}/robot/*/bodies``),
+and again whenever it misses the last state of a body.
 """
 
 from __future__ import annotations
@@ -21,17 +23,16 @@ import time
 import numpy as np
 
 from swarm.abstraction import abstract_state
+from swarm.bodies import BODY_GRACE_S, GoneTracker
 from swarm.bus import Bus, stop_on_signals
-from swarm.wire import SCHEMA_VERSION, keys
+from swarm.wire import SCHEMA_VERSION, WireError, keys, validate
 
-__all__ = ["run_observer", "BODY_GRACE_S", "BODIES_PERIOD_S"]
+__all__ = ["run_observer", "BODY_GRACE_S", "BODIES_PERIOD_S", "ASK_EVERY_S"]
 
-#: A robot without a token for this long is a body.  Longer than the 0.2-1 s the
-#: clients take to declare their tokens again after a hub restart, when every token
-#: disappears at once (DESIGN.md section 9); the hub must have been up as long.
-BODY_GRACE_S = 2.0
 #: How often the list of bodies is published while there is one.
 BODIES_PERIOD_S = 0.5
+#: At most this often the robots are asked what bodies they hold.
+ASK_EVERY_S = 5.0
 
 
 def run_observer(
@@ -49,7 +50,7 @@ def run_observer(
     lock = threading.Lock()
     states: dict[int, tuple[list[float], int, int]] = {}  # id -> (p, group, t_ns)
     alive: set[int] = set()  # robots holding a liveliness token
-    gone_since: dict[int, float] = {}  # robots that lost their token -> when (monotonic)
+    tracker = GoneTracker()  # robots that lost their token, and the hub (monotonic s)
     lat_in: list[float] = []
     seqs: dict[int, int] = {}
     published = 0
@@ -68,38 +69,59 @@ def run_observer(
             return
         rid = int(ident)
         with lock:
-            if up:
-                alive.add(rid)
-                gone_since.pop(rid, None)
-            else:
-                alive.discard(rid)
-                gone_since.setdefault(rid, time.monotonic())
+            (alive.add if up else alive.discard)(rid)
+            tracker.token(rid, up, time.monotonic())
 
     period = 1.0 / rate_hz
     bodies_seq = 0
     next_bodies = 0.0
-    hub_up_since: float | None = None
+    asked_at: float | None = None
+    asking = threading.Lock()  # one question to the robots at a time
+
+    def ask_robots(bus: Bus) -> None:
+        """Merge the bodies the robots hold (a thread: the question takes up to 1 s)."""
+        try:
+            replies = bus.query(f"{prefix}/robot/*/bodies", {}, 1.0)
+            now = time.monotonic()
+            with lock:
+                for _key, m in replies:
+                    try:
+                        validate(m, "bodies")
+                    except WireError as err:
+                        bus.invalid.drop("bodies", err)
+                        continue
+                    for rid, x, y, t_ns in m["bodies"]:
+                        old = states.get(rid)
+                        if old is None or old[2] < t_ns:
+                            states[rid] = ([float(x), float(y)], -1, t_ns)  # no group
+                        if rid not in alive:
+                            # the robots are sure already: a body now, as far as we can tell
+                            tracker.token(rid, False, now - BODY_GRACE_S)
+        finally:
+            asking.release()
 
     def publish_bodies(bus: Bus, now: float) -> None:
-        """The silent bodies, if any, every BODIES_PERIOD_S, once the hub has been up
-        for BODY_GRACE_S (a hub restart takes every token away at once)."""
-        nonlocal bodies_seq, next_bodies, hub_up_since
-        if not bus.hub_connected():
-            hub_up_since = None
+        """The bodies, if any, every BODIES_PERIOD_S; ask the robots once the hub has been
+        up for a second, and again when a body's last state is missing."""
+        nonlocal bodies_seq, next_bodies, asked_at
+        tracker.hub(bus.hub_connected(), now)
+        if now < next_bodies:
             return
-        if hub_up_since is None:
-            hub_up_since = now
-        if now < next_bodies or now - hub_up_since < BODY_GRACE_S:
-            return
+        next_bodies = now + BODIES_PERIOD_S
         with lock:
+            ids = tracker.bodies(now)
             bodies = [[rid, float(states[rid][0][0]), float(states[rid][0][1]), states[rid][2]]
-                      for rid, t in sorted(gone_since.items())
-                      if now - t >= BODY_GRACE_S and rid in states]
+                      for rid in ids if rid in states]
+            missing = len(bodies) < len(ids)
+        ask = tracker.hub_up_for(now) >= 1.0 and (
+            asked_at is None or (missing and now - asked_at >= ASK_EVERY_S))
+        if ask and asking.acquire(blocking=False):
+            asked_at = now
+            threading.Thread(target=ask_robots, args=(bus,), daemon=True).start()
         if bodies:
             bodies_seq += 1
             bus.put(keys.bodies(prefix), {"schema": SCHEMA_VERSION, "seq": bodies_seq,
                                           "t_ns": time.time_ns(), "bodies": bodies})
-            next_bodies = now + BODIES_PERIOD_S
 
     with Bus(prefix, connect=connect) as bus:
         bus.subscribe(keys.robot_states(prefix), on_state, "robot_state_brief")

@@ -22,7 +22,7 @@ import msgpack
 
 __all__ = [
     "SCHEMA_VERSION", "WireError", "keys", "encode", "decode", "KINDS", "kind_of_key",
-    "prefix_of_key",
+    "prefix_of_key", "validate",
     "JSON_SCHEMAS", "DecodeCounter", "encode_brief", "decode_brief", "unpack_brief", "BRIEF",
 ]
 
@@ -55,6 +55,11 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
     @staticmethod
     def robot_bid(prefix: str, rid: int | str) -> str:
         return f"{prefix}/robot/{rid}/bid"
+
+    @staticmethod
+    def robot_bodies(prefix: str, rid: int | str) -> str:
+        """A robot's queryable: the bodies it holds (the observer asks when it starts)."""
+        return f"{prefix}/robot/{rid}/bodies"
 
     @staticmethod
     def abstract(prefix: str, group: int | str) -> str:
@@ -336,6 +341,22 @@ _VALIDATORS = {
 }
 
 
+def validate(m: dict, kind: str) -> dict:
+    """Check a decoded message map of ``kind`` (schema version, fields, ranges); returns
+    it, or raises WireError.  :func:`decode` does this; a query's reply needs it alone."""
+    if not isinstance(m, dict):
+        raise WireError("payload is not a map")
+    if type(m.get("schema")) is not int or m["schema"] != SCHEMA_VERSION:
+        raise WireError(f"schema version {m.get('schema')!r} is not {SCHEMA_VERSION}")
+    try:
+        _VALIDATORS[kind](m)
+    except WireError:
+        raise
+    except Exception as exc:  # never let a hostile payload escape as another error type
+        raise WireError(f"invalid ({exc.__class__.__name__})") from None
+    return m
+
+
 def decode(data: bytes, kind: str, key: str | None = None) -> dict:
     """Decode and validate one payload of ``kind``; raises WireError if it does not fit.
 
@@ -348,14 +369,7 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
         raise WireError(f"not msgpack ({exc.__class__.__name__})") from None
     if not isinstance(m, dict):
         raise WireError("payload is not a map")
-    if type(m.get("schema")) is not int or m["schema"] != SCHEMA_VERSION:
-        raise WireError(f"schema version {m.get('schema')!r} is not {SCHEMA_VERSION}")
-    try:
-        _VALIDATORS[kind](m)
-    except WireError:
-        raise
-    except Exception as exc:  # never let a hostile payload escape as another error type
-        raise WireError(f"invalid ({exc.__class__.__name__})") from None
+    validate(m, kind)
     if key is not None:
         parts = _key_parts(key)
         if kind.startswith("robot_state") and parts[-2] != str(m["id"]):

@@ -61,6 +61,26 @@ def test_a_body_the_observer_reports_is_static_unless_a_newer_state_is_held():
         {1: False, 2: False, 3: True}
 
 
+def test_bodies_and_robots_whose_token_went_outlive_a_move_to_other_cells():
+    t = NeighbourTable(own_id=0)
+    for rid in (1, 2, 3, 4):
+        t.update(rid, [5.0 + rid, 0.0], [0.1, 0.0], S)
+    t.mark_dead(1)  # its token went: maybe dead, maybe a hub restart
+    t.mark_dead(2)
+    t.confirm_bodies([2, 42])  # 2 for sure (42: unknown, nothing happens)
+    t.mark_dead(3)
+    t.mark_alive(3)  # its token is back: a live robot again
+    t.mark_alive(2)  # a body stays one until it speaks
+    assert t.bodies() == [[2, 7.0, 0.0, S]]
+    t.prune_outside(lambda p: p[0] < 1.0)  # moved far away: only live robots go
+    nb = t.snapshot(S, stale_s=10.0)
+    rows = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))
+    assert rows == {1: True, 2: True}
+    assert nb.velocities[nb.ids.tolist().index(2)].tolist() == [0.0, 0.0]
+    t.update(2, [7.5, 0.0], [0.1, 0.0], 2 * S)  # it speaks after all
+    assert t.bodies() == []
+
+
 def test_remove_and_prune_forget_robots_outside_the_cells():
     t = NeighbourTable(own_id=0)
     for rid, x in ((1, 0.5), (2, 1.5), (3, 4.5)):

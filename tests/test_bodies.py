@@ -18,16 +18,45 @@ from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
 
 from agents.agent import cell_of
 from observer.observer import BODY_GRACE_S
+from swarm.bodies import GoneTracker
 from swarm.bus import Bus, free_port, wait_for_port
 from swarm.drive import reference_point_of
 from swarm.scenario import initial_poses, load_scenario
 from swarm.tick import stop_tick
 from swarm.wire import SCHEMA_VERSION, encode_brief, keys, robot_state_msg
 
-pytestmark = pytest.mark.slow
+
+def test_a_robot_is_a_body_once_gone_for_the_grace_with_the_hub_up_as_long():
+    g = GoneTracker(grace_s=2.0)
+    assert g.bodies(0.0) == []
+    g.hub(True, 0.0)
+    g.token(1, False, 1.0)
+    g.token(2, False, 1.5)
+    assert g.gone(1) and g.bodies(2.9) == []
+    assert g.bodies(3.0) == [1] and g.bodies(3.6) == [1, 2]
+    g.token(2, True, 3.7)  # back: not a body
+    assert g.bodies(4.0) == [1] and not g.gone(2)
+    # the hub restarts: every token goes at once, and comes back a second later
+    g.hub(False, 5.0)
+    for rid in (2, 3, 4):
+        g.token(rid, False, 5.0)
+    assert g.bodies(6.0) == []  # no hub
+    g.hub(True, 7.0)
+    for rid in (2, 3):
+        g.token(rid, True, 7.8)
+    assert g.hub_up_for(8.5) == pytest.approx(1.5)
+    assert g.bodies(8.5) == []  # gone for 3.5 s, but the hub is up for only 1.5 s
+    assert g.bodies(9.0) == [1, 4]  # 4 never came back
+
+
 
 SCENARIO = EXAMPLES / "paper-4-robots.toml"
 DEAD = 3  # the robot that dies before robot 0 starts
+
+
+def _observer(connect: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(swarm_cmd("observer", str(SCENARIO), "--connect", connect[0]),
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def _start_of_robot_0() -> tuple[float, float]:
@@ -51,7 +80,9 @@ def _publish_then_die(connect: list[str], p: tuple[float, float]) -> None:
             time.sleep(0.1)
 
 
+@pytest.mark.slow
 def test_a_robot_that_never_heard_a_dead_robot_keeps_clear_of_its_body():
+    """And an observer restarted after the death learns of the body from the robots."""
     port = free_port()
     connect = [f"tcp/127.0.0.1:{port}"]
     procs: list[subprocess.Popen] = []
@@ -64,12 +95,11 @@ def test_a_robot_that_never_heard_a_dead_robot_keeps_clear_of_its_body():
         procs.append(subprocess.Popen(swarm_cmd("hub", "--port", str(port)), cwd=ROOT,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         assert wait_for_port("127.0.0.1", port, 30.0), "the hub did not listen"
-        procs.append(subprocess.Popen(
-            swarm_cmd("observer", str(SCENARIO), "--connect", connect[0]), cwd=ROOT,
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(_observer(connect))
         with Bus("swarm", connect=connect) as bus:
             up: set[str] = set()
-            bus.watch_alive("observer", lambda ident, alive: up.add(ident) if alive else None)
+            bus.watch_alive("observer",
+                            lambda ident, alive: (up.add if alive else up.discard)(ident))
             bus.subscribe(keys.bodies("swarm"), lambda k, m, t: bodies.append(m), "bodies")
             bus.subscribe("swarm/robot/0/state/**", lambda k, m, t: states.append(m),
                           "robot_state")
@@ -112,6 +142,18 @@ def test_a_robot_that_never_heard_a_dead_robot_keeps_clear_of_its_body():
                 (states[-1] if states else "robot 0 published nothing")
             seen = next(m for m in states if m["mode"] == "run" and m["neighbours"] >= 1)
             assert np.hypot(seen["p"][0] - body[0], seen["p"][1] - body[1]) < 0.6
+
+            # a new observer never saw the dead robot: it asks the robots (robot 0 holds
+            # the body) and tells of it again
+            end_process(procs[1])
+            assert wait_until(lambda: not up, 10.0)
+            procs[1] = _observer(connect)
+            assert wait_until(lambda: up, 30.0), "the new observer did not come up"
+            bodies.clear()
+            assert wait_until(lambda: any(b[0] == DEAD for m in bodies for b in m["bodies"]),
+                              BODY_GRACE_S + 10.0), "the new observer told of no body"
+            listed = next(b for m in bodies for b in m["bodies"] if b[0] == DEAD)
+            assert listed[1:3] == pytest.approx(body)
             stop.set()
             feeder.join(5.0)
     finally:
