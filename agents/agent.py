@@ -51,7 +51,7 @@ class AgentConfig:
     loss: float = 0.0  # probability that an outgoing state message is dropped
     seed: int = 0
     walls: np.ndarray | None = None  # (E, 4) obstacle edges: safety rows of their own
-    scope: str = "all"  # "all": every robot's state; "cells": only the 3 x 3 cells around
+    scope: str = "cells"  # "cells": only the 3 x 3 cells around; "all": every robot's state
     cell_m: float = 1.0  # cell size for "cells" (>= the activation reach, about 0.85 m)
     # a latency probe receives the abstract state through a callback, to time its arrival
     # (the one-way observer -> robot latency); the others read it at the tick

@@ -135,7 +135,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     _check_prefix(args.prefix)
     if args.port is not None and not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
-    scope = args.scope if args.scope != "auto" else ("cells" if sc.robots > 20 else "all")
+    scope = args.scope
     plan = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
                             faults=args.fault, drops=args.drop, freezes=args.freeze,
                             kill_observer=args.kill_observer, kill_hub=args.kill_hub)
@@ -219,10 +219,10 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="record every message to FILE.mcap "
                         "(default: runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap)")
     p.add_argument("--no-record", action="store_true", help="do not record")
-    p.add_argument("--scope", choices=("auto", "all", "cells"), default="auto",
-                   help="what each robot receives: every robot's state (all), or only the "
-                        "states in the 3 x 3 cells of 1 m around it (cells); auto: cells above "
-                        "20 robots")
+    p.add_argument("--scope", choices=("cells", "all"), default="cells",
+                   help="what each robot receives: only the states in the 3 x 3 cells of 1 m "
+                        "around it (cells, the default: its traffic grows with its "
+                        "neighbours, not with N), or every robot's state (all)")
     p.add_argument("--probe-every", type=_int_at_least(1), default=5, metavar="K",
                    help="robots 0, K, 2K, ... time the arrival of each abstract state, for "
                         "net_latency_ms.observer_to_robot (default 5; 1: every robot). A "
@@ -262,9 +262,9 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
 
     p = sub.add_parser("agent", parents=[common], help="run one robot process")
     p.add_argument("--id", type=_int_at_least(0), required=True, help="robot id (0..N-1)")
-    p.add_argument("--scope", choices=("all", "cells"), default="all",
-                   help="receive every robot's state, or only those of the 3 x 3 cells around "
-                        "(default all)")
+    p.add_argument("--scope", choices=("cells", "all"), default="cells",
+                   help="receive only the states of the 3 x 3 cells around (default), or "
+                        "every robot's state")
     p.add_argument("--cell", type=_positive_float, default=1.0, metavar="M",
                    help="cell size in metres for --scope cells (default 1; at least the "
                         "activation reach, about 0.85 m with the paper's robots)")

@@ -32,8 +32,10 @@ def _launch(tmp_path, name: str, *extra: str) -> tuple[int, dict]:
 
 
 def test_four_robots_converge_as_separate_processes(tmp_path):
-    rc, s = _launch(tmp_path, "paper-4-robots", "--duration", "60")
-    assert s["scope"] == "all"  # the default for up to 20 robots
+    # every robot receives every robot's state here; the other launches use the default
+    # scope, cells
+    rc, s = _launch(tmp_path, "paper-4-robots", "--duration", "60", "--scope", "all")
+    assert s["scope"] == "all"
     assert s["converged"], s
     assert rc == 0
     assert s["collisions"] == 0
@@ -107,8 +109,8 @@ def test_a_robot_state_is_its_body_at_the_moment_of_sending(tmp_path):
 
 
 def test_twenty_robots_converge_without_collision(tmp_path):
-    # spatially scoped subscriptions (each robot hears only the cells around it)
-    rc, s = _launch(tmp_path, "paper-20-robots", "--duration", "80", "--scope", "cells")
+    rc, s = _launch(tmp_path, "paper-20-robots", "--duration", "80")
+    # by default spatially scoped: each robot hears only the cells around it
     assert s["scope"] == "cells"
     assert s["converged"], s
     assert rc == 0

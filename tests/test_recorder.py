@@ -183,10 +183,9 @@ def test_replay_republishes_the_log_with_its_timing(hub, tmp_path):
 def test_launch_records_and_analyze_agrees(tmp_path):
     port = free_port()
     log, js = tmp_path / "launch.mcap", tmp_path / "launch.json"
-    # robots that hear only their cells: a move to another cell sends a state twice
     proc = _spawn("launch", str(EXAMPLES_DIR / "paper-4-robots.toml"), "--headless",
                   "--record", str(log), "--json", str(js), "--port", str(port),
-                  "--scope", "cells", log=tmp_path / "launch.log")
+                  log=tmp_path / "launch.log")
     try:
         rc = proc.wait(timeout=120)
     finally:
