@@ -12,6 +12,8 @@ agents/agent.py).
 
 from __future__ import annotations
 
+import threading
+
 __all__ = ["BODY_GRACE_S", "GoneTracker"]
 
 #: Longer than the clients take to declare their tokens again after a hub restart.
@@ -22,19 +24,22 @@ class GoneTracker:
     """Tokens lost and the hub's connection, in one process's view.
 
     Times are monotonic seconds, given by the caller (so that tests need no clock).
+    Safe to call from several threads (Zenoh's liveliness callbacks and a main loop).
     """
 
     def __init__(self, grace_s: float = BODY_GRACE_S) -> None:
         self.grace_s = grace_s
         self._gone: dict[int, float] = {}  # robot id -> when its token went
         self._hub_up_since: float | None = None
+        self._lock = threading.Lock()
 
     def token(self, rid: int, up: bool, now: float) -> None:
         """A robot's token appeared (``up``) or disappeared at ``now``."""
-        if up:
-            self._gone.pop(rid, None)
-        else:
-            self._gone.setdefault(rid, now)
+        with self._lock:
+            if up:
+                self._gone.pop(rid, None)
+            else:
+                self._gone.setdefault(rid, now)
 
     def hub(self, connected: bool, now: float) -> None:
         """Whether this process has the hub at ``now``."""
@@ -55,4 +60,5 @@ class GoneTracker:
         """Ids, sorted, of the robots sure to be bodies at ``now``."""
         if self.hub_up_for(now) < self.grace_s:
             return []
-        return sorted(r for r, t in self._gone.items() if now - t >= self.grace_s)
+        with self._lock:
+            return sorted(r for r, t in self._gone.items() if now - t >= self.grace_s)
