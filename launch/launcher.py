@@ -487,7 +487,9 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 summary["messages_invalid_by"] = {
                     "agents": int(sum(mon.agent_invalid.values())),
                     **{k: int(v) for k, v in mon.component_invalid.items()},
-                    "launcher": bus.invalid.total, "launcher_last": bus.invalid.last_error}
+                    "launcher": bus.invalid.total}
+                if bus.invalid.last_error:  # what the launcher last dropped, and why
+                    summary["messages_invalid_by"]["launcher_last"] = bus.invalid.last_error
                 summary["messages_lost"] = int(sum(mon.lost.values()))
                 if mon.monitor_errors:
                     summary["monitor_errors"] = {"count": mon.monitor_errors,
