@@ -28,6 +28,7 @@ from swarm.scenario import Scenario
 from swarm.sched import lower_priority
 from swarm.summary import SummaryBuilder
 from swarm.tick import obstacle_edges
+from swarm.wire import SCHEMA_VERSION, keys
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]
 
@@ -384,6 +385,11 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
         with Bus(opts.prefix, connect=[launcher.endpoint]) as bus:
             # the monitor drains its queue a few times a second: no wake-up per message
             inbox = bus.subscribe_drained(f"{opts.prefix}/**", None, capacity=1 << 17)
+            # the start of the run, seen at once: the monitor, at its lower priority, can
+            # lag behind the traffic of a saturated machine, and the wait below must not
+            start_seen = threading.Event()
+            bus.subscribe(keys.event(opts.prefix, "start"),
+                          lambda _k, _m, _t: start_seen.set(), "event")
             bus.watch_alive("agent", mon.on_alive)
             halt = threading.Event()
             live = None
@@ -404,7 +410,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             try:
                 t_start_wait = time.monotonic()
                 failed = False
-                while not mon.started.wait(0.1):
+                while not (start_seen.wait(0.1) or mon.started.is_set()):
                     if stop.is_set():
                         reason = "interrupted"
                         failed = True
@@ -457,8 +463,6 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             finally:
                 # the end of the run, recorded like any message: an analysis of the log
                 # stops here, before the processes are ended one by one
-                from swarm.wire import SCHEMA_VERSION, keys
-
                 bus.put(keys.event(opts.prefix, "stop"),
                         {"schema": SCHEMA_VERSION, "t_ns": time.time_ns(), "kind": "stop",
                          "text": f"launcher stopping: {reason}"})
