@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,8 @@ try:
     import swarm  # noqa: F401
 except ModuleNotFoundError:  # run from a checkout without installing the package
     sys.path.insert(0, str(ROOT))
+
+from _hub import running_hub  # noqa: E402 (bench/, beside this script)
 
 from observer.supervisor import MAX_ROUNDS, run_auction  # noqa: E402
 from swarm.abstraction import abstract_state  # noqa: E402
@@ -51,7 +52,7 @@ from swarm.auction import (  # noqa: E402
     split_benefit,
     split_goals,
 )
-from swarm.bus import Bus, free_port, wait_for_port  # noqa: E402
+from swarm.bus import Bus  # noqa: E402
 from swarm.mission import SplitRequest  # noqa: E402
 from swarm.wire import keys  # noqa: E402
 
@@ -161,26 +162,13 @@ def main() -> int:
                     help="round deadline in s (default 0.25, as split-auction.toml)")
     args = ap.parse_args()
 
-    port = free_port()
-    hub = subprocess.Popen([sys.executable, "-m", "launch.cli", "hub", "--port", str(port)],
-                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rows = []
-    try:
-        if not wait_for_port("127.0.0.1", port, 30.0):
-            print("the hub did not start", file=sys.stderr)
-            return 1
+    with running_hub("bench_auction") as port:
         connect = [f"tcp/127.0.0.1:{port}"]
         for n in args.n:
             for shift in (0.0, 1.0):
                 rows.append(bench_one(connect, n, shift, args.eps, args.reps,
                                       args.round_timeout))
-    finally:
-        hub.terminate()
-        try:
-            hub.wait(10)
-        except subprocess.TimeoutExpired:
-            hub.kill()
-            hub.wait(5)
 
     print(f"split auction over Zenoh (hub on loopback, one client session per robot), "
           f"eps = {args.eps}, round deadline {args.round_timeout} s, median of {args.reps}; "

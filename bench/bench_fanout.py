@@ -40,7 +40,9 @@ try:
 except ModuleNotFoundError:  # run from a checkout without installing the package
     sys.path.insert(0, str(ROOT))
 
-from swarm.bus import Bus, free_port, wait_for_port  # noqa: E402
+from _hub import running_hub  # noqa: E402 (bench/, beside this script)
+
+from swarm.bus import Bus  # noqa: E402
 from swarm.wire import SCHEMA_VERSION, keys  # noqa: E402
 
 PREFIX = "fanout"
@@ -157,13 +159,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.probe_every < 1 or min(args.k) < 1 or args.rate <= 0 or args.window <= 0:
         ap.error("--k and --probe-every need integers >= 1, --rate and --window > 0")
-    port = free_port()
-    hub = subprocess.Popen([sys.executable, "-m", "launch.cli", "hub", "--port", str(port)],
-                           cwd=ROOT, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-    try:
-        if not wait_for_port("127.0.0.1", port, 20.0):
-            sys.exit("bench_fanout: the hub did not start")
+    with running_hub("bench_fanout") as port:
         print(f"one message through the hub to K receivers at {args.rate:g} Hz "
               f"(ms, receive time minus send time; {args.window:g} s per row)")
         print(f"{'K':>4} {'sent':>5} {'recvd':>6} {'median':>7} {'p99':>6} "
@@ -182,13 +178,6 @@ def main() -> None:
                 print(f"floor of robot -> observer -> robot at N = {k}: "
                       f"{rows[1]['median'] + rows[k]['median']:.2f} ms "
                       f"(K = 1 median + K = {k} median)")
-    finally:
-        hub.terminate()
-        try:
-            hub.wait(10)
-        except subprocess.TimeoutExpired:
-            hub.kill()
-            hub.wait(5)
 
 
 if __name__ == "__main__":

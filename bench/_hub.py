@@ -1,0 +1,33 @@
+"""A hub subprocess for the benchmarks that need only Zenoh (``swarm hub``)."""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@contextlib.contextmanager
+def running_hub(name: str, deadline_s: float = 30.0) -> Iterator[int]:
+    """Start ``swarm hub`` on a free loopback port, yield the port, end the hub by its
+    PID.  Exits with a one-line message if it does not listen within ``deadline_s``."""
+    from swarm.bus import free_port, wait_for_port
+
+    port = free_port()
+    hub = subprocess.Popen([sys.executable, "-m", "launch.cli", "hub", "--port", str(port)],
+                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        if not wait_for_port("127.0.0.1", port, deadline_s):
+            sys.exit(f"{name}: the hub did not start")
+        yield port
+    finally:
+        hub.terminate()
+        try:
+            hub.wait(10)
+        except subprocess.TimeoutExpired:
+            hub.kill()
+            hub.wait(5)
