@@ -26,7 +26,7 @@ from swarm.abstraction import abstract_error
 from swarm.bus import Bus, free_port, install_stop_handlers, wait_for_port
 from swarm.scenario import Scenario
 from swarm.sched import lower_priority
-from swarm.summary import SummaryBuilder
+from swarm.summary import RecentSeqs, SummaryBuilder
 from swarm.tick import obstacle_edges
 from swarm.wire import SCHEMA_VERSION, keys
 
@@ -216,6 +216,7 @@ class _Monitor:
         self.drop_detected_s: dict[int, float] = {}
         self.component_invalid: dict[str, int] = {}
         self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
+        self.copies = RecentSeqs()
         self.monitor_last_error = ""
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
@@ -234,11 +235,9 @@ class _Monitor:
                 self.pending.clear()
                 self.started.set()
             if kind == "robot_state":
-                prev = self.robots.get(m["id"])
                 self.robots[m["id"]] = m
-                # a robot that moves to another cell (--scope cells) sends that state to
-                # the old cell too: its figures count once
-                if prev is None or prev["seq"] != m["seq"]:
+                # a state sent twice (a move to another cell) counts once in the figures
+                if self.copies.first(m["id"], m["seq"]):
                     if m.get("lat_abstract_ms", -1) >= 0:
                         self.lat_abstract.append(m["lat_abstract_ms"])
                     if m.get("lat_neighbour_ms", -1) >= 0:

@@ -14,7 +14,7 @@ import numpy as np
 
 from swarm.abstraction import abstract_error
 
-__all__ = ["SummaryBuilder", "error_within", "SUMMARY_KEYS"]
+__all__ = ["SummaryBuilder", "RecentSeqs", "error_within", "SUMMARY_KEYS"]
 
 SUMMARY_KEYS = (
     "robots", "converged", "time_to_converge_s", "final_error", "min_separation_m",
@@ -22,7 +22,30 @@ SUMMARY_KEYS = (
 )
 
 _EXTRAPOLATE_CAP_S = 0.5
-_RECENT_SEQS = 64  # seqs per robot remembered to drop copies (a copy comes a tick or two later)
+
+
+class RecentSeqs:
+    """Tells the first copy of a robot state from later ones, by (id, seq), in any order.
+
+    A robot that moves to another cell (``--scope cells``) sends that tick's state to
+    its old cell too, so that the robots there let it go: whoever hears every cell gets
+    it twice, perhaps with other messages between them (injected jitter).  The newest
+    ``keep`` seqs of each robot are remembered; a copy comes a tick or two later.
+    """
+
+    def __init__(self, keep: int = 64) -> None:
+        self.keep = keep
+        self._seen: dict[int, set[int]] = {}
+
+    def first(self, rid: int, seq: int) -> bool:
+        """True the first time (rid, seq) is seen, False for a copy."""
+        seen = self._seen.setdefault(rid, set())
+        if seq in seen:
+            return False
+        seen.add(seq)
+        if len(seen) > 2 * self.keep:  # keep the newest
+            self._seen[rid] = set(sorted(seen)[-self.keep:])
+        return True
 
 
 def error_within(err: np.ndarray, tol: tuple[float, float, float]) -> bool:
@@ -79,7 +102,7 @@ class SummaryBuilder:
                        convergence_active=0, convergence_relaxed=0, safety_active=0,
                        safety_relaxed=0, nu_star_violates=0, watchdog_stops=0)
         self.ticks: dict[int, int] = {}
-        self._recent_seqs: dict[int, set[int]] = {}  # per robot: seqs fed lately
+        self._copies = RecentSeqs()
         self.first_t: dict[int, int] = {}
         self.last_t: dict[int, int] = {}
         self.timed_ticks = 0  # ticks with a measured period (dt_s > 0)
@@ -106,20 +129,11 @@ class SummaryBuilder:
         return s
 
     def robot_state(self, m: dict) -> bool:
-        """Feed one robot state message; False (and nothing done) for a copy of one fed.
-
-        A robot that moves to another cell (``--scope cells``) sends that tick's state
-        to its old cell too, so that the robots there let it go: whoever hears every
-        cell gets it twice, perhaps with other messages between them (injected jitter).
-        """
+        """Feed one robot state message; False (and nothing done) for a copy of one fed
+        (:class:`RecentSeqs`)."""
         rid = m["id"]
-        seq = m["seq"]
-        recent = self._recent_seqs.setdefault(rid, set())
-        if seq in recent:
+        if not self._copies.first(rid, m["seq"]):
             return False
-        recent.add(seq)
-        if len(recent) > 2 * _RECENT_SEQS:  # keep the newest
-            self._recent_seqs[rid] = set(sorted(recent)[-_RECENT_SEQS:])
         t_ns = m["t_ns"]
         self.t_last_ns = max(self.t_last_ns, t_ns)
         s = self._slot_of(rid)

@@ -367,8 +367,6 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
         m = msgpack.unpackb(data, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several types on garbage
         raise WireError(f"not msgpack ({exc.__class__.__name__})") from None
-    if not isinstance(m, dict):
-        raise WireError("payload is not a map")
     validate(m, kind)
     if key is not None:
         parts = _key_parts(key)

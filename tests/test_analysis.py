@@ -135,3 +135,14 @@ def test_a_state_sent_twice_is_counted_once_however_far_apart_its_copies_come(tw
     assert fed.count(False) == 20 and all(fed[:40])
     assert twice.ticks == once.ticks and twice.qp == once.qp
     assert twice.timed_ticks == once.timed_ticks and twice.on_time == once.on_time
+
+
+def test_recent_seqs_tell_copies_apart_in_any_order_and_per_robot():
+    from swarm.summary import RecentSeqs
+
+    r = RecentSeqs(keep=8)
+    assert [r.first(1, s) for s in (5, 6, 4, 6, 5)] == [True, True, True, False, False]
+    assert r.first(2, 5)  # another robot's seq 5
+    for s in range(7, 40):
+        assert r.first(1, s)
+    assert not r.first(1, 39) and not r.first(1, 32)  # among the newest kept
