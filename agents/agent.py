@@ -5,7 +5,7 @@ between ticks), its clock (own rate and phase) and its state: the latest
 abstract state and goal of its group and the latest state of every other
 robot.  Each tick it drains what arrived since the last one (neighbour states as
 their 49-byte briefs, the abstract state, goals, membership, events), calls
-:func:`swarm.tick.control_tick`, the same function as the twin, and publishes its
+:func:`swarm.core.tick.control_tick`, the same function as the twin, and publishes its
 state.  A latency probe receives the abstract state through a callback instead, to
 time its arrival; the loop sleeps until the next tick (never polls).
 """
@@ -22,13 +22,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.auction import bid, slot_values, split_benefit, stochastic_choice
-from swarm.bodies import GoneTracker
-from swarm.bus import Bus, stop_on_signals
-from swarm.drive import body_state_after, reference_point_of, unicycle_step
-from swarm.params import ControlParams, RobotParams
-from swarm.qp import SafetyQP
-from swarm.tick import NO_NEIGHBOURS, Neighbours, control_tick, stop_tick
+from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import SafetyQP
+from swarm.core.tick import NO_NEIGHBOURS, Neighbours, control_tick, stop_tick
+from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
+from swarm.net.zenoh_bus import Bus, stop_on_signals
+from swarm.nodes.bodies import GoneTracker
 from swarm.wire import SCHEMA_VERSION, encode_brief, keys, robot_state_msg
 
 __all__ = ["AgentConfig", "run_agent", "NeighbourTable"]
@@ -56,7 +56,7 @@ class AgentConfig:
     # a latency probe receives the abstract state through a callback, to time its arrival
     # (the one-way observer -> robot latency); the others read it at the tick
     latency_probe: bool = False
-    # Zenoh's threads run this many nice levels below the control loop (swarm.sched)
+    # Zenoh's threads run this many nice levels below the control loop (swarm.net.sched)
     io_nice: int = 5
 
 
@@ -138,7 +138,7 @@ class NeighbourTable:
 
     A row is live, ``GONE`` (its token went: a static obstacle, and kept when the robot
     moves to other cells, since nobody may tell it again) or ``BODY`` (sure,
-    :class:`swarm.bodies.GoneTracker`, or from the observer's list).  A newer state
+    :class:`swarm.nodes.bodies.GoneTracker`, or from the observer's list).  A newer state
     makes any row live again.
     """
 

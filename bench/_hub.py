@@ -15,10 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 def running_hub(name: str, deadline_s: float = 30.0) -> Iterator[int]:
     """Start ``swarm hub`` on a free loopback port, yield the port, end the hub by its
     PID.  Exits with a one-line message if it does not listen within ``deadline_s``."""
-    from swarm.bus import free_port, wait_for_port
+    from swarm.net.zenoh_bus import free_port, wait_for_port
 
     port = free_port()
-    hub = subprocess.Popen([sys.executable, "-m", "launch.cli", "hub", "--port", str(port)],
+    hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port", str(port)],
                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         if not wait_for_port("127.0.0.1", port, deadline_s):

@@ -2,7 +2,7 @@
 
 Makes the log once with the lockstep twin (paper-20-robots, not stopped at
 convergence, every message through McapRecorder.write_message) and caches it
-under /tmp; then times ``swarm.analysis.analyze`` and splits the time into its
+under /tmp; then times ``swarm.log.analysis.analyze`` and splits the time into its
 stages: the bulk read, decoding and validating (swarm.wire.decode), and the
 SummaryBuilder feed, which this script measures alone on pre-decoded messages.
 
@@ -23,11 +23,11 @@ import msgpack
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from swarm.analysis import FEED_KINDS, analyze, draw_figures, run_parameters  # noqa: E402
-from swarm.mcaplog import LogMessages, McapRecorder, read_raw, run_metadata  # noqa: E402
-from swarm.scenario import load_scenario  # noqa: E402
-from swarm.summary import SummaryBuilder  # noqa: E402
-from swarm.twin import run_twin  # noqa: E402
+from swarm.log.analysis import FEED_KINDS, analyze, draw_figures, run_parameters  # noqa: E402
+from swarm.log.mcaplog import LogMessages, McapRecorder, read_raw, run_metadata  # noqa: E402
+from swarm.log.summary import SummaryBuilder  # noqa: E402
+from swarm.mission.scenario import load_scenario  # noqa: E402
+from swarm.sim.twin import run_twin  # noqa: E402
 
 CACHE = Path(os.environ.get("SWARM_BENCH_CACHE", "/tmp/swarm-bench"))
 

@@ -1,13 +1,13 @@
 """Benchmark of the split auction over Zenoh (DESIGN.md section 7).
 
-The supervisor's market auction (:func:`observer.supervisor.run_auction`) runs its
+The supervisor's market auction (:func:`swarm.observer.supervisor.run_auction`) runs its
 rounds as one Zenoh ``get`` to every robot's bid queryable.  Here a hub subprocess
 (``swarm hub`` on a free loopback port) and, in this process, N bidder sessions (one
 Zenoh client session per robot, each with a queryable answering as agents/agent.py's
 ``on_bid`` does, from a fixed position) and one supervisor session.
 
 Two layouts of N robots packed about epsilon = 0.6 m apart in a 2:1 rectangle, split
-in two along the major axis (:func:`swarm.auction.split_goals` of the group's abstract
+in two along the major axis (:func:`swarm.mission.auction.split_goals` of the group's abstract
 state, so the subgroup centres are mu -+ sqrt(s1) e):
 
 * ``centred``: the group is where the split is computed for (the usual case);
@@ -18,7 +18,7 @@ state, so the subgroup centres are mu -+ sqrt(s1) e):
 For each N and layout: rounds, messages (queries + replies), median wall time per
 auction over a few repetitions, time per round, whether every robot was assigned
 (the supervisor gives up after ``MAX_ROUNDS``), and the in-process
-:func:`swarm.auction.auction` on the same benefits for comparison.
+:func:`swarm.mission.auction.auction` on the same benefits for comparison.
 Run: ``python bench/bench_auction.py [--n 20 50] [--reps 5] [--eps 0.01]``.
 """
 
@@ -39,10 +39,10 @@ except ModuleNotFoundError:  # run from a checkout without installing the packag
     sys.path.insert(0, str(ROOT))
 
 from _hub import running_hub  # noqa: E402 (bench/, beside this script)
+from swarm.observer.supervisor import MAX_ROUNDS, run_auction  # noqa: E402
 
-from observer.supervisor import MAX_ROUNDS, run_auction  # noqa: E402
-from swarm.abstraction import abstract_state  # noqa: E402
-from swarm.auction import (  # noqa: E402
+from swarm.core.abstraction import abstract_state  # noqa: E402
+from swarm.mission.auction import (  # noqa: E402
     AuctionState,
     auction,
     bid,
@@ -52,8 +52,8 @@ from swarm.auction import (  # noqa: E402
     split_benefit,
     split_goals,
 )
-from swarm.bus import Bus  # noqa: E402
-from swarm.mission import SplitRequest  # noqa: E402
+from swarm.mission.groups import SplitRequest  # noqa: E402
+from swarm.net.zenoh_bus import Bus  # noqa: E402
 from swarm.wire import keys  # noqa: E402
 
 PREFIX = "swarm"

@@ -25,8 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.agent import NeighbourTable  # noqa: E402
-from swarm.bus import Bus  # noqa: E402
+from swarm.agents.agent import NeighbourTable  # noqa: E402
+
+from swarm.net.zenoh_bus import Bus  # noqa: E402
 from swarm.wire import encode, encode_brief, keys  # noqa: E402
 
 

@@ -35,9 +35,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from launch.launcher import LaunchOptions, run_launch  # noqa: E402
-from swarm.scenario import load_scenario  # noqa: E402
-from swarm.twin import run_twin  # noqa: E402
+from swarm.launch.launcher import LaunchOptions, run_launch  # noqa: E402
+
+from swarm.mission.scenario import load_scenario  # noqa: E402
+from swarm.sim.twin import run_twin  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 

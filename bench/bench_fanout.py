@@ -6,7 +6,7 @@
 Nothing runs but the hub (``swarm hub`` on a free loopback port), one publisher (this
 process, publishing an abstract state like the observer's at ``--rate``) and K
 receiver processes.  As in ``swarm launch``, receivers 0, 5, 10, ... (``--probe-every``)
-subscribe the way a latency probe does (:meth:`swarm.bus.Bus.subscribe`,
+subscribe the way a latency probe does (:meth:`swarm.net.zenoh_bus.Bus.subscribe`,
 ``direct=True``: validation and a Python handler on Zenoh's thread) and keep receive
 time minus the sender's wall clock; the others read into a ring, as a robot does.
 So the figures are the same quantity as ``net_latency_ms`` of ``swarm launch``,
@@ -42,7 +42,7 @@ except ModuleNotFoundError:  # run from a checkout without installing the packag
 
 from _hub import running_hub  # noqa: E402 (bench/, beside this script)
 
-from swarm.bus import Bus  # noqa: E402
+from swarm.net.zenoh_bus import Bus  # noqa: E402
 from swarm.wire import SCHEMA_VERSION, keys  # noqa: E402
 
 PREFIX = "fanout"

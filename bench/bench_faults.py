@@ -34,7 +34,7 @@ def run(scenario: str, fault: list[str], seed: int, robots: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "s.json"
         args = [a.replace("{q}", str(max(1, robots // 4))) for a in fault]
-        cmd = [sys.executable, "-m", "launch.cli", "launch", scenario, "--headless", "--seed",
+        cmd = [sys.executable, "-m", "swarm", "launch", scenario, "--headless", "--seed",
                str(seed), "--json", str(out), "--duration", "120", *args]
         t0 = time.monotonic()
         proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

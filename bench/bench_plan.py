@@ -1,4 +1,4 @@
-"""Benchmark of the abstract-space planner (swarm.planning; MATH.md section 9).
+"""Benchmark of the abstract-space planner (swarm.mission.planning; MATH.md section 9).
 
 Two scenarios, each on a lattice of about 260k nodes (about 30 x 30 centroids,
 8 angles, 6 x 6 shapes):
@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 try:
-    from swarm.planning import Lattice, PlanResult, plan, plot_plan
+    from swarm.mission.planning import Lattice, PlanResult, plan, plot_plan
 except ModuleNotFoundError:  # run from a checkout without installing the package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from swarm.planning import Lattice, PlanResult, plan, plot_plan
+    from swarm.mission.planning import Lattice, PlanResult, plan, plot_plan
 
 RHO = 0.25
 EPS = 0.6

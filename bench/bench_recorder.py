@@ -24,9 +24,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from observer.recorder import publish_time_of  # noqa: E402
-from swarm.bus import Bus, free_port, wait_for_port  # noqa: E402
-from swarm.mcaplog import McapRecorder, read_raw  # noqa: E402
+from swarm.observer.recorder import publish_time_of  # noqa: E402
+
+from swarm.log.mcaplog import McapRecorder, read_raw  # noqa: E402
+from swarm.net.zenoh_bus import Bus, free_port, wait_for_port  # noqa: E402
 from swarm.wire import SCHEMA_VERSION, encode  # noqa: E402
 
 
@@ -90,7 +91,7 @@ def _publish_at(bus: Bus, prefix: str, rate: float, seconds: float) -> tuple[int
 _COUNTER = """
 import sys, threading
 sys.path.insert(0, sys.argv[4])
-from swarm.bus import Bus, stop_on_signals
+from swarm.net.zenoh_bus import Bus, stop_on_signals
 stop = stop_on_signals()
 counts = {}
 def on_sample(key, data, recv_ns):
@@ -111,7 +112,7 @@ def bench_end_to_end(rates: list[float], seconds: float, tmp: Path, baseline: bo
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     path = tmp / ("count.txt" if baseline else "e2e.mcap")
-    cmd = [sys.executable, "-m", "launch.cli"]
+    cmd = [sys.executable, "-m", "swarm"]
     hub = subprocess.Popen([*cmd, "hub", "--port", str(port)], cwd=ROOT,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rec = None

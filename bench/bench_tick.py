@@ -8,7 +8,7 @@ activation radius, fresh and slightly stale states) is ticked in a loop, reusing
 SafetyQP as an agent does.  Three things are timed, in separate passes over the same
 problems so that no pass pays for another's instrumentation:
 
-* tick:      swarm.tick.control_tick (law + rows + QP + drive mapping), end to end;
+* tick:      swarm.core.tick.control_tick (law + rows + QP + drive mapping), end to end;
 * qp.solve:  SafetyQP.solve as called from inside those ticks (Python set-up + PIQP);
 * piqp:      only the PIQP calls inside SafetyQP.solve, ``_solver.update(...)`` followed
              by ``_solver.solve()``, timed around exactly those two calls.
@@ -30,10 +30,10 @@ import time
 import numpy as np
 import piqp
 
-from swarm.abstraction import abstract_state
-from swarm.params import ControlParams, RobotParams
-from swarm.qp import SafetyQP
-from swarm.tick import Neighbours, control_tick
+from swarm.core.abstraction import abstract_state
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import SafetyQP
+from swarm.core.tick import Neighbours, control_tick
 
 TARGET_MEDIAN_US = 60.0
 TARGET_P99_US = 150.0
@@ -146,15 +146,15 @@ def time_piqp(problems: list[tuple], ticks: int, warmup: int = 300) -> tuple[np.
 
 def breakdown(problems: list[tuple], reps: int = 2000) -> list[tuple[str, float]]:
     """Median cost of the pieces control_tick calls, each called alone (us)."""
-    from swarm.control import commanded_zeta, convergence_rows, min_energy_velocity_body
-    from swarm.drive import (
+    from swarm.core.control import commanded_zeta, convergence_rows, min_energy_velocity_body
+    from swarm.core.drive import (
         drive_to_velocity,
         reference_point,
         saturate,
         speed_set,
         velocity_to_drive,
     )
-    from swarm.tick import safety_rows
+    from swarm.core.tick import safety_rows
 
     m = len(problems)
     pose, x, _ = problems[0]

@@ -16,8 +16,8 @@ import platform
 
 import numpy as np
 
-from swarm.scenario import EXAMPLES_DIR, load_scenario
-from swarm.twin import run_twin
+from swarm.mission.scenario import EXAMPLES_DIR, load_scenario
+from swarm.sim.twin import run_twin
 
 TARGET_N20 = 20_000.0
 CASES = ((20, 10.0), (100, 10.0), (1000, 2.5))  # (robots, simulated seconds)

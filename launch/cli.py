@@ -13,8 +13,10 @@ import math
 import sys
 from pathlib import Path
 
-from launch.faults import FaultError
-from swarm.scenario import (
+from swarm.launch.faults import FaultError
+
+from swarm import __version__
+from swarm.mission.scenario import (
     EXAMPLES_DIR,
     Scenario,
     ScenarioError,
@@ -104,14 +106,15 @@ def run_ok(summary: dict) -> bool:
 # --- subcommands ---------------------------------------------------------------------
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from launch.report import print_summary, progress_printer
-    from swarm.twin import run_twin
+    from swarm.launch.report import print_summary, progress_printer
+
+    from swarm.sim.twin import run_twin
 
     sc = resolve_scenario(args)
     sink = None
     recorder = None
     if getattr(args, "record", None):
-        from swarm.mcaplog import McapRecorder, run_metadata
+        from swarm.log.mcaplog import McapRecorder, run_metadata
 
         recorder = McapRecorder(args.record, metadata=run_metadata(sc, sys.argv, "sim"))
         sink = recorder.write_message
@@ -133,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="swarm", description=(
         "Distributed, asynchronous swarm emulator for ensemble shape control "
         "(Michael & Kumar, RSS 2008)."))
-    parser.add_argument("--version", action="version", version="swarm 0.1.0")
+    parser.add_argument("--version", action="version", version=f"swarm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     common = scenario_options()
 
@@ -144,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_sim)
 
-    from launch import commands
+    from swarm.launch import commands
 
     commands.add_subcommands(sub, common)
     return parser
@@ -167,8 +170,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run the *imported* module's main: under `python -m launch.cli` this file is
-    # __main__, and the UsageError that launch.commands raises is launch.cli's class.
-    from launch import cli as _cli
+    # Run the *imported* module's main: under `python -m swarm.launch.cli` this file is
+    # __main__, and the UsageError that swarm.launch.commands raises is swarm.launch.cli's class.
+    from swarm.launch import cli as _cli
 
     sys.exit(_cli.main())

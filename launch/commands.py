@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from launch.cli import (
+from swarm.launch.cli import (
     EXIT_FAIL,
     EXIT_OK,
     UsageError,
@@ -22,8 +22,9 @@ from launch.cli import (
     run_ok,
     write_json,
 )
-from launch.faults import parse_fault_args
-from swarm.bus import DEFAULT_PORT
+from swarm.launch.faults import parse_fault_args
+
+from swarm.net.zenoh_bus import DEFAULT_PORT
 
 
 def _net_options(p: argparse.ArgumentParser) -> None:
@@ -70,7 +71,7 @@ def _scenario_passthrough(args: argparse.Namespace) -> list[str]:
 # --- roles -----------------------------------------------------------------------------
 
 def cmd_hub(args: argparse.Namespace) -> int:
-    from swarm.bus import run_hub, stop_on_signals
+    from swarm.net.zenoh_bus import run_hub, stop_on_signals
 
     stop = stop_on_signals()
     if not 0 < args.port < 65536:
@@ -82,10 +83,10 @@ def cmd_hub(args: argparse.Namespace) -> int:
 
 def cmd_agent(args: argparse.Namespace) -> int:
     import numpy as np
+    from swarm.agents.agent import AgentConfig, run_agent
 
-    from agents.agent import AgentConfig, run_agent
-    from swarm.scenario import initial_poses, robot_rates
-    from swarm.tick import obstacle_edges
+    from swarm.core.tick import obstacle_edges
+    from swarm.mission.scenario import initial_poses, robot_rates
 
     sc = resolve_scenario(args)
     connect = _connect(args)
@@ -111,7 +112,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
-    from observer.observer import run_observer
+    from swarm.observer.observer import run_observer
 
     sc = resolve_scenario(args)
     run_observer(args.prefix, _connect(args), rate_hz=args.rate_hz or sc.observer_rate_hz,
@@ -120,7 +121,7 @@ def cmd_observer(args: argparse.Namespace) -> int:
 
 
 def cmd_supervisor(args: argparse.Namespace) -> int:
-    from observer.supervisor import run_supervisor
+    from swarm.observer.supervisor import run_supervisor
 
     sc = resolve_scenario(args)
     run_supervisor(sc, args.prefix, _connect(args), start_timeout_s=args.start_timeout)
@@ -128,8 +129,8 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from launch.launcher import LaunchOptions, run_launch
-    from launch.report import print_summary
+    from swarm.launch.launcher import LaunchOptions, run_launch
+    from swarm.launch.report import print_summary
 
     sc = resolve_scenario(args)
     _check_prefix(args.prefix)
@@ -139,7 +140,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     plan = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
                             faults=args.fault, drops=args.drop, freezes=args.freeze,
                             kill_observer=args.kill_observer, kill_hub=args.kill_hub)
-    from launch.logs_cli import launch_record_path
+    from swarm.launch.logs_cli import launch_record_path
 
     record = launch_record_path(args.record, args.no_record, sc.name)
     opts = LaunchOptions(scenario=sc, scenario_args=_scenario_passthrough(args), port=args.port,
@@ -160,11 +161,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from swarm.abstraction import abstract_state
-    from swarm.drive import reference_point
-    from swarm.mission import planned_goals
-    from swarm.planning import plot_plan
-    from swarm.scenario import initial_poses, load_scenario
+    from swarm.core.abstraction import abstract_state
+    from swarm.core.drive import reference_point
+    from swarm.mission.groups import planned_goals
+    from swarm.mission.planning import plot_plan
+    from swarm.mission.scenario import initial_poses, load_scenario
 
     sc = load_scenario(args.scenario)
     if sc.plan is None:
@@ -291,6 +292,6 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     _net_options(p)
     p.set_defaults(func=cmd_supervisor)
 
-    from launch.logs_cli import add_log_subcommands
+    from swarm.launch.logs_cli import add_log_subcommands
 
     add_log_subcommands(sub, common)

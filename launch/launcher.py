@@ -20,14 +20,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from swarm.launch.faults import FaultPlan, TimedFault
 
-from launch.faults import FaultPlan, TimedFault
-from swarm.abstraction import abstract_error
-from swarm.bus import Bus, free_port, install_stop_handlers, wait_for_port
-from swarm.scenario import Scenario
-from swarm.sched import lower_priority
-from swarm.summary import RecentSeqs, SummaryBuilder
-from swarm.tick import obstacle_edges
+from swarm.core.abstraction import abstract_error
+from swarm.core.tick import obstacle_edges
+from swarm.log.summary import RecentSeqs, SummaryBuilder
+from swarm.mission.scenario import Scenario
+from swarm.net.sched import lower_priority
+from swarm.net.zenoh_bus import Bus, free_port, install_stop_handlers, wait_for_port
 from swarm.wire import SCHEMA_VERSION, keys
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]
@@ -73,7 +73,7 @@ class Launcher:
 
     # -- processes ------------------------------------------------------------------
     def _cmd(self, *args: str) -> list[str]:
-        return [sys.executable, "-m", "launch.cli", *args]
+        return [sys.executable, "-m", "swarm", *args]
 
     def spawn(self, role: str, ident: str, args: list[str]) -> Child:
         child = Child(role, ident, self._cmd(*args))
@@ -96,7 +96,7 @@ class Launcher:
         if not wait_for_port("127.0.0.1", self.port, 15.0):
             raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
         if o.record:
-            from launch.logs_cli import recorder_args, wait_for_recorder
+            from swarm.launch.logs_cli import recorder_args, wait_for_recorder
 
             rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common))
             wait_for_recorder(rec.proc, o.record, 15.0)
@@ -132,7 +132,7 @@ class Launcher:
         c = self.find(role, ident)
         if c is None:
             return None
-        args = c.argv[3:]  # drop "python -m launch.cli"
+        args = c.argv[3:]  # drop "python -m swarm.launch.cli"
         new = self.spawn(role, ident, args)
         if role == "hub":
             wait_for_port("127.0.0.1", self.port, 15.0)

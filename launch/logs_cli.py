@@ -1,7 +1,7 @@
 """Subcommands for logs: ``swarm record``, ``replay``, ``analyze``, ``recover``, ``export``.
 
 Bad input (a missing, empty, non-MCAP, corrupt or truncated file) gives one line
-on stderr and exit status 2 (:class:`launch.cli.UsageError`).
+on stderr and exit status 2 (:class:`swarm.launch.cli.UsageError`).
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ import threading
 import time
 from pathlib import Path
 
-from launch.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, UsageError, _positive_float, write_json
-from swarm.bus import install_stop_handlers
+from swarm.launch.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, UsageError, _positive_float, write_json
+
+from swarm.net.zenoh_bus import install_stop_handlers
 
 __all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cmd_recover",
            "cmd_export", "default_recovered_path"]
@@ -25,11 +26,11 @@ __all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cm
 
 def _one_line_errors(cmd):
     """Report a UsageError or LogError as one line on stderr and exit status 2 (here, so
-    that a LogError needs no special case in launch.cli.main)."""
+    that a LogError needs no special case in swarm.launch.cli.main)."""
 
     @functools.wraps(cmd)
     def run(args: argparse.Namespace) -> int:
-        from swarm.mcaplog import LogError
+        from swarm.log.mcaplog import LogError
 
         try:
             return cmd(args)
@@ -55,9 +56,10 @@ def default_recovered_path(path: str) -> str:
 
 @_one_line_errors
 def cmd_record(args: argparse.Namespace) -> int:
-    from launch.commands import _connect
-    from observer.recorder import run_recorder
-    from swarm.mcaplog import run_metadata
+    from swarm.launch.commands import _connect
+    from swarm.observer.recorder import run_recorder
+
+    from swarm.log.mcaplog import run_metadata
 
     connect = _connect(args)
     md = run_metadata(None, sys.argv, "record", prefix=args.prefix)
@@ -119,7 +121,7 @@ def launch_record_path(record: str | None, no_record: bool, scenario_name: str) 
 
 def recorder_args(path: str, scenario, prefix: str, net: list[str]) -> list[str]:
     """Arguments of ``swarm record`` for the launcher (``net``: --connect/--prefix)."""
-    from swarm.mcaplog import run_metadata
+    from swarm.log.mcaplog import run_metadata
 
     md = run_metadata(scenario, sys.argv, "launch", prefix=prefix)
     return ["record", path, *net, "--quiet", "--metadata", json.dumps(md)]
@@ -162,7 +164,7 @@ def _replay_dashboard(groups: dict, goals: dict, robots: dict, t_log: float, sen
     from rich.console import Group
     from rich.table import Table
 
-    from swarm.abstraction import abstract_error
+    from swarm.core.abstraction import abstract_error
 
     gt = Table(title=f"replay: t = {t_log:6.1f} s, {sent} messages", title_justify="left")
     for col in ("group", "n", "mu1", "mu2", "theta", "s1", "s2", "|err|"):
@@ -189,10 +191,11 @@ def _replay_dashboard(groups: dict, goals: dict, robots: dict, t_log: float, sen
 def cmd_replay(args: argparse.Namespace) -> int:
     from collections import Counter
 
-    from launch.commands import _check_prefix, _connect
-    from observer.recorder import open_bus
-    from swarm.bus import free_port, wait_for_port
-    from swarm.mcaplog import LogError, read_raw
+    from swarm.launch.commands import _check_prefix, _connect
+    from swarm.observer.recorder import open_bus
+
+    from swarm.log.mcaplog import LogError, read_raw
+    from swarm.net.zenoh_bus import free_port, wait_for_port
     from swarm.wire import decode
 
     if args.port is not None and args.connect:
@@ -224,7 +227,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         if args.port is not None:
             port = args.port or free_port()
-            hub = subprocess.Popen([sys.executable, "-m", "launch.cli", "hub", "--port",
+            hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port",
                                     str(port)], stdin=subprocess.DEVNULL,
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             if not wait_for_port("127.0.0.1", port, 15.0):
@@ -299,7 +302,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 hub.kill()
                 hub.wait(timeout=5)
         restore_signals()
-    from launch.report import print_summary
+    from swarm.launch.report import print_summary
 
     span = (int(raw.log_time.max()) - int(raw.log_time.min())) * 1e-9
     summary = {"file": args.file, "messages_replayed": sent, "messages_in_log": len(order),
@@ -343,9 +346,10 @@ class _ProgressBar:
 
 @_one_line_errors
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from launch.report import print_summary
-    from swarm.analysis import analyze, draw_figures
-    from swarm.mcaplog import LogError
+    from swarm.launch.report import print_summary
+
+    from swarm.log.analysis import analyze, draw_figures
+    from swarm.log.mcaplog import LogError
 
     bar = _ProgressBar()
     try:
@@ -368,7 +372,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 @_one_line_errors
 def cmd_recover(args: argparse.Namespace) -> int:
-    from swarm.mcaplog import LogError, is_truncated, recover
+    from swarm.log.mcaplog import LogError, is_truncated, recover
 
     out = args.out or default_recovered_path(args.file)
     try:
@@ -385,7 +389,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 @_one_line_errors
 def cmd_export(args: argparse.Namespace) -> int:
-    from swarm.mcaplog import LogError, export_json
+    from swarm.log.mcaplog import LogError, export_json
 
     try:
         n = export_json(args.file, args.out, allow_truncated=args.truncated)
@@ -399,7 +403,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Register record, replay, analyze, recover and export on the ``swarm`` parser."""
-    from launch.commands import _net_options
+    from swarm.launch.commands import _net_options
 
     p = sub.add_parser("record", help="record every message under the prefix to an MCAP file",
                        description="Subscribe to PREFIX/** on the hub and write every message "

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from rich.console import Console
 from rich.table import Table
 
-from swarm.scenario import Scenario
+from swarm.mission.scenario import Scenario
 
 __all__ = ["print_summary", "progress_printer", "format_value"]
 

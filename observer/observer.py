@@ -8,7 +8,7 @@ It also tells where the silent bodies are: a robot that lost its token (killed, 
 frozen past its lease) stays where it stopped, an obstacle.  A robot that heard it
 keeps it as one; a robot that hears only the cells around it (``--scope cells``) and
 comes near it later never heard it.  So every ``BODIES_PERIOD_S`` the observer
-publishes the last position of each body (:class:`swarm.bodies.GoneTracker`) on
+publishes the last position of each body (:class:`swarm.nodes.bodies.GoneTracker`) on
 ``{prefix}/bodies``.  An observer that starts (or restarts) after a robot died never
 heard of it: it asks the robots what bodies they hold (``{prefix}/robot/*/bodies``),
 and again whenever it misses the last state of a body.
@@ -22,9 +22,9 @@ import time
 
 import numpy as np
 
-from swarm.abstraction import abstract_state
-from swarm.bodies import BODY_GRACE_S, GoneTracker
-from swarm.bus import Bus, stop_on_signals
+from swarm.core.abstraction import abstract_state
+from swarm.net.zenoh_bus import Bus, stop_on_signals
+from swarm.nodes.bodies import BODY_GRACE_S, GoneTracker
 from swarm.wire import SCHEMA_VERSION, WireError, keys, validate
 
 __all__ = ["run_observer", "BODY_GRACE_S", "BODIES_PERIOD_S", "ASK_EVERY_S"]

@@ -3,7 +3,7 @@ sections 2 and 8).
 
 The Zenoh callback only appends (key, bytes, receive time) to a deque, so it
 never slows a publisher; the main loop drains the deque into
-:class:`swarm.mcaplog.McapRecorder` (log time = receive time, publish time =
+:class:`swarm.log.mcaplog.McapRecorder` (log time = receive time, publish time =
 the payload's ``t_ns``), ends a chunk about every second (a SIGKILL then loses
 about a second) and, on SIGINT/SIGTERM, closes the session, stores what is
 still queued and finishes the file with its summary and index.
@@ -18,8 +18,8 @@ from collections import deque
 
 import msgpack
 
-from swarm.bus import Bus, install_stop_handlers
-from swarm.mcaplog import McapRecorder
+from swarm.log.mcaplog import McapRecorder
+from swarm.net.zenoh_bus import Bus, install_stop_handlers
 
 __all__ = ["run_recorder", "publish_time_of", "open_bus"]
 

@@ -1,7 +1,7 @@
 """The supervisor process: the mission (DESIGN.md sections 2 and 7).
 
 Waits until the expected robots are alive (or a start timeout), announces the
-start, then runs :class:`swarm.mission.Mission` (the twin's logic) on the
+start, then runs :class:`swarm.mission.groups.Mission` (the twin's logic) on the
 abstract states it receives: it publishes each group's goal (periodically, so
 that late joiners and restarted processes get it, and at once when it
 changes), announces memberships, splits a group by a market auction run as
@@ -16,12 +16,12 @@ import time
 
 import numpy as np
 
-from swarm.abstraction import abstract_state
-from swarm.auction import AuctionState, auction_phases, eps_start_for, stochastic_choice
-from swarm.bus import Bus, stop_on_signals
-from swarm.drive import reference_point
-from swarm.mission import Mission, SplitRequest, planned_goals
-from swarm.scenario import Scenario, initial_poses
+from swarm.core.abstraction import abstract_state
+from swarm.core.drive import reference_point
+from swarm.mission.auction import AuctionState, auction_phases, eps_start_for, stochastic_choice
+from swarm.mission.groups import Mission, SplitRequest, planned_goals
+from swarm.mission.scenario import Scenario, initial_poses
+from swarm.net.zenoh_bus import Bus, stop_on_signals
 from swarm.wire import SCHEMA_VERSION, keys
 
 __all__ = ["run_supervisor", "run_auction"]

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from swarm.abstraction import abstract_state, wrap_angle
+from swarm.core.abstraction import abstract_state, wrap_angle
 
 
 def fd_jacobian_of(q: np.ndarray, h: float = 1e-6) -> np.ndarray:
@@ -47,7 +47,7 @@ def spread_configuration():
 
 
 def rotation(a: float) -> np.ndarray:
-    """R(a), written out here so the tests do not depend on swarm.abstraction.rot."""
+    """R(a), written out here so the tests do not depend on swarm.core.abstraction.rot."""
     return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
 
 

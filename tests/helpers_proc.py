@@ -15,7 +15,7 @@ EXAMPLES = ROOT / "examples"
 
 
 def swarm_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "launch.cli", *args]
+    return [sys.executable, "-m", "swarm", *args]
 
 
 def wait_until(cond: Callable[[], bool], deadline_s: float, step_s: float = 0.05) -> bool:
@@ -76,7 +76,7 @@ def launch_summary(tmp_path: Path, *args: str, timeout: float = 240.0) -> tuple[
     """Run ``swarm launch ARGS --headless`` on a free port; its exit status and summary."""
     import json
 
-    from swarm.bus import free_port
+    from swarm.net.zenoh_bus import free_port
 
     out = tmp_path / f"launch-{time.monotonic_ns()}.json"
     proc = subprocess.Popen(

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from swarm.abstraction import (
+from swarm.core.abstraction import (
     GUARD_ETA,
     abstract_error,
     abstract_state,

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from agents.agent import NeighbourTable, block_of, cell_of
+from swarm.agents.agent import NeighbourTable, block_of, cell_of
 
 S = 1_000_000_000  # one second in ns
 

@@ -8,11 +8,11 @@ import shutil
 
 import numpy as np
 import pytest
+from swarm.launch.cli import main
 
-from launch.cli import main
-from swarm.analysis import FIGURES, analyze, draw_figures, run_parameters
-from swarm.mcaplog import LogError, read_raw
-from swarm.scenario import EXAMPLES_DIR
+from swarm.log.analysis import FIGURES, analyze, draw_figures, run_parameters
+from swarm.log.mcaplog import LogError, read_raw
+from swarm.mission.scenario import EXAMPLES_DIR
 
 SCENARIO = str(EXAMPLES_DIR / "paper-4-robots.toml")
 
@@ -74,7 +74,7 @@ def test_cli_analyze_json_and_plots(twin_log, tmp_path, capsys):
 
 
 def test_draw_figures_on_an_empty_trace(tmp_path):
-    from swarm.analysis import Traces
+    from swarm.log.analysis import Traces
 
     assert draw_figures(Traces(path="x", t0_ns=0, rho=0.25, tolerance=(0.05,) * 3),
                         tmp_path) == []
@@ -121,8 +121,8 @@ def test_cli_recover_and_export(twin_log, tmp_path, capsys):
 def test_a_state_sent_twice_is_counted_once_however_far_apart_its_copies_come(twin_log):
     """A robot that moves to another cell sends that tick's state to its old cell too;
     a summary that hears every cell gets both copies, maybe with others between."""
-    from swarm.mcaplog import read_messages
-    from swarm.summary import SummaryBuilder
+    from swarm.log.mcaplog import read_messages
+    from swarm.log.summary import SummaryBuilder
 
     log, _ = twin_log
     states = [m for _, _, m, _, _ in read_messages(log, kinds=("robot_state",))]
@@ -138,7 +138,7 @@ def test_a_state_sent_twice_is_counted_once_however_far_apart_its_copies_come(tw
 
 
 def test_recent_seqs_tell_copies_apart_in_any_order_and_per_robot():
-    from swarm.summary import RecentSeqs
+    from swarm.log.summary import RecentSeqs
 
     r = RecentSeqs(keep=8)
     assert [r.first(1, s) for s in (5, 6, 4, 6, 5)] == [True, True, True, False, False]

@@ -1,4 +1,4 @@
-"""Tests of swarm.auction: the split auction (paper Sec. VI-A) and the stochastic rule.
+"""Tests of swarm.mission.auction: the split auction (paper Sec. VI-A) and the stochastic rule.
 
 The auction is checked against the optimum of the slot-expanded assignment problem
 computed by the Hungarian method (scipy.optimize.linear_sum_assignment).
@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment
 
-from swarm.auction import (
+from swarm.mission.auction import (
     AuctionState,
     auction,
     bid,

@@ -15,14 +15,14 @@ import time
 import numpy as np
 import pytest
 from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
+from swarm.agents.agent import cell_of
+from swarm.observer.observer import BODY_GRACE_S
 
-from agents.agent import cell_of
-from observer.observer import BODY_GRACE_S
-from swarm.bodies import GoneTracker
-from swarm.bus import Bus, free_port, wait_for_port
-from swarm.drive import reference_point_of
-from swarm.scenario import initial_poses, load_scenario
-from swarm.tick import stop_tick
+from swarm.core.drive import reference_point_of
+from swarm.core.tick import stop_tick
+from swarm.mission.scenario import initial_poses, load_scenario
+from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.nodes.bodies import GoneTracker
 from swarm.wire import SCHEMA_VERSION, encode_brief, keys, robot_state_msg
 
 

@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from swarm.launch.cli import main
 
-from launch.cli import main
-from swarm.scenario import EXAMPLES_DIR
+from swarm.mission.scenario import EXAMPLES_DIR
 
 PAPER4 = str(EXAMPLES_DIR / "paper-4-robots.toml")
 SWARM = Path(sys.executable).with_name("swarm")

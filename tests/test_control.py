@@ -12,24 +12,24 @@ import numpy as np
 import pytest
 from scipy.linalg import null_space
 
-from swarm.abstraction import (
+from swarm.core.abstraction import (
     abstract_error,
     abstract_state,
     body_coordinates,
     jacobian,
     normalize_goal,
 )
-from swarm.control import (
+from swarm.core.control import (
     commanded_zeta,
     convergence_rows,
     lyapunov,
     min_energy_velocities,
     min_energy_velocity_body,
 )
-from swarm.drive import drive_to_velocity, reference_point, speed_set
-from swarm.params import ControlParams, RobotParams
-from swarm.qp import SafetyQP
-from swarm.tick import NO_NEIGHBOURS, Neighbours, control_tick, safety_rows, stop_tick
+from swarm.core.drive import drive_to_velocity, reference_point, speed_set
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import SafetyQP
+from swarm.core.tick import NO_NEIGHBOURS, Neighbours, control_tick, safety_rows, stop_tick
 
 PAPER_K = np.diag([1.0, 1.0, 0.8, 0.8, 0.8])
 PAPER_GOAL = np.array([3.0, 3.0, 0.5, 1.5, 1.0])

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarm.drive import (
+from swarm.core.drive import (
     body_state_after,
     drive_to_velocity,
     integrate_unicycle,

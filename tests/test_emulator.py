@@ -21,8 +21,8 @@ from helpers_proc import (
     wait_until,
 )
 
-from swarm.bus import free_port
-from swarm.sched import thread_names
+from swarm.net.sched import thread_names
+from swarm.net.zenoh_bus import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -54,7 +54,7 @@ def test_four_robots_converge_as_separate_processes(tmp_path):
 
 
 def test_only_latency_probes_time_the_abstract_state(tmp_path):
-    from swarm.mcaplog import read_messages
+    from swarm.log.mcaplog import read_messages
 
     log = tmp_path / "run.mcap"
     rc, s = launch_summary(tmp_path, str(EXAMPLES / "paper-4-robots.toml"), "--record",
@@ -74,9 +74,9 @@ def test_a_robot_state_is_its_body_at_the_moment_of_sending(tmp_path):
     the tick that computed it: from one state the next is the exact arc of the old
     command until the next tick and of the new one for the tick's computation
     (tick_ms).  Stamped at the start of the tick, each state would be off by v * tick_ms."""
-    from swarm.drive import body_state_after
-    from swarm.mcaplog import read_messages
-    from swarm.scenario import load_scenario
+    from swarm.core.drive import body_state_after
+    from swarm.log.mcaplog import read_messages
+    from swarm.mission.scenario import load_scenario
 
     log = tmp_path / "run.mcap"
     rc, s = launch_summary(tmp_path, str(EXAMPLES / "paper-4-robots.toml"), "--record",
@@ -208,9 +208,9 @@ def test_the_dashboard_is_drawn_while_the_robots_run():
     import io
 
     from rich.console import Console
+    from swarm.launch.launcher import LaunchOptions, run_launch
 
-    from launch.launcher import LaunchOptions, run_launch
-    from swarm.scenario import load_scenario
+    from swarm.mission.scenario import load_scenario
 
     path = str(EXAMPLES / "paper-4-robots.toml")
     sc = load_scenario(path).with_overrides(duration_s=60.0)

@@ -6,9 +6,9 @@ import subprocess
 import sys
 
 from helpers_proc import end_process
+from swarm.launch.launcher import Child, Launcher, LaunchOptions, exit_report
 
-from launch.launcher import Child, Launcher, LaunchOptions, exit_report
-from swarm.scenario import load_scenario
+from swarm.mission.scenario import load_scenario
 
 CODE = {
     "exits-3": "import sys; sys.exit(3)",

@@ -1,4 +1,4 @@
-"""MCAP recording, reading, truncation recovery and JSON export (swarm.mcaplog)."""
+"""MCAP recording, reading, truncation recovery and JSON export (swarm.log.mcaplog)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from swarm.mcaplog import (
+from swarm.log.mcaplog import (
     UNKNOWN_SCHEMA,
     LogError,
     McapRecorder,
@@ -370,7 +370,7 @@ def test_file_structure_indexes_and_crcs(tmp_path):
 def test_validation_in_a_helper_process_gives_the_same_messages(tmp_path):
     """LogMessages with a spawned validating helper: same messages, same invalid counts,
     whether the helper's batches arrive in time or not."""
-    from swarm.mcaplog import LogMessages
+    from swarm.log.mcaplog import LogMessages
 
     msgs = sample_messages(n_robots=4, ticks=4000)
     rng = np.random.default_rng(3)
@@ -389,7 +389,7 @@ def test_validation_in_a_helper_process_gives_the_same_messages(tmp_path):
     assert helped.invalid == inline.invalid == Counter({"robot_state": 26})
     assert len(want) == len(msgs) - 26
     # the helper's verdicts are swarm.wire.decode's
-    from swarm.mcaplog import _validate_batch
+    from swarm.log.mcaplog import _validate_batch
 
     items = [(kind_of_key(k), k, d) for k, d, _t in msgs[:3000]]
     flags = _validate_batch(items)

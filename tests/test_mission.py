@@ -15,14 +15,20 @@ import numpy as np
 import pytest
 from helpers_proc import ROOT, swarm_cmd
 from scipy.optimize import linear_sum_assignment
+from swarm.launch.cli import main
 
-from launch.cli import main
-from swarm.abstraction import abstract_state
-from swarm.auction import half_capacities, slot_groups, split_benefit, stochastic_choice
-from swarm.drive import reference_point
-from swarm.mission import GoalSequencer, Mission, SplitRequest, planned_goals, split_potential
-from swarm.planning import ellipse_clear
-from swarm.scenario import (
+from swarm.core.abstraction import abstract_state
+from swarm.core.drive import reference_point
+from swarm.mission.auction import half_capacities, slot_groups, split_benefit, stochastic_choice
+from swarm.mission.groups import (
+    GoalSequencer,
+    Mission,
+    SplitRequest,
+    planned_goals,
+    split_potential,
+)
+from swarm.mission.planning import ellipse_clear
+from swarm.mission.scenario import (
     EXAMPLES_DIR,
     Goal,
     ScenarioError,
@@ -30,7 +36,7 @@ from swarm.scenario import (
     load_scenario,
     parse_scenario,
 )
-from swarm.twin import run_twin
+from swarm.sim.twin import run_twin
 
 CORRIDOR = EXAMPLES_DIR / "paper-corridor-7.toml"
 MERGE = EXAMPLES_DIR / "paper-merge-7.toml"
@@ -618,7 +624,7 @@ def test_swarm_plan_without_a_plan_table_is_a_usage_error(capsys):
 
 
 def test_swarm_plan_usage_error_as_a_module():
-    # under `python -m launch.cli` the CLI module is __main__: the UsageError of
+    # under `python -m swarm.launch.cli` the CLI module is __main__: the UsageError of
     # launch/commands.py must still be reported in one line with exit status 2
     proc = subprocess.run(swarm_cmd("plan", str(PAPER4)), capture_output=True, text=True,
                           timeout=60, cwd=ROOT)

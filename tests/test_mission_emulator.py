@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
 from scipy.optimize import linear_sum_assignment
+from swarm.observer.supervisor import run_auction
 
-from observer.supervisor import run_auction
-from swarm.auction import (
+from swarm.mission.auction import (
     AuctionState,
     bid,
     eps_start_for,
@@ -31,8 +31,8 @@ from swarm.auction import (
     slot_values,
     split_benefit,
 )
-from swarm.bus import Bus, free_port, wait_for_port
-from swarm.mission import SplitRequest
+from swarm.mission.groups import SplitRequest
+from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
 from swarm.wire import keys
 
 pytestmark = pytest.mark.slow

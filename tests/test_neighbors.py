@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from swarm.neighbors import adjacency, candidate_pairs
+from swarm.core.neighbors import adjacency, candidate_pairs
 
 
 def brute_pairs(points: np.ndarray, radius: float, shrink: float = 1.0) -> set[tuple[int, int]]:

@@ -1,4 +1,4 @@
-"""Tests of swarm.planning: energy metric, admissibility and the lattice planner.
+"""Tests of swarm.mission.planning: energy metric, admissibility and the lattice planner.
 
 MATH.md section 9 (metric, potential, edge cost), DESIGN.md section 7 (planning).
 """
@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from swarm.abstraction import abstract_state
-from swarm.planning import (
+from swarm.core.abstraction import abstract_state
+from swarm.mission.planning import (
     Lattice,
     admissible_states,
     edge_cost,

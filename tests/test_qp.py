@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.optimize import nnls
 
-from swarm.qp import SafetyQP
+from swarm.core.qp import SafetyQP
 
 _FEAS_TOL = 1e-10
 

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
-from swarm.analysis import analyze
-from swarm.bus import Bus, free_port, wait_for_port
-from swarm.mcaplog import is_truncated, read_messages, read_raw, recover
-from swarm.scenario import EXAMPLES_DIR
+from swarm.log.analysis import analyze
+from swarm.log.mcaplog import is_truncated, read_messages, read_raw, recover
+from swarm.mission.scenario import EXAMPLES_DIR
+from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
 from swarm.wire import kind_of_key
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def _spawn(*args: str, log: Path | None = None) -> subprocess.Popen:
     out = open(log, "wb") if log else subprocess.DEVNULL  # noqa: SIM115
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "launch.cli", *args], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "swarm", *args], cwd=ROOT,
                             stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                             env=env)
 
@@ -143,7 +143,7 @@ def test_sigkilled_recorder_file_recovers(hub, tmp_path):
 
 def test_replay_republishes_the_log_with_its_timing(hub, tmp_path):
     """Replay a twin log into the hub while a recorder records it again."""
-    from launch.cli import main
+    from swarm.launch.cli import main
 
     twin = tmp_path / "twin.mcap"
     assert main(["sim", str(EXAMPLES_DIR / "paper-4-robots.toml"), "--record", str(twin),

@@ -8,8 +8,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from swarm.drive import reference_point
-from swarm.scenario import (
+from swarm.core.drive import reference_point
+from swarm.mission.scenario import (
     EXAMPLES_DIR,
     ScenarioError,
     initial_poses,

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from swarm.sched import lower_priority, nice_at_least, nice_of, thread_names
+from swarm.net.sched import lower_priority, nice_at_least, nice_of, thread_names
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="per-thread nice values are Linux's")

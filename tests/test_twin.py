@@ -9,9 +9,9 @@ import tomllib
 import numpy as np
 import pytest
 
-import swarm.twin
-from swarm.scenario import EXAMPLES_DIR, load_scenario, parse_scenario
-from swarm.twin import run_twin
+import swarm.sim.twin
+from swarm.mission.scenario import EXAMPLES_DIR, load_scenario, parse_scenario
+from swarm.sim.twin import run_twin
 
 PAPER4 = EXAMPLES_DIR / "paper-4-robots.toml"
 PAPER20 = EXAMPLES_DIR / "paper-20-robots.toml"
@@ -126,7 +126,7 @@ def test_verlet_list_gives_the_same_run_as_all_pairs(monkeypatch):
     # run is the same as with all pairs.
     sc = load_scenario(PAPER20).with_overrides(duration_s=8.0)
     direct = run_twin(sc, stop_when_converged=False)
-    monkeypatch.setattr(swarm.twin, "_SMALL_N", 0)
+    monkeypatch.setattr(swarm.sim.twin, "_SMALL_N", 0)
     listed = run_twin(sc, stop_when_converged=False)
     assert _poses_hash(direct) == _poses_hash(listed)
     assert _comparable(direct.summary) == _comparable(listed.summary)

@@ -12,11 +12,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarm.params import ControlParams, RobotParams
-from swarm.qp import SafetyQP
-from swarm.scenario import EXAMPLES_DIR, load_scenario
-from swarm.tick import NO_NEIGHBOURS, control_tick
-from swarm.twin import run_twin
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import SafetyQP
+from swarm.core.tick import NO_NEIGHBOURS, control_tick
+from swarm.mission.scenario import EXAMPLES_DIR, load_scenario
+from swarm.sim.twin import run_twin
 from swarm.wire import (
     BRIEF,
     JSON_SCHEMAS,

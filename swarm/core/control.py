@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from swarm.abstraction import abstract_error, abstract_state, body_coordinates, in_guard_band
+from swarm.core.abstraction import abstract_error, abstract_state, body_coordinates, in_guard_band
 
 __all__ = [
     "commanded_zeta",

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.abstraction import abstract_error
+from swarm.core.abstraction import abstract_error
 
 __all__ = ["SummaryBuilder", "RecentSeqs", "error_within", "SUMMARY_KEYS"]
 
@@ -159,7 +159,7 @@ class SummaryBuilder:
                         a, b = sorted((rid, ids[j]))
                         self.collision_pairs.add((a, b))
         if self.walls is not None:
-            from swarm.tick import segment_distances
+            from swarm.core.tick import segment_distances
 
             dw = float(segment_distances(np.asarray(p, dtype=float), self.walls)[0].min())
             self.min_wall = min(self.min_wall, dw)

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.abstraction import abstract_error
-from swarm.scenario import Goal, Scenario
-from swarm.summary import error_within
+from swarm.core.abstraction import abstract_error
+from swarm.log.summary import error_within
+from swarm.mission.scenario import Goal, Scenario
 
 __all__ = ["GoalSequencer", "Mission", "GroupState", "SplitRequest", "split_potential",
            "planned_goals"]
@@ -81,7 +81,7 @@ def split_potential(x: np.ndarray, n: int, eps: float) -> float:
     Splitting halves N, hence r0, which lowers V for the same shape: the paper's
     reason for splitting when V(s) > V_max (Sec. VI).
     """
-    from swarm.planning import potential
+    from swarm.mission.planning import potential
 
     return float(potential(np.asarray(x[3:5], dtype=float), n, eps, SPLIT_BETA, SPLIT_GAMMA))
 
@@ -91,7 +91,7 @@ def planned_goals(sc: Scenario, start: np.ndarray):
 
     Raises ValueError with a one-line reason when no path exists.
     """
-    from swarm.planning import Lattice, plan
+    from swarm.mission.planning import Lattice, plan
 
     p = sc.plan
     assert p is not None
@@ -202,7 +202,7 @@ class Mission:
                     due = due or split_potential(g.seq.current, len(g.members),
                                                  self.sc.robot.epsilon) > sp.v_max
                 if due:
-                    from swarm.auction import half_capacities
+                    from swarm.mission.auction import half_capacities
 
                     centres = np.array([gl[0].x[:2] for gl in sp.goals])
                     request = SplitRequest(g.gid, g.members, half_capacities(len(g.members)),

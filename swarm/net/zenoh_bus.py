@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from swarm.sched import nice_at_least, nice_of, thread_names
+from swarm.net.sched import nice_at_least, nice_of, thread_names
 from swarm.wire import (
     DecodeCounter,
     WireError,
@@ -48,7 +48,7 @@ _ZENOH_POOLS = frozenset({"app", "acc", "tx", "rx", "net"})
 
 DEFAULT_PORT = 7447
 _ENCODING = zenoh.Encoding("application/msgpack")
-_log = logging.getLogger("swarm.bus")
+_log = logging.getLogger("swarm.net.zenoh_bus")
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -155,7 +155,7 @@ class Bus:
 
     def lower_io_priority(self, by: int) -> int:
         """Put Zenoh's own threads in this process ``by`` nice levels below the calling
-        thread (:mod:`swarm.sched`; Linux only); returns how many threads it changed.
+        thread (:mod:`swarm.net.sched`; Linux only); returns how many threads it changed.
 
         These are the runtime's threads, named after their pools (``rx-0``, ``tx-0``,
         ``app-0``, ``net-0``, ...): the workers, which live as long as the session, and

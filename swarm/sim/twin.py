@@ -9,9 +9,9 @@ cost grows with the number of ticks, not of steps.  Ticks at one step are
 computed from the same snapshot, then published, in robot order: the run is a
 pure function of the scenario and its seed.
 
-The robots call :func:`swarm.tick.control_tick`, the same function as the
+The robots call :func:`swarm.core.tick.control_tick`, the same function as the
 agent processes; the summary is computed from the messages the twin publishes
-(:class:`swarm.summary.SummaryBuilder`), as for the emulator and the analysis.
+(:class:`swarm.log.summary.SummaryBuilder`), as for the emulator and the analysis.
 """
 
 from __future__ import annotations
@@ -23,22 +23,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.abstraction import abstract_state
-from swarm.auction import (
+from swarm.core.abstraction import abstract_state
+from swarm.core.control import lyapunov
+from swarm.core.drive import integrate_unicycle, reference_point
+from swarm.core.neighbors import adjacency, candidate_pairs
+from swarm.core.qp import SafetyQP
+from swarm.core.tick import Neighbours, control_tick, obstacle_edges, stop_tick
+from swarm.log.summary import SummaryBuilder
+from swarm.mission.auction import (
     AuctionState,
     eps_start_for,
     run_rounds,
     split_benefit,
     stochastic_choice,
 )
-from swarm.control import lyapunov
-from swarm.drive import integrate_unicycle, reference_point
-from swarm.mission import Mission, SplitRequest, planned_goals
-from swarm.neighbors import adjacency, candidate_pairs
-from swarm.qp import SafetyQP
-from swarm.scenario import Scenario, initial_poses, robot_rates
-from swarm.summary import SummaryBuilder
-from swarm.tick import Neighbours, control_tick, obstacle_edges, stop_tick
+from swarm.mission.groups import Mission, SplitRequest, planned_goals
+from swarm.mission.scenario import Scenario, initial_poses, robot_rates
 from swarm.wire import SCHEMA_VERSION, keys, robot_state_msg
 
 __all__ = ["run_twin", "TwinResult", "Sink"]

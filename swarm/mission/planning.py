@@ -64,7 +64,7 @@ from typing import Literal
 
 import numpy as np
 
-from swarm.abstraction import normalize_goal, wrap_angle
+from swarm.core.abstraction import normalize_goal, wrap_angle
 
 __all__ = [
     "Lattice",

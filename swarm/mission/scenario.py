@@ -15,14 +15,22 @@ from typing import Any
 
 import numpy as np
 
-from swarm.abstraction import normalize_goal
-from swarm.params import PAPER_GAINS, ControlParams, RobotParams
+from swarm.core.abstraction import normalize_goal
+from swarm.core.params import PAPER_GAINS, ControlParams, RobotParams
 
 __all__ = ["ScenarioError", "Scenario", "Goal", "GroupSpec", "PlanSpec", "SplitSpec",
            "MergeSpec", "load_scenario", "parse_scenario", "initial_poses", "robot_rates",
            "parse_goal", "EXAMPLES_DIR"]
 
-EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
+def _examples_dir() -> Path:
+    """The folder of the built-in scenarios: the package ``swarm.examples`` (the repository's
+    ``examples/``, installed with the package)."""
+    from importlib.resources import files
+
+    return Path(str(files("swarm.examples")))
+
+
+EXAMPLES_DIR = _examples_dir()
 
 
 class ScenarioError(ValueError):

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.control import commanded_zeta, convergence_matrix, nu_star_matrix
-from swarm.drive import drive_to_velocity, saturate, speed_set, velocity_to_drive
-from swarm.params import ControlParams, RobotParams
-from swarm.qp import QPReport, SafetyQP
+from swarm.core.control import commanded_zeta, convergence_matrix, nu_star_matrix
+from swarm.core.drive import drive_to_velocity, saturate, speed_set, velocity_to_drive
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import QPReport, SafetyQP
 
 __all__ = ["Neighbours", "TickResult", "control_tick", "stop_tick", "safety_rows", "NO_NEIGHBOURS"]
 

@@ -492,7 +492,7 @@ def robot_state_msg(
     rid: int, seq: int, t_ns: int, group: int, pose, p, tick, period_s: float, dt_s: float,
     age_abstract_s: float, age_neighbour_s: float, u=None,
 ) -> dict:
-    """Build a robot state message from a :class:`swarm.tick.TickResult`.
+    """Build a robot state message from a :class:`swarm.core.tick.TickResult`.
 
     ``pose``, ``p`` and ``u`` are the body at ``t_ns``; ``u`` None: the tick's own
     (the twin, whose states are sent at the tick)."""

@@ -1,6 +1,6 @@
 """Analysis of a recorded run: the run summary and the paper's figures, from the log alone.
 
-The summary is :class:`swarm.summary.SummaryBuilder` fed with the log's robot
+The summary is :class:`swarm.log.summary.SummaryBuilder` fed with the log's robot
 state, abstract state, goal and event messages in log-time order, exactly as
 the launcher and the twin feed it (so ``swarm analyze`` agrees with them by
 construction).  The figures follow Michael & Kumar (RSS 2008): error components
@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from swarm.mcaplog import LogMessages, Progress, RawLog, read_raw
-from swarm.params import RobotParams
-from swarm.summary import SummaryBuilder
+from swarm.core.params import RobotParams
+from swarm.log.mcaplog import LogMessages, Progress, RawLog, read_raw
+from swarm.log.summary import SummaryBuilder
 
 __all__ = ["analyze", "draw_figures", "Traces", "RobotTrace", "run_parameters",
            "FEED_KINDS", "DEFAULT_TOLERANCE", "FIGURES"]
@@ -165,7 +165,7 @@ class Traces:
 
 def run_parameters(info: dict[str, str]) -> tuple[float, tuple[float, float, float], float]:
     """rho, tolerance and hold time of a run from its metadata record (defaults:
-    :class:`swarm.params.RobotParams`, 0.05 and 1 s)."""
+    :class:`swarm.core.params.RobotParams`, 0.05 and 1 s)."""
     rho = RobotParams().rho
     tol = DEFAULT_TOLERANCE
     hold = DEFAULT_HOLD_S
@@ -253,7 +253,7 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
             ``allow_truncated``).
         progress: ``progress(stage, done, total)`` while reading and decoding.
         workers: helper processes that validate messages ahead of the feed
-            (:class:`swarm.mcaplog.LogMessages`; None: 1 for large logs, 0: none).
+            (:class:`swarm.log.mcaplog.LogMessages`; None: 1 for large logs, 0: none).
 
     Returns:
         (summary, traces).  The summary adds "messages", "messages_invalid",

@@ -114,7 +114,7 @@ def run_metadata(sc: Any | None, argv: Iterable[str], mode: str, prefix: str = "
     """The "swarm" metadata record of a log (every value a str).
 
     Args:
-        sc: the :class:`swarm.scenario.Scenario` of the run (None: unknown, e.g. a
+        sc: the :class:`swarm.mission.scenario.Scenario` of the run (None: unknown, e.g. a
             stand-alone ``swarm record``).
         argv: the command line that started the run.
         mode: "sim" (lockstep twin), "launch" (emulator) or "record".

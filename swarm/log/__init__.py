@@ -1,0 +1,1 @@
+"""Logs and results: MCAP recording and reading, the run summary, the analysis and figures."""

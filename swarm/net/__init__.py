@@ -1,0 +1,2 @@
+"""The transports: Zenoh for the processes (:mod:`swarm.net.zenoh_bus`, the one module that
+imports zenoh) and an in-memory, deterministic bus for the lockstep twin."""

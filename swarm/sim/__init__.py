@@ -1,0 +1,1 @@
+"""The lockstep twin: the nodes of a run in one process on a simulated clock."""
