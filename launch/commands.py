@@ -1,4 +1,5 @@
-"""Subcommands beyond ``sim``: the emulator's processes, recording and analysis.
+"""The subcommands that run a swarm: ``sim`` (the twin), ``launch`` (the emulator), each
+role alone, and ``plan``.
 
 Each role can run alone (``swarm hub``, ``swarm agent --id I``, ``swarm
 observer``, ``swarm supervisor``) with ``--connect tcp/HOST:PORT`` and
@@ -12,60 +13,55 @@ import argparse
 import sys
 from pathlib import Path
 
-from swarm.launch.cli import (
+from swarm.launch.common import (
     EXIT_FAIL,
     EXIT_OK,
     UsageError,
-    _int_at_least,
-    _positive_float,
+    check_prefix,
+    connect_endpoints,
+    fault_options,
+    fault_plan,
+    int_at_least,
+    net_fault_options,
+    net_options,
+    positive_float,
     resolve_scenario,
     run_ok,
+    scenario_passthrough,
+    scope_option,
     write_json,
 )
-from swarm.launch.faults import parse_fault_args
 
-from swarm.net.zenoh_bus import DEFAULT_PORT
-
-
-def _net_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
-                   help=f"hub endpoint (default tcp/127.0.0.1:{DEFAULT_PORT}; repeatable)")
-    p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
+from swarm.mission.faults import parse_fault_args
+from swarm.net import DEFAULT_PORT
 
 
-def _net_fault_options(p) -> None:
-    p.add_argument("--latency", metavar="MS[:JITTER]",
-                   help="delay every robot state message by MS +- JITTER ms")
-    p.add_argument("--loss", metavar="P", help="drop each robot state message with probability P")
+def cmd_sim(args: argparse.Namespace) -> int:
+    from swarm.launch.report import print_summary, progress_printer
 
+    from swarm.sim.twin import run_twin
 
-def _connect(args: argparse.Namespace) -> list[str]:
-    eps = args.connect or [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
-    for e in eps:
-        if not (e.startswith("tcp/") or e.startswith("udp/")) or ":" not in e:
-            raise UsageError(f"--connect must look like tcp/HOST:PORT (got {e!r})")
-    _check_prefix(args.prefix)
-    return eps
-
-
-def _check_prefix(prefix: str) -> None:
-    bad = set("*$?#") & set(prefix)
-    if not prefix or bad or prefix.startswith("/") or prefix.endswith("/"):
-        raise UsageError(
-            f"--prefix must be a plain key expression such as 'swarm' (got {prefix!r})")
-
-
-def _scenario_passthrough(args: argparse.Namespace) -> list[str]:
-    """The scenario and its overrides, as arguments for a child process."""
     sc = resolve_scenario(args)
-    out = [args.scenario, "-n", str(sc.robots), "--seed", str(sc.seed)]
-    if args.goal:
-        out += ["--goal", args.goal]
-    if args.rate:
-        out += ["--rate", args.rate]
-    if args.duration:
-        out += ["--duration", str(args.duration)]
-    return out
+    plan = fault_plan(args, sc)
+    sink = None
+    recorder = None
+    if getattr(args, "record", None):
+        from swarm.log.mcaplog import McapRecorder, run_metadata
+
+        recorder = McapRecorder(args.record, metadata=run_metadata(sc, sys.argv, "sim"))
+        sink = recorder.write_message
+    progress = None if args.quiet else progress_printer(sc)
+    try:
+        result = run_twin(sc, sink=sink, progress=progress, faults=plan, scope=args.scope)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    summary = result.summary
+    if recorder is not None:
+        summary["record"] = str(args.record)
+    write_json(args.json, summary)
+    print_summary(summary, title=f"swarm sim: {sc.name} ({sc.robots} robots, seed {sc.seed})")
+    return EXIT_OK if run_ok(summary) else EXIT_FAIL
 
 
 # --- roles -----------------------------------------------------------------------------
@@ -82,32 +78,21 @@ def cmd_hub(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    import numpy as np
-    from swarm.agents.agent import AgentConfig, run_agent
+    import dataclasses
 
-    from swarm.core.tick import obstacle_edges
-    from swarm.mission.scenario import initial_poses, robot_rates
+    from swarm.agents.agent import run_agent
+
+    from swarm.nodes.from_scenario import robot_config
 
     sc = resolve_scenario(args)
-    connect = _connect(args)
+    connect = connect_endpoints(args)
     if not 0 <= args.id < sc.robots:
         raise UsageError(f"--id must be in 0..{sc.robots - 1} for {sc.robots} robots "
                          f"(got {args.id})")
-    rng = np.random.default_rng(sc.seed)
-    poses = initial_poses(sc, rng)
-    rates, phases = robot_rates(sc, rng)
     net = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss).default_net
-    cfg = AgentConfig(rid=args.id, pose=tuple(float(v) for v in poses[args.id]),
-                      rate_hz=float(rates[args.id]), phase=float(phases[args.id]),
-                      robot=sc.robot, control=sc.control, prefix=args.prefix,
-                      connect=tuple(connect), latency_s=net.latency_ms / 1e3,
-                      jitter_s=net.jitter_ms / 1e3, loss=net.loss, seed=sc.seed,
-                      walls=obstacle_edges(sc.obstacles), scope=args.scope,
-                      cell_m=args.cell, latency_probe=args.latency_probe,
-                      io_nice=args.io_nice,
-                      group=next(g for g, spec in enumerate(sc.group_specs())
-                                 if args.id in spec.robots))
-    run_agent(cfg)
+    cfg = robot_config(sc, args.id, scope=args.scope, cell_m=args.cell, prefix=args.prefix)
+    cfg = dataclasses.replace(cfg, latency_probe=args.latency_probe)
+    run_agent(cfg, connect, net, io_nice=args.io_nice)
     return EXIT_OK
 
 
@@ -115,7 +100,7 @@ def cmd_observer(args: argparse.Namespace) -> int:
     from swarm.observer.observer import run_observer
 
     sc = resolve_scenario(args)
-    run_observer(args.prefix, _connect(args), rate_hz=args.rate_hz or sc.observer_rate_hz,
+    run_observer(args.prefix, connect_endpoints(args), rate_hz=args.rate_hz or sc.observer_rate_hz,
                  noise_m=sc.observer_noise_m, seed=sc.seed)
     return EXIT_OK
 
@@ -124,7 +109,7 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     from swarm.observer.supervisor import run_supervisor
 
     sc = resolve_scenario(args)
-    run_supervisor(sc, args.prefix, _connect(args), start_timeout_s=args.start_timeout)
+    run_supervisor(sc, args.prefix, connect_endpoints(args), start_timeout_s=args.start_timeout)
     return EXIT_OK
 
 
@@ -133,17 +118,15 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from swarm.launch.report import print_summary
 
     sc = resolve_scenario(args)
-    _check_prefix(args.prefix)
+    check_prefix(args.prefix)
     if args.port is not None and not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
     scope = args.scope
-    plan = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
-                            faults=args.fault, drops=args.drop, freezes=args.freeze,
-                            kill_observer=args.kill_observer, kill_hub=args.kill_hub)
-    from swarm.launch.logs_cli import launch_record_path
+    plan = fault_plan(args, sc)
+    from swarm.launch.recording import launch_record_path
 
     record = launch_record_path(args.record, args.no_record, sc.name)
-    opts = LaunchOptions(scenario=sc, scenario_args=_scenario_passthrough(args), port=args.port,
+    opts = LaunchOptions(scenario=sc, scenario_args=scenario_passthrough(args), port=args.port,
                          prefix=args.prefix, headless=args.headless, faults=plan,
                          log_dir=None if args.logs is None else Path(args.logs), record=record,
                          extra_agent_args=["--scope", scope], probe_every=args.probe_every)
@@ -206,6 +189,17 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Register the subcommands on the ``swarm`` parser."""
+    p = sub.add_parser("sim", parents=[common], help="run a scenario in the lockstep twin",
+                       description="Run every node of a run (robots, observer, supervisor) "
+                                   "in one process on a simulated clock: the same objects as "
+                                   "the processes of swarm launch, on an in-memory bus, "
+                                   "deterministic for a seed, faults included.")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every message to an MCAP file")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    scope_option(p)
+    fault_options(p, hub=False)
+    p.set_defaults(func=cmd_sim)
+
     p = sub.add_parser("launch", parents=[common],
                        help="run a scenario as N agent processes over Zenoh",
                        description="Start a hub (Zenoh router on loopback), the observer, the "
@@ -220,34 +214,20 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="record every message to FILE.mcap "
                         "(default: runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap)")
     p.add_argument("--no-record", action="store_true", help="do not record")
-    p.add_argument("--scope", choices=("cells", "all"), default="cells",
-                   help="what each robot receives: only the states in the 3 x 3 cells of 1 m "
-                        "around it (cells, the default: its traffic grows with its "
-                        "neighbours, not with N), or every robot's state (all)")
-    p.add_argument("--probe-every", type=_int_at_least(1), default=5, metavar="K",
+    scope_option(p)
+    p.add_argument("--probe-every", type=int_at_least(1), default=5, metavar="K",
                    help="robots 0, K, 2K, ... time the arrival of each abstract state, for "
                         "net_latency_ms.observer_to_robot (default 5; 1: every robot). A "
                         "probe runs Python for each message as it arrives; the others "
                         "read the abstract state at their tick")
-    f = p.add_argument_group("fault injection (times in seconds after the start)")
-    _net_fault_options(f)
-    f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",
-                   help="network fault of one robot's state messages (repeatable)")
-    f.add_argument("--drop", action="append", metavar="ID@T|random:K@T",
-                   help="SIGKILL agent ID (or K robots drawn from the seed) at T (repeatable)")
-    f.add_argument("--freeze", action="append", metavar="ID@T",
-                   help="SIGSTOP agent ID at T: alive but silent (repeatable)")
-    f.add_argument("--kill-observer", action="append", metavar="T[:DOWN]",
-                   help="SIGKILL the observer at T, restart it DOWN s later")
-    f.add_argument("--kill-hub", action="append", metavar="T[:DOWN]",
-                   help="SIGKILL the hub at T, restart it DOWN s later")
+    fault_options(p)
     p.set_defaults(func=cmd_launch)
 
     p = sub.add_parser("plan", help="plan the ensemble's motion through obstacles",
                        description="Minimum-energy path in the abstract space (MATH.md "
                                    "section 9) for a scenario with a [plan] table.")
     p.add_argument("scenario", help="scenario TOML file or example name")
-    p.add_argument("--r0", type=_positive_float, help="radius of zero energy (overrides)")
+    p.add_argument("--r0", type=positive_float, help="radius of zero energy (overrides)")
     p.add_argument("--plot", metavar="FILE.png", help="draw the plan over the obstacles")
     p.add_argument("--json", metavar="PATH", help="write the plan as JSON")
     p.set_defaults(func=cmd_plan)
@@ -262,36 +242,34 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.set_defaults(func=cmd_hub)
 
     p = sub.add_parser("agent", parents=[common], help="run one robot process")
-    p.add_argument("--id", type=_int_at_least(0), required=True, help="robot id (0..N-1)")
+    p.add_argument("--id", type=int_at_least(0), required=True, help="robot id (0..N-1)")
     p.add_argument("--scope", choices=("cells", "all"), default="cells",
                    help="receive only the states of the 3 x 3 cells around (default), or "
                         "every robot's state")
-    p.add_argument("--cell", type=_positive_float, default=1.0, metavar="M",
+    p.add_argument("--cell", type=positive_float, default=1.0, metavar="M",
                    help="cell size in metres for --scope cells (default 1; at least the "
                         "activation reach, about 0.85 m with the paper's robots)")
     p.add_argument("--latency-probe", action="store_true",
                    help="receive the abstract state through a callback and report its "
                         "one-way latency (lat_abstract_ms in the state messages)")
-    p.add_argument("--io-nice", type=_int_at_least(0), default=5, metavar="N",
+    p.add_argument("--io-nice", type=int_at_least(0), default=5, metavar="N",
                    help="run Zenoh's threads N nice levels below the control loop (Linux; "
                         "default 5, 0: same level)")
-    _net_options(p)
-    _net_fault_options(p)
+    net_options(p)
+    net_fault_options(p)
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("observer", parents=[common],
                        help="run the observer (computes and publishes abstract states)")
-    p.add_argument("--rate-hz", type=_positive_float, help="observer rate (default: scenario)")
-    _net_options(p)
+    p.add_argument("--rate-hz", type=positive_float, help="observer rate (default: scenario)")
+    net_options(p)
     p.set_defaults(func=cmd_observer)
 
     p = sub.add_parser("supervisor", parents=[common],
                        help="run the supervisor (publishes goals)")
-    p.add_argument("--start-timeout", type=_positive_float, default=60.0,
+    p.add_argument("--start-timeout", type=positive_float, default=60.0,
                    help="start even if not every robot is alive after this many seconds")
-    _net_options(p)
+    net_options(p)
     p.set_defaults(func=cmd_supervisor)
 
-    from swarm.launch.logs_cli import add_log_subcommands
 
-    add_log_subcommands(sub, common)

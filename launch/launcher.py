@@ -20,15 +20,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from swarm.launch.faults import FaultPlan, TimedFault
 
 from swarm.core.abstraction import abstract_error
 from swarm.core.tick import obstacle_edges
-from swarm.log.summary import RecentSeqs, SummaryBuilder
+from swarm.log.summary import SummaryBuilder
+from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
 from swarm.net.sched import lower_priority
 from swarm.net.zenoh_bus import Bus, free_port, install_stop_handlers, wait_for_port
-from swarm.wire import SCHEMA_VERSION, keys
+from swarm.wire import event_msg, keys, kind_of_key
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]
 
@@ -96,7 +96,7 @@ class Launcher:
         if not wait_for_port("127.0.0.1", self.port, 15.0):
             raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
         if o.record:
-            from swarm.launch.logs_cli import recorder_args, wait_for_recorder
+            from swarm.launch.recording import recorder_args, wait_for_recorder
 
             rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common))
             wait_for_recorder(rec.proc, o.record, 15.0)
@@ -191,7 +191,8 @@ def exit_report(children: list[Child]) -> dict:
 
 
 class _Monitor:
-    """What the launcher learns from the bus: a SummaryBuilder plus dashboard data."""
+    """What the launcher learns from the bus: the summary (:class:`SummaryBuilder`, fed
+    from the start event on) and the dashboard's latest messages."""
 
     def __init__(self, sc: Scenario) -> None:
         self.sc = sc
@@ -203,82 +204,40 @@ class _Monitor:
         self.goals: dict[int, list[float]] = {}
         self.started = threading.Event()
         self.t0_ns = 0
-        self.lat_abstract: list[float] = []
-        self.lat_neighbour: list[float] = []
-        self.tick_ms: list[float] = []
-        self.lat_in: list[float] = []
-        self.missed: dict[int, int] = {}
-        self.agent_invalid: dict[int, int] = {}
         self.alive: set[str] = set()
-        self.pids: set[int] = set()
-        self.lost: dict[int, int] = {}
-        self.drop_pending: dict[int, int] = {}  # robot id -> t_ns of its drop
-        self.drop_detected_s: dict[int, float] = {}
-        self.component_invalid: dict[str, int] = {}
         self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
-        self.copies = RecentSeqs()
         self.monitor_last_error = ""
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
-        from swarm.wire import kind_of_key
-
         kind = kind_of_key(key)
+        if kind is None:
+            return
         with self.lock:
-            if kind == "event" and m.get("kind") == "start" and self.builder is None:
+            if kind == "event" and m["kind"] == "start" and self.builder is None:
                 self.t0_ns = m["t_ns"]
                 self.builder = SummaryBuilder(self.sc.robot.rho, self.sc.tolerance,
                                               self.sc.hold_s, self.t0_ns,
                                               obstacle_edges(self.sc.obstacles))
                 for k, pm in self.pending:
-                    if pm.get("t_ns", 0) >= self.t0_ns:
+                    if pm["t_ns"] >= self.t0_ns:
                         self.builder.feed(k, pm)
                 self.pending.clear()
                 self.started.set()
             if kind == "robot_state":
                 self.robots[m["id"]] = m
-                # a state sent twice (a move to another cell) counts once in the figures
-                if self.copies.first(m["id"], m["seq"]):
-                    if m.get("lat_abstract_ms", -1) >= 0:
-                        self.lat_abstract.append(m["lat_abstract_ms"])
-                    if m.get("lat_neighbour_ms", -1) >= 0:
-                        self.lat_neighbour.append(m["lat_neighbour_ms"])
-                    if "tick_ms" in m:
-                        self.tick_ms.append(m["tick_ms"])
-                self.missed[m["id"]] = m.get("missed", 0)
-                if "pid" in m:
-                    self.pids.add(m["pid"])
-                self.lost[m["id"]] = m.get("lost", 0)
-                self.agent_invalid[m["id"]] = m.get("invalid", 0)
             elif kind == "abstract":
                 self.groups[m["group"]] = m
-                self.component_invalid["observer"] = m.get("invalid", 0)
-                for rid, t_drop in list(self.drop_pending.items()):
-                    if rid not in m["members"] and m["t_ns"] > t_drop:
-                        self.drop_detected_s[rid] = round((m["t_ns"] - t_drop) * 1e-9, 3)
-                        del self.drop_pending[rid]
-                if m.get("lat_in_ms", -1) >= 0:
-                    self.lat_in.append(m["lat_in_ms"])
             elif kind == "goal":
                 self.goals[m["group"]] = m["x"]
-                self.component_invalid["supervisor"] = m.get("invalid", 0)
-            if kind is None:
-                return
             if self.builder is None:
                 if kind in ("goal", "event", "members"):
                     self.pending.append((kind, m))
-            elif m.get("t_ns", 0) >= self.t0_ns or kind == "event":
+            elif m["t_ns"] >= self.t0_ns or kind == "event":
                 self.builder.feed(kind, m)
 
     def on_alive(self, ident: str, up: bool) -> None:
         with self.lock:
             (self.alive.add if up else self.alive.discard)(ident)
-
-
-def _stat(v: list[float]) -> dict | None:
-    if not v:
-        return None
-    a = np.asarray(v)
-    return {"median": round(float(np.median(a)), 3), "p99": round(float(np.percentile(a, 99)), 3)}
 
 
 def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
@@ -312,24 +271,15 @@ def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
     return Group(gt, rt)
 
 
-def _inject(f: TimedFault, launcher: Launcher, bus: Bus, mon: _Monitor, prefix: str,
-            console) -> None:
+def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -> None:
     """Carry out one timed fault and publish it as an event (recorded like any message)."""
-    from swarm.wire import SCHEMA_VERSION, keys
-
-    ev = {"schema": SCHEMA_VERSION, "t_ns": time.time_ns(), "kind": f.action,
-          "text": f.describe()}
-    if f.target >= 0:
-        ev["robot"] = f.target
+    details = {"robot": f.target} if f.target >= 0 else {}
     # publish before acting: after a hub kill nothing would get through
-    bus.put(keys.event(prefix, "fault"), ev)
+    bus.put(keys.event(prefix, "fault"), event_msg(time.time_ns(), f.action, f.describe(),
+                                                   **details))
     if f.action == "drop":
-        with mon.lock:
-            mon.drop_pending[f.target] = ev["t_ns"]
         launcher.signal_child("agent", str(f.target), signal.SIGKILL)
     elif f.action == "freeze":
-        with mon.lock:
-            mon.drop_pending[f.target] = ev["t_ns"]
         launcher.signal_child("agent", str(f.target), signal.SIGSTOP)
     elif f.action in ("kill-observer", "kill-hub"):
         launcher.signal_child(f.action[5:], "0", signal.SIGKILL)
@@ -383,7 +333,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
         launcher.start_all()
         with Bus(opts.prefix, connect=[launcher.endpoint]) as bus:
             # the monitor drains its queue a few times a second: no wake-up per message
-            inbox = bus.subscribe_drained(f"{opts.prefix}/**", None, capacity=1 << 17)
+            inbox = bus.subscribe_drained(keys.everything(opts.prefix), None, capacity=1 << 17)
             # the start of the run, seen at once: the monitor, at its lower priority, can
             # lag behind the traffic of a saturated machine, and the wait below must not
             start_seen = threading.Event()
@@ -428,6 +378,9 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                         console.print(f"starting: {n}/{sc.robots} agents alive", end="\r")
                 t_run = time.monotonic()
                 t_run_at.append(t_run)
+                for text in opts.faults.net_descriptions():  # recorded with the run
+                    bus.put(keys.event(opts.prefix, "fault"),
+                            event_msg(time.time_ns(), "net-fault", text))
                 last_line = 0.0
                 schedule = list(opts.faults.timed)
                 while not failed:
@@ -446,7 +399,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                         reason = "duration"
                         break
                     while schedule and schedule[0].t_s <= elapsed:
-                        _inject(schedule.pop(0), launcher, bus, mon, opts.prefix, console)
+                        _inject(schedule.pop(0), launcher, bus, opts.prefix, console)
                     # (the monitor thread draws the dashboard; headless, a line a second)
                     if live is None and time.monotonic() - last_line > 1.0:
                         last_line = time.monotonic()
@@ -463,8 +416,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 # the end of the run, recorded like any message: an analysis of the log
                 # stops here, before the processes are ended one by one
                 bus.put(keys.event(opts.prefix, "stop"),
-                        {"schema": SCHEMA_VERSION, "t_ns": time.time_ns(), "kind": "stop",
-                         "text": f"launcher stopping: {reason}"})
+                        event_msg(time.time_ns(), "stop", f"launcher stopping: {reason}"))
                 halt.set()
                 monitor.join(5.0)
                 if live is not None:
@@ -476,33 +428,15 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     "robots": 0, "converged": False, "time_to_converge_s": None,
                     "final_error": None, "min_separation_m": None, "collisions": 0,
                     "qp": {}, "duration_s": 0.0}
-                summary["net_latency_ms"] = {
-                    "robot_to_observer": _stat(mon.lat_in),
-                    "observer_to_robot": _stat(mon.lat_abstract),
-                    "robot_to_robot": _stat(mon.lat_neighbour),
-                }
-                # each tick's computation in the agents, from its start to sending
-                summary["tick_ms"] = _stat(mon.tick_ms)
-                summary["missed_ticks"] = int(sum(mon.missed.values()))
-                summary["processes"] = len(mon.pids)  # agent processes seen publishing
-                summary["messages_invalid"] = int(sum(mon.agent_invalid.values())) + \
-                    int(sum(mon.component_invalid.values())) + bus.invalid.total
-                summary["messages_invalid_by"] = {
-                    "agents": int(sum(mon.agent_invalid.values())),
-                    **{k: int(v) for k, v in mon.component_invalid.items()},
-                    "launcher": bus.invalid.total}
-                if bus.invalid.last_error:  # what the launcher last dropped, and why
-                    summary["messages_invalid_by"]["launcher_last"] = bus.invalid.last_error
-                summary["messages_lost"] = int(sum(mon.lost.values()))
+                if bus.invalid.total:  # what the launcher itself dropped, and why
+                    by = summary.setdefault("messages_invalid_by", {})
+                    by["launcher"] = bus.invalid.total
+                    by["launcher_last"] = bus.invalid.last_error
+                    summary["messages_invalid"] = summary.get("messages_invalid", 0) + \
+                        bus.invalid.total
                 if mon.monitor_errors:
                     summary["monitor_errors"] = {"count": mon.monitor_errors,
                                                  "last": mon.monitor_last_error}
-                summary["faults"] = opts.faults.describe()
-                summary["dropped"] = opts.faults.dropped_ids
-                summary["frozen"] = sorted({f.target for f in opts.faults.timed
-                                            if f.action == "freeze"})
-                summary["drop_detected_s"] = {str(k): v for k, v in
-                                              sorted(mon.drop_detected_s.items())}
     finally:
         launcher.stop_all()
         restore_signals()

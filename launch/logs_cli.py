@@ -16,7 +16,17 @@ import threading
 import time
 from pathlib import Path
 
-from swarm.launch.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, UsageError, _positive_float, write_json
+from swarm.launch.common import (
+    EXIT_FAIL,
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+    check_prefix,
+    connect_endpoints,
+    net_options,
+    positive_float,
+    write_json,
+)
 
 from swarm.net.zenoh_bus import install_stop_handlers
 
@@ -56,12 +66,11 @@ def default_recovered_path(path: str) -> str:
 
 @_one_line_errors
 def cmd_record(args: argparse.Namespace) -> int:
-    from swarm.launch.commands import _connect
     from swarm.observer.recorder import run_recorder
 
     from swarm.log.mcaplog import run_metadata
 
-    connect = _connect(args)
+    connect = connect_endpoints(args)
     md = run_metadata(None, sys.argv, "record", prefix=args.prefix)
     if args.metadata:
         try:
@@ -85,63 +94,6 @@ def cmd_record(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"recorded {stats['messages']} messages to {args.file}", file=sys.stderr)
     return EXIT_OK
-
-
-def launch_record_path(record: str | None, no_record: bool, scenario_name: str) -> str | None:
-    """The file ``swarm launch`` records into (None: --no-record), created empty now:
-    the recorder's first write (header and metadata, after its subscriber is declared)
-    is what the launcher waits for.  The default name is
-    ``runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap`` (``-2``, ``-3``... if taken)."""
-    if no_record:
-        if record:
-            raise UsageError("give --record FILE or --no-record, not both")
-        return None
-    try:
-        if record:
-            p = Path(record)
-            if p.is_dir():
-                raise UsageError(f"cannot write {record}: is a directory")
-            p.parent.mkdir(parents=True, exist_ok=True)
-            with open(p, "wb"):
-                pass
-            return str(p)
-        Path("runs").mkdir(exist_ok=True)
-        stem = f"runs/{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}"
-        for k in range(1, 1000):
-            name = f"{stem}.mcap" if k == 1 else f"{stem}-{k}.mcap"
-            try:
-                with open(name, "xb"):  # exclusive: two launches never share a file
-                    return name
-            except FileExistsError:
-                continue
-        raise UsageError(f"cannot find a free file name like {stem}.mcap")
-    except OSError as exc:
-        raise UsageError(f"cannot write {record or 'runs/'}: {exc.strerror}") from None
-
-
-def recorder_args(path: str, scenario, prefix: str, net: list[str]) -> list[str]:
-    """Arguments of ``swarm record`` for the launcher (``net``: --connect/--prefix)."""
-    from swarm.log.mcaplog import run_metadata
-
-    md = run_metadata(scenario, sys.argv, "launch", prefix=prefix)
-    return ["record", path, *net, "--quiet", "--metadata", json.dumps(md)]
-
-
-def wait_for_recorder(proc: subprocess.Popen, path: str, deadline_s: float = 15.0) -> bool:
-    """Wait until the recorder has written its header (its subscriber is declared by
-    then); False at the deadline.  Raises RuntimeError if the recorder exits."""
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise RuntimeError(f"the recorder exited with status {proc.returncode} "
-                               f"before recording to {path}")
-        try:
-            if Path(path).stat().st_size > 0:
-                return True
-        except OSError:
-            pass
-        time.sleep(0.05)
-    return False
 
 
 # --- replay ----------------------------------------------------------------------------
@@ -191,7 +143,6 @@ def _replay_dashboard(groups: dict, goals: dict, robots: dict, t_log: float, sen
 def cmd_replay(args: argparse.Namespace) -> int:
     from collections import Counter
 
-    from swarm.launch.commands import _check_prefix, _connect
     from swarm.observer.recorder import open_bus
 
     from swarm.log.mcaplog import LogError, read_raw
@@ -203,7 +154,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.port is not None and not 0 <= args.port < 65536:
         raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
     if args.prefix is not None:
-        _check_prefix(args.prefix)
+        check_prefix(args.prefix)
     try:
         raw = read_raw(args.file, allow_truncated=args.truncated)
     except LogError as exc:
@@ -234,7 +185,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 raise UsageError(f"the hub did not listen on port {port} within 15 s")
             connect = [f"tcp/127.0.0.1:{port}"]
         else:
-            connect = _connect(args)
+            connect = connect_endpoints(args)
         print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
               f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
         try:
@@ -403,13 +354,11 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Register record, replay, analyze, recover and export on the ``swarm`` parser."""
-    from swarm.launch.commands import _net_options
-
     p = sub.add_parser("record", help="record every message under the prefix to an MCAP file",
                        description="Subscribe to PREFIX/** on the hub and write every message "
                                    "(bytes as they came) to FILE.mcap until Ctrl-C/SIGTERM.")
     p.add_argument("file", metavar="FILE.mcap")
-    _net_options(p)
+    net_options(p)
     p.add_argument("--metadata", metavar="JSON",
                    help="extra entries for the log's metadata record (a JSON object)")
     p.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")
@@ -419,7 +368,7 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
                        description="Republish every message of FILE.mcap with its recorded "
                                    "timing (scaled by --speed) to a hub.")
     p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("--speed", type=_positive_float, default=1.0,
+    p.add_argument("--speed", type=positive_float, default=1.0,
                    help="time scale: 2 replays twice as fast (default 1)")
     p.add_argument("--port", type=int,
                    help="start a hub on this port (0: a free one) and replay into it")

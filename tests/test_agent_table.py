@@ -1,9 +1,10 @@
-"""The agent's neighbour table and its cell scoping (agents/agent.py), without Zenoh."""
+"""The robot node's neighbour table and its cell scoping (swarm/nodes/table.py, robot.py)."""
 
 from __future__ import annotations
 
 import numpy as np
-from swarm.agents.agent import NeighbourTable, block_of, cell_of
+from swarm.nodes.robot import block_of, cell_of
+from swarm.nodes.table import NeighbourTable
 
 S = 1_000_000_000  # one second in ns
 
@@ -70,7 +71,7 @@ def test_bodies_and_robots_whose_token_went_outlive_a_move_to_other_cells():
     t.mark_dead(3)
     t.mark_alive(3)  # its token is back: a live robot again
     t.mark_alive(2)  # a body stays one until it speaks
-    assert t.bodies() == [[2, 7.0, 0.0, S]]
+    assert t.bodies() == [(2, 7.0, 0.0, S)]
     t.prune_outside(lambda p: p[0] < 1.0)  # moved far away: only live robots go
     nb = t.snapshot(S, stale_s=10.0)
     rows = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))

@@ -125,7 +125,11 @@ def test_a_state_sent_twice_is_counted_once_however_far_apart_its_copies_come(tw
     from swarm.log.summary import SummaryBuilder
 
     log, _ = twin_log
-    states = [m for _, _, m, _, _ in read_messages(log, kinds=("robot_state",))]
+    states, seen = [], set()
+    for _, _, m, _, _ in read_messages(log, kinds=("robot_state",)):
+        if (m["id"], m["seq"]) not in seen:  # the log holds the twin's own copies too
+            seen.add((m["id"], m["seq"]))
+            states.append(m)
     once = SummaryBuilder(0.15, (0.05, 0.05, 0.05), 1.0, states[0]["t_ns"])
     twice = SummaryBuilder(0.15, (0.05, 0.05, 0.05), 1.0, states[0]["t_ns"])
     for m in states:

@@ -15,15 +15,13 @@ import time
 import numpy as np
 import pytest
 from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
-from swarm.agents.agent import cell_of
-from swarm.observer.observer import BODY_GRACE_S
-
 from swarm.core.drive import reference_point_of
 from swarm.core.tick import stop_tick
 from swarm.mission.scenario import initial_poses, load_scenario
 from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
-from swarm.nodes.bodies import GoneTracker
-from swarm.wire import SCHEMA_VERSION, encode_brief, keys, robot_state_msg
+from swarm.nodes.bodies import BODY_GRACE_S, GoneTracker
+from swarm.nodes.robot import cell_of
+from swarm.wire import abstract_msg, encode_brief, goal_msg, keys, robot_state_msg
 
 
 def test_a_robot_is_a_body_once_gone_for_the_grace_with_the_hub_up_as_long():
@@ -101,17 +99,17 @@ def test_a_robot_that_never_heard_a_dead_robot_keeps_clear_of_its_body():
             bus.watch_alive("observer",
                             lambda ident, alive: (up.add if alive else up.discard)(ident))
             bus.subscribe(keys.bodies("swarm"), lambda k, m, t: bodies.append(m), "bodies")
-            bus.subscribe("swarm/robot/0/state/**", lambda k, m, t: states.append(m),
+            bus.subscribe(keys.one_robot_states("swarm", 0), lambda k, m, t: states.append(m),
                           "robot_state")
             assert wait_until(lambda: up, 30.0), "the observer did not come up"
             _publish_then_die(connect, body)
             died = time.monotonic()
             # the observer tells where it stopped, once it has been silent for the grace
-            assert wait_until(lambda: any(b[0] == DEAD for m in bodies for b in m["bodies"]),
+            assert wait_until(lambda: any(b["id"] == DEAD for m in bodies for b in m["bodies"]),
                               BODY_GRACE_S + 10.0), "no bodies message"
             assert time.monotonic() - died >= BODY_GRACE_S - 0.2
-            listed = next(b for m in bodies for b in m["bodies"] if b[0] == DEAD)
-            assert listed[1:3] == pytest.approx(body)
+            listed = next(b for m in bodies for b in m["bodies"] if b["id"] == DEAD)
+            assert (listed["x"], listed["y"]) == pytest.approx(body)
 
             # robot 0 starts only now: no state of the dead robot will ever reach it.
             # This process stands in for the observer's abstract state (one robot makes
@@ -123,12 +121,10 @@ def test_a_robot_that_never_heard_a_dead_robot_keeps_clear_of_its_body():
                 while not stop.wait(0.05):
                     seq += 1
                     t_ns = time.time_ns()
-                    bus.put(keys.abstract("swarm", 0), {
-                        "schema": SCHEMA_VERSION, "group": 0, "seq": seq, "t_ns": t_ns,
-                        "x": x, "n": 4, "members": [0, 1, 2, 3]})
-                    bus.put(keys.goal("swarm", 0), {
-                        "schema": SCHEMA_VERSION, "group": 0, "seq": seq, "t_ns": t_ns,
-                        "x": x, "gains": [1.0] * 5, "index": 0, "final": True})
+                    bus.put(keys.abstract("swarm", 0),
+                            abstract_msg(0, seq, t_ns, x, [0, 1, 2, 3]))
+                    bus.put(keys.goal("swarm", 0),
+                            goal_msg(0, seq, t_ns, x, [1.0] * 5, 0, True))
 
             feeder = threading.Thread(target=world, daemon=True)
             feeder.start()
@@ -150,10 +146,10 @@ def test_a_robot_that_never_heard_a_dead_robot_keeps_clear_of_its_body():
             procs[1] = _observer(connect)
             assert wait_until(lambda: up, 30.0), "the new observer did not come up"
             bodies.clear()
-            assert wait_until(lambda: any(b[0] == DEAD for m in bodies for b in m["bodies"]),
+            assert wait_until(lambda: any(b["id"] == DEAD for m in bodies for b in m["bodies"]),
                               BODY_GRACE_S + 10.0), "the new observer told of no body"
-            listed = next(b for m in bodies for b in m["bodies"] if b[0] == DEAD)
-            assert listed[1:3] == pytest.approx(body)
+            listed = next(b for m in bodies for b in m["bodies"] if b["id"] == DEAD)
+            assert (listed["x"], listed["y"]) == pytest.approx(body)
             stop.set()
             feeder.join(5.0)
     finally:

@@ -1,10 +1,10 @@
-"""The mission over Zenoh: the supervisor's market auction as rounds of queries to the
-robots' bid queryables, a bidder that vanishes mid-auction, and whole launches that
-split, pass walls and merge (DESIGN.md section 7; observer/supervisor.py run_auction,
-agents/agent.py on_bid, swarm launch).
+"""The mission over Zenoh: the split auction as rounds of queries answered by real robot
+nodes' bid handlers, a bidder that vanishes mid-auction, and whole launches that split,
+pass walls and merge (docs/architecture.md, "Splits"; swarm/mission/auction.py
+AuctionRounds, swarm/nodes/robot.py RobotNode.bid, swarm launch).
 
 Loopback only: a hub subprocess on a free port, every session a client of it.  Every
-process started here is ended by PID in ``finally``.
+process started here is ended by PID in ``finally``, every thread joined.
 """
 
 from __future__ import annotations
@@ -12,28 +12,29 @@ from __future__ import annotations
 import contextlib
 import json
 import subprocess
+import threading
 import time
 
 import numpy as np
 import pytest
 from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
 from scipy.optimize import linear_sum_assignment
-from swarm.observer.supervisor import run_auction
 
 from swarm.mission.auction import (
+    AuctionRounds,
     AuctionState,
-    bid,
     eps_start_for,
     half_capacities,
     run_rounds,
     shrink_capacities,
     slot_groups,
-    slot_values,
     split_benefit,
 )
 from swarm.mission.groups import SplitRequest
+from swarm.net.host import WallClock, run_node
 from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
-from swarm.wire import keys
+from swarm.nodes.robot import RobotConfig, RobotNode
+from swarm.wire import bid_request, keys
 
 pytestmark = pytest.mark.slow
 
@@ -43,46 +44,61 @@ AUCTION_ID = 1
 CENTRES = np.array([[-2.0, 0.0], [2.0, 0.0]])  # the two subgroups' desired centres
 
 
-class Bidder:
-    """One robot's side of the auction from a fixed position, as agents/agent.py's
-    ``on_bid`` answers: a bid for its best slot when unassigned, a hold otherwise.
+class Bidder(RobotNode):
+    """A robot node at a fixed position (it has no goal, so it holds still) whose own
+    bid handler answers; it notes the rounds it answered.
 
-    ``silent_from``: from this round of auction ``AUCTION_ID`` on it answers no more
-    (the handler returns None, as a robot whose process hangs).
+    ``silent_from``: from this round of auction ``AUCTION_ID`` on it answers no more, as
+    a robot whose process hangs.
     """
 
-    def __init__(self, rid: int, position: np.ndarray, connect: list[str],
-                 silent_from: int | None = None) -> None:
-        self.rid = rid
-        self.position = np.asarray(position, dtype=float)
+    def __init__(self, rid: int, position: np.ndarray, silent_from: int | None) -> None:
+        x, y = (float(v) for v in position)
+        super().__init__(RobotConfig(rid=rid, pose=(x - 0.1, y, 0.0), period_s=0.1, phase=0.0,
+                                     prefix=PREFIX))
         self.silent_from = silent_from
-        self.rounds: list[int] = []  # rounds of auction AUCTION_ID it answered
-        self.bus = Bus(PREFIX, connect=connect).open()
-        self.bus.queryable(keys.robot_bid(PREFIX, rid), self.on_bid)
+        self.rounds: list[int] = []
 
-    def on_bid(self, req: dict) -> dict | None:
-        members = req.get("members")
-        if not isinstance(members, list) or self.rid not in members:
-            return None
-        rnd = req.get("round")
-        if req.get("auction") == AUCTION_ID:
-            if self.silent_from is not None and rnd >= self.silent_from:
+    def bid(self, req: dict) -> dict | None:
+        if req["auction"] == AUCTION_ID and self.cfg.rid in req["members"]:
+            if self.silent_from is not None and req["round"] >= self.silent_from:
                 return None
-            self.rounds.append(rnd)
-        rep = {"schema": 1, "id": self.rid, "auction": req.get("auction"), "round": rnd,
-               "slot": -1, "bid": 0.0}
-        if self.rid not in req.get("unassigned", []):
-            return rep
-        benefit = split_benefit(self.position[None, :], np.asarray(req["centres"]))[0]
-        slot, price = bid(slot_values(benefit, np.asarray(req["slot_group"], dtype=np.int64)),
-                          np.asarray(req["prices"], dtype=float), float(req["eps"]))
-        rep["slot"], rep["bid"] = int(slot), float(price)
-        return rep
+            self.rounds.append(req["round"])
+        return super().bid(req)
+
+
+class Hosted:
+    """A node run by the process host (swarm/net/host.py) on its own session, in a thread."""
+
+    def __init__(self, node, connect: list[str]) -> None:
+        self.node, self.stop = node, threading.Event()
+        self.bus = Bus(PREFIX, connect=connect).open()
+        clock = WallClock()
+        node.next_ns = clock()
+        self.thread = threading.Thread(target=run_node, args=(node, self.bus, clock, self.stop),
+                                       daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5.0)
+        self.bus.close()
+
+
+def run_auction(sup: Bus, req: SplitRequest, before_round=None) -> tuple[list, dict]:
+    """The supervisor's rounds (AuctionRounds, as SupervisorNode runs them) over queries."""
+    a = AuctionRounds(AUCTION_ID, req.gid, req.members, req.capacities, req.centres, req.eps)
+    while not a.finished:
+        if before_round is not None:
+            before_round(a.state.rounds)
+        a.replies(sup.query(keys.robot_bids(PREFIX), a.request(bid_request), "bid_reply",
+                            ROUND_TIMEOUT_S))
+    return a.result()
 
 
 def _probe(ids: list[int]) -> dict:
-    """A query that every listed bidder answers with a hold (no auction of the tests)."""
-    return {"schema": 1, "auction": 0, "round": -1, "members": ids, "unassigned": []}
+    """A round of no auction of the tests: every listed bidder answers with a hold."""
+    return bid_request(0, 0, 0, ids, [], [(0.0, 0.0)], [0], [0.0], 1.0)
 
 
 @pytest.fixture
@@ -98,40 +114,40 @@ def hub():
         end_process(proc)
 
 
+def _answering(sup: Bus, ids: list[int]) -> int:
+    return len(sup.query(keys.robot_bids(PREFIX), _probe(ids), "bid_reply", 1.0))
+
+
 @contextlib.contextmanager
 def bidders(connect: list[str], positions: np.ndarray, silent_from: dict[int, int] | None = None):
-    """K bidder sessions and a supervisor session that sees every bid queryable."""
-    bs: list[Bidder] = []
+    """K hosted bidder nodes and a supervisor session that sees every bid queryable."""
+    hosted: list[Hosted] = []
     sup = Bus(PREFIX, connect=connect)
     silent_from = silent_from or {}
     try:
         for rid, p in enumerate(positions):
-            bs.append(Bidder(rid, p, connect, silent_from.get(rid)))
+            hosted.append(Hosted(Bidder(rid, p, silent_from.get(rid)), connect))
         sup.open()
-        k = len(bs)
-        assert wait_until(
-            lambda: len(sup.query(f"{PREFIX}/robot/*/bid", _probe(list(range(k))), 1.0)) == k,
-            30.0), "not every bid queryable is visible to the supervisor"
-        yield sup, bs
+        k = len(hosted)
+        assert wait_until(lambda: _answering(sup, list(range(k))) == k, 30.0), \
+            "not every bid queryable is visible to the supervisor"
+        yield sup, hosted
     finally:
         sup.close()
-        for b in bs:
-            b.bus.close()
+        for h in hosted:
+            h.close()
 
 
-def _close_before_round(sup: Bus, bidder: Bidder, rnd: int) -> None:
-    """Close ``bidder``'s session just before the supervisor sends round ``rnd``, and wait
-    until its queryable is gone from the network: the robot vanished between rounds."""
-    query = sup.query
+def _close_before(hosted: list[Hosted], sup: Bus, rid: int, rnd: int):
+    """Close bidder ``rid``'s session just before round ``rnd`` and wait until its
+    queryable is gone from the network: the robot vanished between rounds."""
 
-    def wrapped(selector: str, request: dict, timeout_s: float):
-        if request.get("auction") == AUCTION_ID and request.get("round") == rnd:
-            bidder.bus.close()
-            assert wait_until(lambda: not query(f"{PREFIX}/robot/{bidder.rid}/bid",
-                                                _probe([bidder.rid]), 0.5), 10.0)
-        return query(selector, request, timeout_s)
+    def before(r: int) -> None:
+        if r == rnd:
+            hosted[rid].close()
+            assert wait_until(lambda: _answering(sup, [rid]) == 0, 10.0)
 
-    sup.query = wrapped  # type: ignore[method-assign]
+    return before
 
 
 def _optimum(benefit: np.ndarray, capacities: np.ndarray) -> float:
@@ -170,9 +186,8 @@ def test_auction_over_zenoh_is_within_n_eps_of_the_optimum(hub, k, caps, eps, se
     pos = _positions(k, seed)
     benefit = split_benefit(pos, CENTRES)
     caps = np.array(caps)
-    with bidders(hub, pos) as (sup, bs):
-        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
-                                   AUCTION_ID)
+    with bidders(hub, pos) as (sup, hosted):
+        parts, stats = run_auction(sup, _request(k, caps, eps))
     assert stats["out"] == []
     assert [len(p) for p in parts] == caps.tolist()
     assert sorted(r for p in parts for r in p) == list(range(k))
@@ -189,7 +204,7 @@ def test_auction_over_zenoh_is_within_n_eps_of_the_optimum(hub, k, caps, eps, se
     # one query and one reply per robot in every round
     assert stats["messages"] == stats["rounds"] * (1 + k)
     # every robot was asked every round (holders answer with a hold)
-    assert all(b.rounds == list(range(stats["rounds"])) for b in bs)
+    assert all(h.node.rounds == list(range(stats["rounds"])) for h in hosted)
 
 
 def _holders_after_first_round(benefit: np.ndarray, caps: np.ndarray, eps: float) -> set[int]:
@@ -210,12 +225,10 @@ def test_a_bidder_that_vanishes_after_the_first_round_is_out(hub, close, holder)
     caps = half_capacities(k)
     held = _holders_after_first_round(benefit, caps, eps)
     gone = min(held) if holder else min(set(range(k)) - held)
-    with bidders(hub, pos, None if close else {gone: 1}) as (sup, bs):
-        if close:
-            _close_before_round(sup, bs[gone], 1)
-        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
-                                   AUCTION_ID)
-        assert bs[gone].rounds == [0]
+    with bidders(hub, pos, None if close else {gone: 1}) as (sup, hosted):
+        before = _close_before(hosted, sup, gone, 1) if close else None
+        parts, stats = run_auction(sup, _request(k, caps, eps), before)
+        assert hosted[gone].node.rounds == [0]
         assert stats["rounds"] >= 2
     assert stats["out"] == [gone]
     rest = [r for r in range(k) if r != gone]
@@ -235,8 +248,7 @@ def test_a_bidder_that_vanishes_later_in_the_auction_is_out(hub):
     benefit = split_benefit(pos, CENTRES)
     caps = half_capacities(k)
     with bidders(hub, pos, {0: 2}) as (sup, _):
-        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
-                                   AUCTION_ID)
+        parts, stats = run_auction(sup, _request(k, caps, eps))
     assert stats["out"] == [0]
     rest = list(range(1, k))
     assert sorted(r for p in parts for r in p) == rest
@@ -254,8 +266,7 @@ def test_a_long_auction_still_assigns_every_robot(hub):
     run_rounds(state, split_benefit(pos, CENTRES), eps)
     assert state.rounds > 500  # the case this test is about
     with bidders(hub, pos) as (sup, _):
-        parts, stats = run_auction(sup, PREFIX, _request(k, caps, eps), ROUND_TIMEOUT_S,
-                                   AUCTION_ID)
+        parts, stats = run_auction(sup, _request(k, caps, eps))
     assert stats["out"] == []
     assert sorted(r for p in parts for r in p) == list(range(k)), (parts, stats)
 

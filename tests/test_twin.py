@@ -9,9 +9,9 @@ import tomllib
 import numpy as np
 import pytest
 
-import swarm.sim.twin
 from swarm.mission.scenario import EXAMPLES_DIR, load_scenario, parse_scenario
 from swarm.sim.twin import run_twin
+from swarm.wire import kind_of_key
 
 PAPER4 = EXAMPLES_DIR / "paper-4-robots.toml"
 PAPER20 = EXAMPLES_DIR / "paper-20-robots.toml"
@@ -120,16 +120,17 @@ def test_heterogeneous_rates_are_achieved():
 
 
 @pytest.mark.slow
-def test_verlet_list_gives_the_same_run_as_all_pairs(monkeypatch):
-    # Above _SMALL_N robots the twin looks for neighbours in a Verlet list (cell grid);
-    # with the list radius it uses, every neighbour within reach is in the list, so the
-    # run is the same as with all pairs.
+def test_robots_that_hear_only_their_cells_run_as_if_they_heard_everyone():
+    # With --scope cells a robot hears the 3 x 3 cells of 1 m around it, more than the
+    # reach of its safety rows (about 0.85 m): every row it would build with every
+    # robot's state it builds with its cells' states, so the run is the same.
     sc = load_scenario(PAPER20).with_overrides(duration_s=8.0)
-    direct = run_twin(sc, stop_when_converged=False)
-    monkeypatch.setattr(swarm.sim.twin, "_SMALL_N", 0)
-    listed = run_twin(sc, stop_when_converged=False)
-    assert _poses_hash(direct) == _poses_hash(listed)
-    assert _comparable(direct.summary) == _comparable(listed.summary)
+    cells = run_twin(sc, stop_when_converged=False, scope="cells")
+    everyone = run_twin(sc, stop_when_converged=False, scope="all")
+    assert _poses_hash(cells) == _poses_hash(everyone)
+    keep = ("converged", "final_error", "min_separation_m", "min_separation_true_m", "qp",
+            "robot_ticks", "collisions")
+    assert {k: cells.summary[k] for k in keep} == {k: everyone.summary[k] for k in keep}
 
 
 @pytest.mark.slow
@@ -145,12 +146,15 @@ def test_a_hundred_robots_stay_apart():
 def test_sink_sees_every_published_message():
     sc = load_scenario(PAPER4).with_overrides(duration_s=3.0)
     seen: dict[str, int] = {}
+    states: set[tuple[int, int]] = set()
 
     def sink(key: str, msg: dict) -> None:
-        kind = key.split("/")[-1]
+        kind = kind_of_key(key)
         seen[kind] = seen.get(kind, 0) + 1
+        if kind == "robot_state":
+            states.add((msg["id"], msg["seq"]))
 
     s = run_twin(sc, sink=sink, stop_when_converged=False).summary
-    assert seen["state"] == s["robot_ticks"]
+    assert len(states) == s["robot_ticks"]
     assert seen["abstract"] >= 3.0 * sc.observer_rate_hz
     assert seen["goal"] >= 1

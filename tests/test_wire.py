@@ -56,7 +56,8 @@ VALID = {
     "event": {"schema": SCHEMA_VERSION, "t_ns": 9, "kind": "drop", "text": "robot 3 dropped"},
     "control": {"schema": SCHEMA_VERSION, "t_ns": 11, "command": "stop"},
     "bodies": {"schema": SCHEMA_VERSION, "seq": 3, "t_ns": 13,
-               "bodies": [[4, 0.5, -1.25, 10**18], [9, -3.0, 2.0, 12]]},
+               "bodies": [{"id": 4, "x": 0.5, "y": -1.25, "t_ns": 10**18},
+                          {"id": 9, "x": -3.0, "y": 2.0, "t_ns": 12}]},
 }
 DECODABLE = sorted(VALID)
 
@@ -97,7 +98,8 @@ def test_missing_nested_qp_fields_are_refused():
             decode(encode(msg), "robot_state")
 
 
-@pytest.mark.parametrize("schema", [2, 0, "1", None, [1], -1])
+@pytest.mark.parametrize("schema", [SCHEMA_VERSION - 1, SCHEMA_VERSION + 1, 0, "2", None, [2],
+                                    -1, 2.0])
 def test_wrong_schema_version_is_refused(schema):
     msg = _valid("control")
     msg["schema"] = schema
@@ -164,18 +166,18 @@ BAD_FIELDS = [
     ("event", ("kind",), 7),
     ("control", ("command",), b"stop"),
     ("bodies", ("bodies",), "4 at 0.5, -1.25"),
-    ("bodies", ("bodies",), [[4, 0.5, -1.25]]),
-    ("bodies", ("bodies",), [[4, 0.5, -1.25, 12, 0]]),
-    ("bodies", ("bodies",), [[-1, 0.5, -1.25, 12]]),
-    ("bodies", ("bodies",), [[MAX_ID + 1, 0.5, -1.25, 12]]),
-    ("bodies", ("bodies",), [[True, 0.5, -1.25, 12]]),
-    ("bodies", ("bodies",), [[4, math.nan, -1.25, 12]]),
-    ("bodies", ("bodies",), [[4, 0.5, math.inf, 12]]),
-    ("bodies", ("bodies",), [[4, 1e300, 0.0, 12]]),
-    ("bodies", ("bodies",), [[4, "0.5", 0.0, 12]]),
-    ("bodies", ("bodies",), [[4, 0.5, 0.0, -12]]),
-    ("bodies", ("bodies",), [[4, 0.5, 0.0, 12.5]]),
-    ("bodies", ("bodies",), [[4, 0.5, 0.0, 12]] * 10_001),
+    ("bodies", ("bodies",), [[4, 0.5, -1.25, 12]]),
+    ("bodies", ("bodies",), [{"id": 4, "x": 0.5, "y": -1.25}]),
+    ("bodies", ("bodies",), [{"id": -1, "x": 0.5, "y": -1.25, "t_ns": 12}]),
+    ("bodies", ("bodies",), [{"id": MAX_ID + 1, "x": 0.5, "y": -1.25, "t_ns": 12}]),
+    ("bodies", ("bodies",), [{"id": True, "x": 0.5, "y": -1.25, "t_ns": 12}]),
+    ("bodies", ("bodies",), [{"id": 4, "x": math.nan, "y": -1.25, "t_ns": 12}]),
+    ("bodies", ("bodies",), [{"id": 4, "x": 0.5, "y": math.inf, "t_ns": 12}]),
+    ("bodies", ("bodies",), [{"id": 4, "x": 1e300, "y": 0.0, "t_ns": 12}]),
+    ("bodies", ("bodies",), [{"id": 4, "x": "0.5", "y": 0.0, "t_ns": 12}]),
+    ("bodies", ("bodies",), [{"id": 4, "x": 0.5, "y": 0.0, "t_ns": -12}]),
+    ("bodies", ("bodies",), [{"id": 4, "x": 0.5, "y": 0.0, "t_ns": 12.5}]),
+    ("bodies", ("bodies",), [{"id": 4, "x": 0.5, "y": 0.0, "t_ns": 12}] * 10_001),
     ("bodies", ("seq",), -1),
 ]
 
@@ -278,15 +280,19 @@ def test_the_prefix_is_read_off_every_kind_of_key():
 def test_every_message_the_twin_publishes_decodes():
     sc = load_scenario(EXAMPLES_DIR / "paper-4-robots.toml").with_overrides(duration_s=3.0)
     counts: dict[str, int] = {}
+    states: set[tuple[int, int]] = set()
 
     def sink(key: str, msg: dict) -> None:
         kind = kind_of_key(key)
         assert kind is not None
-        assert decode(encode(msg), kind) == msg
+        assert decode(encode(msg), kind, key) == msg
         counts[kind] = counts.get(kind, 0) + 1
+        if kind == "robot_state":
+            states.add((msg["id"], msg["seq"]))
 
     s = run_twin(sc, sink=sink, stop_when_converged=False).summary
-    assert counts["robot_state"] == s["robot_ticks"]
+    # every tick's state, and a copy to the old cell for each move to another cell
+    assert len(states) == s["robot_ticks"] < counts["robot_state"]
     assert counts["abstract"] > 0 and counts["goal"] >= 1
 
 

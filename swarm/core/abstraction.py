@@ -32,6 +32,7 @@ __all__ = [
     "jacobian",
     "frame_map",
     "jjt_diagonal",
+    "error_within",
 ]
 
 #: Relative guard band near s1 = s2 (MATH.md section 1, item 3).
@@ -221,3 +222,10 @@ def jjt_diagonal(s1: float, s2: float, n: int) -> np.ndarray:
     return np.array(
         [1.0 / n, 1.0 / n, kappa * (s1 + s2) / (s1 - s2) ** 2, 4 * kappa * s1, 4 * kappa * s2]
     )
+
+
+def error_within(err: np.ndarray, tol: tuple[float, float, float]) -> bool:
+    """True when every component of an error x_des - x (5,) is within the tolerances
+    (position m, angle rad, shape m^2)."""
+    return (abs(err[0]) <= tol[0] and abs(err[1]) <= tol[0] and abs(err[2]) <= tol[1]
+            and abs(err[3]) <= tol[2] and abs(err[4]) <= tol[2])

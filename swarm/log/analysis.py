@@ -30,7 +30,7 @@ from swarm.log.summary import SummaryBuilder
 __all__ = ["analyze", "draw_figures", "Traces", "RobotTrace", "run_parameters",
            "FEED_KINDS", "DEFAULT_TOLERANCE", "FIGURES"]
 
-FEED_KINDS = ("robot_state", "abstract", "goal", "event")
+FEED_KINDS = ("robot_state", "abstract", "goal", "event", "members")
 DEFAULT_TOLERANCE = (0.05, 0.05, 0.05)
 DEFAULT_HOLD_S = 1.0
 #: File names draw_figures writes (when the log has the data for them).
@@ -266,8 +266,7 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
     t_end = t_stop if t_stop is not None else 2**63 - 1
     builder = SummaryBuilder(rho, tol, hold, t0)
     msgs = LogMessages(raw, FEED_KINDS, progress, workers=workers)
-    feed_state, feed_abstract = builder.robot_state, builder.abstract
-    feed_goal, feed_event = builder.goal, builder.event
+    feed = builder.feed
     by_robot: dict[int, list[dict]] = defaultdict(list)
     abstracts: dict[int, list[dict]] = defaultdict(list)
     goals: dict[int, list[dict]] = defaultdict(list)
@@ -281,23 +280,22 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
             t = m["t_ns"]
             if t < t0 or t > t_end:
                 continue
+            # the one dispatcher of the twin, the launcher and this; False for a copy of a
+            # state sent to the old cell too (see SummaryBuilder.robot_state)
+            if not feed(kind, m):
+                continue
             if kind == "robot_state":
-                if feed_state(m):  # not a copy sent to the old cell (see robot_state)
-                    by_robot[m["id"]].append(m)
+                by_robot[m["id"]].append(m)
             elif kind == "abstract":
-                feed_abstract(m)
                 abstracts[m["group"]].append(m)
             elif kind == "goal":
-                feed_goal(m)
                 goals[m["group"]].append(m)
-            else:
-                feed_event(m)
     finally:
         if gc_was_on:
             gc.enable()
     summary = builder.summary()
     summary["messages"] = len(raw)
-    summary["messages_invalid"] = msgs.invalid_total
+    summary["log_messages_invalid"] = msgs.invalid_total
     summary["record"] = str(path)
     summary["truncated"] = raw.truncated
     if info.get("scenario"):

@@ -1,8 +1,12 @@
-"""The run summary, computed from the messages of a run.
+"""The run summary, computed from the messages of a run (docs/architecture.md, "Summary").
 
-One implementation serves the lockstep twin (fed with the messages it would
-publish), the launcher (fed with what it receives over Zenoh) and
-``swarm analyze`` (fed from an MCAP log), so the three agree by construction.
+One implementation, fed through one function (:meth:`SummaryBuilder.feed`), serves the
+lockstep twin (every message as it arrives on the in-memory bus), the launcher (what it
+receives over Zenoh) and ``swarm analyze`` (the messages of an MCAP log, in log order),
+so the three agree by construction.  Everything the summary says is read off the
+messages: convergence from the abstract states and goals, safety from the robots'
+states, faults from the fault events, latencies and counters from the fields the
+processes put in their messages.
 """
 
 from __future__ import annotations
@@ -12,14 +16,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.core.abstraction import abstract_error
+from swarm.core.abstraction import abstract_error, error_within
+from swarm.core.tick import segment_distances
 
-__all__ = ["SummaryBuilder", "RecentSeqs", "error_within", "SUMMARY_KEYS"]
+__all__ = ["SummaryBuilder", "RecentSeqs", "error_within", "SUMMARY_KEYS", "FAULT_KINDS"]
 
 SUMMARY_KEYS = (
     "robots", "converged", "time_to_converge_s", "final_error", "min_separation_m",
     "collisions", "qp", "duration_s",
 )
+
+#: Event kinds that announce an injected fault (their text says which).
+FAULT_KINDS = ("net-fault", "drop", "freeze", "kill-observer", "restart-observer",
+               "kill-hub", "restart-hub", "clock-skew")
 
 _EXTRAPOLATE_CAP_S = 0.5
 
@@ -39,19 +48,15 @@ class RecentSeqs:
 
     def first(self, rid: int, seq: int) -> bool:
         """True the first time (rid, seq) is seen, False for a copy."""
-        seen = self._seen.setdefault(rid, set())
+        seen = self._seen.get(rid)
+        if seen is None:
+            seen = self._seen[rid] = set()
         if seq in seen:
             return False
         seen.add(seq)
         if len(seen) > 2 * self.keep:  # keep the newest
             self._seen[rid] = set(sorted(seen)[-self.keep:])
         return True
-
-
-def error_within(err: np.ndarray, tol: tuple[float, float, float]) -> bool:
-    """True when every component of x_des - x is within (position, angle, shape) tolerances."""
-    return (abs(err[0]) <= tol[0] and abs(err[1]) <= tol[0] and abs(err[2]) <= tol[1]
-            and abs(err[3]) <= tol[2] and abs(err[4]) <= tol[2])
 
 
 @dataclass
@@ -61,9 +66,20 @@ class _Group:
     x: np.ndarray | None = None
     t_ns: int = 0
     n: int = 0
+    members: tuple[int, ...] = ()
     streak_start_ns: int | None = None
     converged_at_ns: int | None = None
     error_trace: list = field(default_factory=list)
+
+
+def _stats(v: list[float], scale: float = 1.0, maximum: bool = True) -> dict | None:
+    if not v:
+        return None
+    a = np.asarray(v) * scale
+    out = {"median": round(float(np.median(a)), 3), "p99": round(float(np.percentile(a, 99)), 3)}
+    if maximum:
+        out["max"] = round(float(a.max()), 3)
+    return out
 
 
 class SummaryBuilder:
@@ -75,6 +91,7 @@ class SummaryBuilder:
         tolerance: (position m, angle rad, shape m^2) for convergence.
         hold_s: how long the error must stay within tolerance.
         t0_ns: start of the run (sender clock).
+        walls: (E, 4) obstacle edges, for the clearance of the robots' discs.
     """
 
     def __init__(self, rho: float, tolerance: tuple[float, float, float], hold_s: float,
@@ -90,11 +107,11 @@ class SummaryBuilder:
         self.t0_ns = t0_ns
         self.t_last_ns = t0_ns
         self._slot: dict[int, int] = {}
+        self._ids_by_slot: list[int] = []
         cap = 64
         self._p = np.zeros((cap, 2))
         self._u = np.zeros((cap, 2))
         self._t = np.zeros(cap)
-        self._alive = np.zeros(cap, dtype=bool)
         self.min_sep = math.inf
         self.min_sep_pair: tuple[int, int] | None = None
         self.collision_pairs: set[tuple[int, int]] = set()
@@ -109,12 +126,39 @@ class SummaryBuilder:
         self.on_time = 0  # ticks within 10 % of their period
         self.age_abstract: list[float] = []
         self.age_neighbour: list[float] = []
+        self.lat_abstract: list[float] = []
+        self.lat_neighbour: list[float] = []
+        self.lat_in: list[float] = []
+        self.tick_ms: list[float] = []
+        self.counters: dict[int, tuple[int, int, int]] = {}  # id -> (missed, invalid, lost)
+        self.component_invalid: dict[str, int] = {}
+        self.pids: set[int] = set()
         self.groups: dict[int, _Group] = {}
         self.events: list[dict] = []
+        self.faults: list[str] = []
         self.dropped: set[int] = set()
+        self.frozen: set[int] = set()
+        self._drop_pending: dict[int, int] = {}  # robot -> t_ns of its drop or freeze
+        self.drop_detected_s: dict[int, float] = {}
         self._retired: set[int] = set()
 
     # -- feeding --------------------------------------------------------------------
+    def feed(self, kind: str | None, m: dict) -> bool:
+        """Take one decoded message of ``kind`` (as :func:`swarm.wire.kind_of_key` names
+        it): the one entry point for the twin, the launcher and the analysis.  False for
+        a robot state already fed (a copy, :class:`RecentSeqs`)."""
+        if kind == "robot_state":
+            return self.robot_state(m)
+        if kind == "abstract":
+            self.abstract(m)
+        elif kind == "goal":
+            self.goal(m)
+        elif kind == "event":
+            self.event(m)
+        elif kind == "members":
+            self.members(m)
+        return True
+
     def _slot_of(self, rid: int) -> int:
         s = self._slot.get(rid)
         if s is None:
@@ -124,8 +168,8 @@ class SummaryBuilder:
                 self._p = np.vstack((self._p, np.zeros((grow, 2))))
                 self._u = np.vstack((self._u, np.zeros((grow, 2))))
                 self._t = np.concatenate((self._t, np.zeros(grow)))
-                self._alive = np.concatenate((self._alive, np.zeros(grow, dtype=bool)))
             self._slot[rid] = s
+            self._ids_by_slot.append(rid)
         return s
 
     def robot_state(self, m: dict) -> bool:
@@ -135,51 +179,46 @@ class SummaryBuilder:
         if not self._copies.first(rid, m["seq"]):
             return False
         t_ns = m["t_ns"]
-        self.t_last_ns = max(self.t_last_ns, t_ns)
+        if t_ns > self.t_last_ns:
+            self.t_last_ns = t_ns
         s = self._slot_of(rid)
         p = m["p"]
         n = len(self._slot)
         if n > 1:
-            alive = self._alive[:n].copy()
-            alive[s] = False
-            if alive.any():
-                t = t_ns * 1e-9
-                age = np.clip(t - self._t[:n], 0.0, _EXTRAPOLATE_CAP_S)
-                q = self._p[:n] + self._u[:n] * age[:, None]
-                d = np.hypot(q[:, 0] - p[0], q[:, 1] - p[1])
-                d[~alive] = np.inf
-                k = int(np.argmin(d))
-                if d[k] < self.min_sep:
-                    self.min_sep = float(d[k])
-                    self.min_sep_pair = (rid, self._ids()[k])
-                close = np.flatnonzero(d < 2 * self.rho)
-                if close.size:
-                    ids = self._ids()
-                    for j in close:
-                        a, b = sorted((rid, ids[j]))
-                        self.collision_pairs.add((a, b))
+            self._closest(rid, s, n, p, t_ns * 1e-9)
         if self.walls is not None:
-            from swarm.core.tick import segment_distances
-
             dw = float(segment_distances(np.asarray(p, dtype=float), self.walls)[0].min())
             self.min_wall = min(self.min_wall, dw)
             if dw < self.rho:
                 self.wall_contacts.add(rid)
         self._p[s] = p
-        self._u[s] = m["u"]
+        self._u[s] = (0.0, 0.0) if rid in self.dropped or rid in self.frozen else m["u"]
         self._t[s] = t_ns * 1e-9
-        self._alive[s] = True  # has a position: compared with every later state
         self.ticks[rid] = self.ticks.get(rid, 0) + 1
-        self.first_t.setdefault(rid, t_ns)
+        if rid not in self.first_t:
+            self.first_t[rid] = t_ns
         self.last_t[rid] = t_ns
-        if m["dt_s"] > 0:
+        dt_s = m["dt_s"]
+        if dt_s > 0:
             self.timed_ticks += 1
-            self.on_time += abs(m["dt_s"] - m["period_s"]) <= 0.1 * m["period_s"]
+            self.on_time += abs(dt_s - m["period_s"]) <= 0.1 * m["period_s"]
+        self.counters[rid] = (m.get("missed", 0), m.get("invalid", 0), m.get("lost", 0))
+        pid = m.get("pid")
+        if pid:
+            self.pids.add(pid)
+        for k, dest in (("lat_abstract_ms", self.lat_abstract),
+                        ("lat_neighbour_ms", self.lat_neighbour)):
+            v = m.get(k, -1.0)
+            if v >= 0:
+                dest.append(v)
+        v = m.get("tick_ms", 0.0)
+        if v > 0:
+            self.tick_ms.append(v)
         mode = m["mode"]
         if mode == "watchdog":
             self.qp["watchdog_stops"] += 1
             return True
-        if mode != "run" and mode != "fallback":
+        if mode != "run" and mode != "fallback" and mode != "detour":
             return True
         qp = m["qp"]
         c = self.qp
@@ -203,32 +242,63 @@ class SummaryBuilder:
             self.age_neighbour.append(m["age_neighbour_s"])
         return True
 
-    def _ids(self) -> list[int]:
-        ids = [0] * len(self._slot)
-        for rid, s in self._slot.items():
-            ids[s] = rid
-        return ids
+    def _closest(self, rid: int, s: int, n: int, p, t: float) -> None:
+        """This state against every other robot's newest, extrapolated by its velocity
+        to this state's time (capped): the closest approach and the collisions."""
+        age = np.clip(t - self._t[:n], 0.0, _EXTRAPOLATE_CAP_S)
+        q = self._p[:n] + self._u[:n] * age[:, None]
+        d = np.hypot(q[:, 0] - p[0], q[:, 1] - p[1])
+        d[s] = np.inf
+        k = int(np.argmin(d))
+        dk = float(d[k])
+        if dk < self.min_sep:
+            self.min_sep = dk
+            self.min_sep_pair = (rid, self._ids_by_slot[k])
+        if dk < 2 * self.rho:
+            ids = self._ids_by_slot
+            for j in np.flatnonzero(d < 2 * self.rho):
+                a, b = sorted((rid, ids[j]))
+                self.collision_pairs.add((a, b))
 
     def goal(self, m: dict) -> None:
         if m["group"] in self._retired:
             return
-        g = self.groups.setdefault(m["group"], _Group())
-        new = np.asarray(m["x"], dtype=float)
-        if g.goal is None or not np.array_equal(g.goal, new) or g.final != m["final"]:
+        g = self.groups.get(m["group"])
+        if g is None:
+            g = self.groups[m["group"]] = _Group()
+        new = m["x"]
+        if g.goal is None or g.final != m["final"] or list(g.goal) != new:
             g.streak_start_ns = None
             g.converged_at_ns = None
-        g.goal = new
+            g.goal = np.asarray(new, dtype=float)
         g.final = bool(m["final"])
+        inv = m.get("invalid")
+        if inv is not None:
+            self.component_invalid["supervisor"] = inv
 
     def abstract(self, m: dict) -> None:
+        t_ns = m["t_ns"]
+        for rid, t_drop in list(self._drop_pending.items()):
+            if t_ns > t_drop and rid not in m["members"]:
+                self.drop_detected_s[rid] = round((t_ns - t_drop) * 1e-9, 3)
+                del self._drop_pending[rid]
+        lat = m.get("lat_in_ms", -1.0)
+        if lat >= 0:
+            self.lat_in.append(lat)
+        inv = m.get("invalid")
+        if inv is not None:
+            self.component_invalid["observer"] = inv
         if m["group"] in self._retired:
             return
-        g = self.groups.setdefault(m["group"], _Group())
-        t_ns = m["t_ns"]
-        self.t_last_ns = max(self.t_last_ns, t_ns)
+        g = self.groups.get(m["group"])
+        if g is None:
+            g = self.groups[m["group"]] = _Group()
+        if t_ns > self.t_last_ns:
+            self.t_last_ns = t_ns
         g.x = np.asarray(m["x"], dtype=float)
         g.t_ns = t_ns
         g.n = m["n"]
+        g.members = tuple(m["members"])
         if g.goal is None:
             return
         err = abstract_error(g.goal, g.x)
@@ -250,30 +320,22 @@ class SummaryBuilder:
 
     def event(self, m: dict) -> None:
         self.events.append(m)
-        if m["kind"] == "split":
+        kind = m["kind"]
+        if kind == "split":
             self.splits.append({k: m[k] for k in ("rule", "rounds", "messages", "time_s")
                                 if k in m})
-        elif m["kind"] == "merge":
+        elif kind == "merge":
             self.merges += 1
-        if m["kind"] in ("drop", "freeze") and isinstance(m.get("robot"), int):
-            self.dropped.add(m["robot"])
-            s = self._slot.get(m["robot"])
-            if s is not None:
-                # a dead body stays where it stopped: keep it as an obstacle, not moving
-                self._u[s] = 0.0
-
-    def feed(self, kind: str, m: dict) -> None:
-        """Dispatch a decoded message by kind (as :func:`swarm.wire.kind_of_key` names it)."""
-        if kind == "robot_state":
-            self.robot_state(m)
-        elif kind == "abstract":
-            self.abstract(m)
-        elif kind == "goal":
-            self.goal(m)
-        elif kind == "event":
-            self.event(m)
-        elif kind == "members":
-            self.members(m)
+        elif kind in FAULT_KINDS:
+            self.faults.append(m["text"])
+            rid = m.get("robot")
+            if kind in ("drop", "freeze") and rid is not None:
+                (self.dropped if kind == "drop" else self.frozen).add(rid)
+                self._drop_pending.setdefault(rid, m["t_ns"])
+                s = self._slot.get(rid)
+                if s is not None:
+                    # a dead body stays where it stopped: an obstacle, not moving
+                    self._u[s] = 0.0
 
     # -- results --------------------------------------------------------------------
     def converged(self) -> bool:
@@ -301,15 +363,9 @@ class SummaryBuilder:
             span = (self.last_t[rid] - self.first_t[rid]) * 1e-9
             if n > 1 and span > 0:
                 rates.append((n - 1) / span)
-
-        def stats(v: list[float], scale: float = 1.0) -> dict | None:
-            if not v:
-                return None
-            a = np.asarray(v) * scale
-            return {"median": round(float(np.median(a)), 3),
-                    "p99": round(float(np.percentile(a, 99)), 3),
-                    "max": round(float(a.max()), 3)}
-
+        agents_invalid = sum(c[1] for c in self.counters.values())
+        invalid_by = {"agents": int(agents_invalid),
+                      **{k: int(v) for k, v in sorted(self.component_invalid.items())}}
         return {
             "robots": len(self._slot),
             "converged": conv,
@@ -325,8 +381,17 @@ class SummaryBuilder:
                 "max": round(max(rates), 2)},
             "ticks_on_time": None if not self.timed_ticks else round(
                 self.on_time / self.timed_ticks, 4),
-            "latency_ms": {"abstract": stats(self.age_abstract, 1e3),
-                           "neighbour": stats(self.age_neighbour, 1e3)},
+            "latency_ms": {"abstract": _stats(self.age_abstract, 1e3),
+                           "neighbour": _stats(self.age_neighbour, 1e3)},
+            "net_latency_ms": {"robot_to_observer": _stats(self.lat_in, maximum=False),
+                               "observer_to_robot": _stats(self.lat_abstract, maximum=False),
+                               "robot_to_robot": _stats(self.lat_neighbour, maximum=False)},
+            "tick_ms": _stats(self.tick_ms, maximum=False),
+            "missed_ticks": int(sum(c[0] for c in self.counters.values())),
+            "messages_lost": int(sum(c[2] for c in self.counters.values())),
+            "messages_invalid": int(sum(invalid_by.values())),
+            "messages_invalid_by": invalid_by,
+            "processes": len(self.pids),
             "splits": len(self.splits),
             "merges": self.merges,
             "auction": self.splits[-1] if self.splits else None,
@@ -336,4 +401,8 @@ class SummaryBuilder:
             "groups": {str(k): {"n": gr.n, "final": gr.final,
                                 "converged": gr.converged_at_ns is not None}
                        for k, gr in sorted(self.groups.items())},
+            "faults": list(self.faults),
+            "dropped": sorted(self.dropped),
+            "frozen": sorted(self.frozen),
+            "drop_detected_s": {str(k): v for k, v in sorted(self.drop_detected_s.items())},
         }

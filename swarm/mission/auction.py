@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "AuctionRounds",
     "AuctionState",
     "auction",
     "bid",
@@ -613,3 +614,118 @@ def stochastic_choice(probs: np.ndarray, seed: int, robot: int) -> int:
     p = np.asarray(probs, dtype=float)
     rng = np.random.default_rng([int(seed), int(robot), 11])
     return int(rng.choice(p.size, p=p / p.sum()))
+
+
+#: Rounds in one phase of a distributed auction before it gives up (the rest are placed).
+MAX_ROUNDS = 500
+
+
+class AuctionRounds:
+    """The supervisor's side of a split auction run as rounds of request and reply
+    (docs/architecture.md, "Splits"): one object for the process and the twin.
+
+    Each round, :meth:`request` gives the query the robots answer (the prices of the
+    slots, for the unassigned to bid on: :func:`bid`); :meth:`replies` resolves the
+    round with the answers.  A member that does not answer within the round is out:
+    its slot is freed and the capacities shrink (:meth:`AuctionState.remove_bidder`).
+    The phases are those of :func:`auction_phases`.  When :attr:`finished`,
+    :meth:`result` gives the subgroups; robots the auction could not place (out of
+    rounds) join the subgroup with room, in order, so that no robot is stranded.
+
+    Args:
+        auction: the auction's id (replies to other auctions are ignored).
+        group: the group being split.
+        members: (N,) robot ids, in order.
+        capacities: (K,) robots per subgroup.
+        centres: (K, 2) centre of each subgroup's first goal.
+        eps: the final bid increment.
+    """
+
+    def __init__(self, auction: int, group: int, members, capacities, centres,
+                 eps: float) -> None:
+        self.auction, self.group = int(auction), int(group)
+        self.members = [int(r) for r in members]
+        self.index = {r: i for i, r in enumerate(self.members)}
+        self.capacities = _as_capacities(capacities)
+        self.centres = np.asarray(centres, dtype=float)
+        self.state = AuctionState.initial(self.capacities, len(self.members))
+        self.phases = auction_phases(eps, eps_start_for(self.centres, eps), len(self.members))
+        self.phase = 0
+        self.phase_rounds = 0
+        self.messages = 0
+        self.out: list[int] = []
+        self.finished = False
+        self._advance()
+
+    def _cap(self) -> int:
+        cap = self.phases[self.phase][1]
+        return MAX_ROUNDS if cap is None else cap
+
+    def _advance(self) -> None:
+        """Move to the next phase, or finish, when the current phase has ended."""
+        st = self.state
+        while True:
+            if not st.done() and self.phase_rounds < self._cap() and st.active.any():
+                return  # the phase goes on
+            done = st.done()
+            if (self.phase == 0 and done) or (self.phase > 0 and not done) or \
+                    self.phase == len(self.phases) - 1:
+                self.finished = True
+                return
+            self.phase += 1
+            self.phase_rounds = 0
+            st.restart()
+
+    def request(self, wire_request) -> dict | None:
+        """The next round's request, built by ``wire_request(auction, round, group,
+        members, unassigned, centres, slot_group, prices, eps)``; None when finished."""
+        if self.finished:
+            return None
+        st, m = self.state, self.members
+        return wire_request(self.auction, st.rounds, self.group,
+                            [m[i] for i in np.flatnonzero(st.active)],
+                            [m[i] for i in st.unassigned()], self.centres.tolist(),
+                            st.slot_group.tolist(), st.prices.tolist(),
+                            self.phases[self.phase][0])
+
+    def replies(self, replies: list[dict]) -> None:
+        """Resolve the round with its replies (maps with ``id``, ``auction``, ``round``,
+        ``slot``, ``bid``; those of another auction or round are ignored)."""
+        st = self.state
+        active = [self.members[i] for i in np.flatnonzero(st.active)]
+        self.messages += 1 + len(replies)
+        answered: set[int] = set()
+        bids: dict[int, tuple[int, float]] = {}
+        for rep in replies:
+            rid = rep.get("id")
+            if rep.get("auction") != self.auction or rep.get("round") != st.rounds or \
+                    rid not in self.index:
+                continue
+            answered.add(rid)
+            slot, price = rep.get("slot"), rep.get("bid")
+            if isinstance(slot, int) and 0 <= slot < st.prices.size and \
+                    isinstance(price, (int, float)) and math.isfinite(price):
+                bids[self.index[rid]] = (slot, float(price))
+        # resolve the bids against the slots they were made for, then drop the members
+        # silent within the deadline (that renumbers the slots)
+        st.resolve(bids)
+        for rid in active:
+            if rid not in answered:
+                st.remove_bidder(self.index[rid])
+                self.out.append(rid)
+        self.phase_rounds += 1
+        self._advance()
+
+    def result(self) -> tuple[list[list[int]], dict]:
+        """(robot ids of each subgroup, stats {rounds, messages, out, unfinished})."""
+        st = self.state
+        groups = st.groups()
+        parts = [[self.members[i] for i in np.flatnonzero(groups == k)]
+                 for k in range(len(self.capacities))]
+        unassigned = [self.members[i] for i in st.unassigned()]
+        for rid in unassigned:  # never strand a robot
+            k = int(np.argmin([len(p) - c for p, c in zip(parts, self.capacities,
+                                                            strict=True)]))
+            parts[k].append(rid)
+        return parts, {"rounds": st.rounds, "messages": self.messages, "out": list(self.out),
+                       "unfinished": unassigned}

@@ -13,8 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.core.abstraction import abstract_error
-from swarm.log.summary import error_within
+from swarm.core.abstraction import abstract_error, error_within
 from swarm.mission.scenario import Goal, Scenario
 
 __all__ = ["GoalSequencer", "Mission", "GroupState", "SplitRequest", "split_potential",

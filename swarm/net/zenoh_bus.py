@@ -24,6 +24,7 @@ from typing import Any
 
 import zenoh
 
+from swarm.net import DEFAULT_PORT
 from swarm.net.sched import nice_at_least, nice_of, thread_names
 from swarm.wire import (
     DecodeCounter,
@@ -31,8 +32,11 @@ from swarm.wire import (
     decode,
     decode_brief,
     encode,
+    keys,
     kind_of_key,
+    unpack,
     unpack_brief,
+    validate,
 )
 
 __all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT"]
@@ -46,7 +50,6 @@ os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1), app: (worker_t
 #: Zenoh's runtime pools (zenoh-runtime's ZRuntime); their threads are named "{pool}-{i}".
 _ZENOH_POOLS = frozenset({"app", "acc", "tx", "rx", "net"})
 
-DEFAULT_PORT = 7447
 _ENCODING = zenoh.Encoding("application/msgpack")
 _log = logging.getLogger("swarm.net.zenoh_bus")
 
@@ -125,6 +128,9 @@ class Bus:
         lease_ms: int = 2000,
     ) -> None:
         self.prefix = prefix
+        #: The swarm's clock (ns) that stamps what arrives: the wall clock by default, the
+        #: host's clock once a node runs on the bus (:mod:`swarm.net.host`).
+        self.clock: Callable[[], int] = time.time_ns
         self.invalid = DecodeCounter()
         self.received = 0
         self._conf = zenoh_config(mode, listen, connect, lease_ms)
@@ -238,7 +244,7 @@ class Bus:
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
-            recv_ns = time.time_ns()
+            recv_ns = self.clock()
             got = self._receive(sample, kind)
             if got is None:
                 return
@@ -252,6 +258,42 @@ class Bus:
             key_expr, zenoh.handlers.Callback(on_sample, indirect=not direct))
         self._keep.append(sub)
         return sub
+
+    def subscribe_briefs(self, key_expr: str, callback: Callable[[tuple, int], None]) -> Any:
+        """Subscribe to robot states as their briefs: ``callback(fields, recv_ns)`` with
+        ``fields = (id, group, t_ns, px, py, ux, uy)`` of each valid sample, stamped on
+        arrival (on the Python thread zenoh-python hands each sample to)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            recv_ns = self.clock()
+            fields = self._brief(sample)
+            if fields is None:
+                return
+            try:
+                callback(fields, recv_ns)
+            except Exception:
+                _log.exception("brief handler for %s failed", key_expr)
+
+        sub = self.session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample))
+        self._keep.append(sub)
+        return sub
+
+    def _brief(self, sample: zenoh.Sample) -> tuple | None:
+        """The brief fields of a robot state sample (from its attachment, else from its
+        payload); None, dropped and counted, if it does not fit."""
+        key = str(sample.key_expr)
+        try:
+            att = sample.attachment
+            if att is not None:
+                fields = unpack_brief(att.to_bytes(), key)
+            else:
+                m = decode(sample.payload.to_bytes(), "robot_state_brief", key)
+                fields = (m["id"], m["group"], m["t_ns"], *m["p"], *m["u"])
+        except Exception as err:  # WireError, or a payload that cannot even be read
+            self.invalid.drop("robot_state_brief", err)
+            return None
+        self.received += 1
+        return fields
 
     def _receive(self, sample: zenoh.Sample, kind: str | None) -> tuple[str, dict] | None:
         """(key, message) of a sample that decodes and validates; otherwise None, dropped
@@ -294,7 +336,7 @@ class Bus:
         """Subscribe to raw payloads (the recorder stores bytes as they came)."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            recv_ns = time.time_ns()
+            recv_ns = self.clock()
             try:
                 callback(str(sample.key_expr), sample.payload.to_bytes(), recv_ns)
             except Exception:
@@ -304,9 +346,9 @@ class Bus:
 
     # -- liveliness -----------------------------------------------------------------
     def declare_alive(self, role: str, ident: int | str) -> None:
-        """Declare this process's liveliness token ``{prefix}/alive/{role}/{id}``."""
+        """Declare this process's liveliness token (:meth:`swarm.wire.keys.alive`)."""
         self._keep.append(
-            self.session.liveliness().declare_token(f"{self.prefix}/alive/{role}/{ident}"))
+            self.session.liveliness().declare_token(keys.alive(self.prefix, role, ident)))
 
     def watch_alive(self, role: str, callback: Callable[[str, bool], None]) -> None:
         """``callback(ident, alive)`` for every token of ``role`` (present ones first)."""
@@ -319,52 +361,72 @@ class Bus:
                 _log.exception("liveliness handler failed")
 
         self._keep.append(self.session.liveliness().declare_subscriber(
-            f"{self.prefix}/alive/{role}/*", on_sample, history=True))
+            keys.alive_of(self.prefix, role), on_sample, history=True))
 
-    # -- queries (auctions) ---------------------------------------------------------
-    def queryable(self, key: str, handler: Callable[[dict], dict | None]) -> None:
-        """Answer queries on ``key``: ``handler(request) -> reply`` (None: no reply)."""
-        import msgpack
+    # -- queries ------------------------------------------------------------------------
+    def queryable(self, key: str, request_kind: str,
+                  handler: Callable[[str, dict], dict | None]) -> None:
+        """Answer queries on ``key``: ``handler(key, request) -> reply`` (None: no reply).
+
+        The request is validated as ``request_kind`` (an empty query as an empty map);
+        what does not fit is dropped and counted, and so is a handler's exception."""
 
         def on_query(query: zenoh.Query) -> None:
             with query:  # finalise every query, or the querier waits for its timeout
                 try:
                     payload = query.payload
-                    req = msgpack.unpackb(payload.to_bytes(), raw=False,
-                                          strict_map_key=False) if payload is not None else {}
-                    if not isinstance(req, dict):
-                        raise WireError("query is not a map")
-                    rep = handler(req)
+                    req = validate(unpack(payload.to_bytes()) if payload is not None else {},
+                                   request_kind)
+                    rep = handler(key, req)
                     if rep is not None:
                         query.reply(key, encode(rep), encoding=_ENCODING)
                 except Exception as err:
-                    self.invalid.drop("query", err)
+                    self.invalid.drop(request_kind, err)
 
         self._keep.append(self.session.declare_queryable(key, on_query))
 
-    def query(self, selector: str, request: dict, timeout_s: float) -> list[tuple[str, dict]]:
-        """Send a query to every matching queryable; collect valid map replies until the
-        timeout."""
-        import msgpack
-
-        replies = self.session.get(
-            selector, target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE, payload=encode(request),
-            encoding=_ENCODING, timeout=timeout_s)
-        out: list[tuple[str, dict]] = []
-        for reply in replies:
-            try:
-                if reply.ok is None:
-                    continue
-                m = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False,
-                                    strict_map_key=False)
-                if isinstance(m, dict):
-                    out.append((str(reply.ok.key_expr), m))
-                else:
-                    self.invalid.drop("bid", WireError("reply is not a map"))
-            except Exception as err:
-                self.invalid.drop("bid", err)
+    def query(self, selector: str, request: dict, reply_kind: str,
+              timeout_s: float) -> list[dict]:
+        """Send a query to every matching queryable; the valid replies once all have
+        answered or ``timeout_s`` has passed (blocks)."""
+        done = threading.Event()
+        out: list[dict] = []
+        self.query_async(selector, request, reply_kind, timeout_s,
+                         lambda replies: (out.extend(replies), done.set()))
+        done.wait(timeout_s + 5.0)
         return out
+
+    def query_async(self, selector: str, request: dict, reply_kind: str, timeout_s: float,
+                    on_done: Callable[[list[dict]], None]) -> None:
+        """Send a query; ``on_done(replies)`` (on a Zenoh thread) gets the valid replies,
+        each validated as ``reply_kind`` and checked against its key, once all have
+        answered or the timeout has passed.  Never raises."""
+        replies: list[dict] = []
+
+        def on_reply(reply: Any) -> None:
+            try:
+                ok = reply.ok
+                if ok is None:
+                    return
+                m = decode(ok.payload.to_bytes(), reply_kind, str(ok.key_expr))
+                replies.append(m)
+            except Exception as err:  # WireError, or a reply that cannot be read
+                self.invalid.drop(reply_kind, err)
+
+        def on_end() -> None:
+            try:
+                on_done(replies)
+            except Exception:
+                _log.exception("query handler failed")
+
+        try:
+            self.session.get(selector, zenoh.handlers.Callback(on_reply, on_end),
+                             target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE,
+                             payload=encode(request), encoding=_ENCODING, timeout=timeout_s)
+        except Exception as exc:  # no session (closing): no replies
+            _log.debug("query %s: %s", selector, exc)
+            on_end()
 
 
 def _decode_sample(sample: zenoh.Sample, kind: str, key: str) -> dict:
@@ -410,7 +472,7 @@ class Drained:
             n += 1
             got = self.bus._receive(sample, self.kind)
             if got is not None:
-                callback(got[0], got[1], time.time_ns())
+                callback(got[0], got[1], self.bus.clock())
         return n
 
     def drain_briefs(self, callback: Callable[[tuple], None]) -> int:
@@ -425,19 +487,9 @@ class Drained:
         bus, n = self.bus, 0
         for sample in self._queued():
             n += 1
-            key = str(sample.key_expr)
-            try:
-                att = sample.attachment
-                if att is not None:
-                    fields = unpack_brief(att.to_bytes(), key)
-                else:
-                    m = decode(sample.payload.to_bytes(), "robot_state_brief", key)
-                    fields = (m["id"], m["group"], m["t_ns"], *m["p"], *m["u"])
-            except Exception as err:  # WireError, or a payload that cannot even be read
-                bus.invalid.drop("robot_state_brief", err)
-                continue
-            bus.received += 1
-            callback(fields)
+            fields = bus._brief(sample)
+            if fields is not None:
+                callback(fields)
         return n
 
 

@@ -64,14 +64,18 @@ class FaultPlan:
     def net_for(self, rid: int) -> NetFault:
         return self.per_robot.get(rid, self.default_net)
 
-    def describe(self) -> list[str]:
+    def net_descriptions(self) -> list[str]:
+        """One line per network fault (what the run announces as "net-fault" events)."""
         out = []
         if self.default_net != NetFault():
             out.append(f"all robots: {self.default_net.describe()}")
         for rid, nf in sorted(self.per_robot.items()):
             out.append(f"robot {rid}: {nf.describe()}")
-        out += [f.describe() for f in sorted(self.timed)]
         return out
+
+    def describe(self) -> list[str]:
+        """Every fault of the plan, one line each (network faults first, then by time)."""
+        return self.net_descriptions() + [f.describe() for f in sorted(self.timed)]
 
     @property
     def dropped_ids(self) -> list[int]:

@@ -1,0 +1,176 @@
+"""What the ``swarm`` subcommands share: exit codes, the one-line usage error, argument
+types, the scenario options and their overrides, the network and fault options (one
+place for each, as zenoh-python's examples keep theirs in ``common.py``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from swarm.mission.scenario import (
+    EXAMPLES_DIR,
+    Scenario,
+    load_scenario,
+    parse_goal,
+    parse_rate,
+)
+from swarm.net import DEFAULT_PORT
+
+DEFAULT_SCENARIO = "paper-20-robots"
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(Exception):
+    """Bad command-line input: reported in one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2 (argparse prints usage too)
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def int_at_least(k: int):
+    def conv(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < k:
+            raise argparse.ArgumentTypeError(f"must be >= {k}, got {v}")
+        return v
+    return conv
+
+
+def scenario_options() -> argparse.ArgumentParser:
+    """Options shared by ``swarm sim`` and ``swarm launch`` (one place for them)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
+                   help=f"scenario TOML file or example name (default: {DEFAULT_SCENARIO}; "
+                        f"examples in {EXAMPLES_DIR})")
+    p.add_argument("-n", "--robots", type=int_at_least(3), help="number of robots (>= 3)")
+    p.add_argument("--seed", type=int, help="random seed (start poses, robot rates and phases)")
+    p.add_argument("--goal", metavar="MU1,MU2,THETA,S1,S2", help="desired abstract state")
+    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
+                   help="stop after this many seconds")
+    p.add_argument("--rate", metavar="LO:HI",
+                   help="each robot draws its control rate in Hz from [LO, HI]")
+    p.add_argument("--json", metavar="PATH", help="write the summary as JSON to PATH")
+    return p
+
+
+def resolve_scenario(args: argparse.Namespace) -> Scenario:
+    """Load the scenario and apply the command-line overrides (raises ScenarioError)."""
+    sc = load_scenario(args.scenario)
+    return sc.with_overrides(
+        robots=args.robots,
+        seed=args.seed,
+        goal=parse_goal(args.goal) if args.goal else None,
+        duration_s=args.duration,
+        rate_hz=parse_rate(args.rate) if args.rate else None,
+    )
+
+
+def write_json(path: str | None, summary: dict) -> None:
+    if path:
+        try:
+            Path(path).write_text(json.dumps(summary, indent=2) + "\n")
+        except OSError as exc:
+            raise UsageError(f"cannot write {path}: {exc.strerror}") from None
+
+
+def run_ok(summary: dict) -> bool:
+    """Converged with no collision (exit status 0)."""
+    return bool(summary.get("converged")) and summary.get("collisions", 1) == 0 and \
+        summary.get("collisions_true", 0) == 0
+
+
+def net_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
+                   help=f"hub endpoint (default tcp/127.0.0.1:{DEFAULT_PORT}; repeatable)")
+    p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
+
+
+def net_fault_options(p) -> None:
+    p.add_argument("--latency", metavar="MS[:JITTER]",
+                   help="delay every robot state message by MS +- JITTER ms")
+    p.add_argument("--loss", metavar="P", help="drop each robot state message with probability P")
+
+
+def fault_options(p: argparse.ArgumentParser, hub: bool = True) -> None:
+    """The fault options of ``swarm launch`` and ``swarm sim`` (same meaning in both;
+    the twin has no hub, so ``hub=False`` leaves its option out of the help and
+    :func:`fault_plan` refuses it)."""
+    f = p.add_argument_group("fault injection (times in seconds after the start)")
+    net_fault_options(f)
+    f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",
+                   help="network fault of one robot's state messages (repeatable)")
+    f.add_argument("--drop", action="append", metavar="ID@T|random:K@T",
+                   help="kill robot ID (or K robots drawn from the seed) at T; its body "
+                        "stays where it stopped (repeatable)")
+    f.add_argument("--freeze", action="append", metavar="ID@T",
+                   help="freeze robot ID at T: alive but silent (repeatable)")
+    f.add_argument("--kill-observer", action="append", metavar="T[:DOWN]",
+                   help="kill the observer at T, restart it DOWN s later")
+    f.add_argument("--kill-hub", action="append", metavar="T[:DOWN]",
+                   help="kill the hub at T, restart it DOWN s later" if hub
+                   else argparse.SUPPRESS)
+
+
+def fault_plan(args: argparse.Namespace, sc: Scenario):
+    """The :class:`swarm.mission.faults.FaultPlan` of the fault options (FaultError, one
+    line, on a bad one)."""
+    from swarm.mission.faults import parse_fault_args
+
+    return parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
+                            faults=args.fault, drops=args.drop, freezes=args.freeze,
+                            kill_observer=args.kill_observer, kill_hub=args.kill_hub)
+
+
+def scope_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scope", choices=("cells", "all"), default="cells",
+                   help="what each robot receives: only the states in the 3 x 3 cells of 1 m "
+                        "around it (cells, the default: its traffic grows with its "
+                        "neighbours, not with N), or every robot's state (all)")
+
+
+def connect_endpoints(args: argparse.Namespace) -> list[str]:
+    eps = args.connect or [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    for e in eps:
+        if not (e.startswith("tcp/") or e.startswith("udp/")) or ":" not in e:
+            raise UsageError(f"--connect must look like tcp/HOST:PORT (got {e!r})")
+    check_prefix(args.prefix)
+    return eps
+
+
+def check_prefix(prefix: str) -> None:
+    bad = set("*$?#") & set(prefix)
+    if not prefix or bad or prefix.startswith("/") or prefix.endswith("/"):
+        raise UsageError(
+            f"--prefix must be a plain key expression such as 'swarm' (got {prefix!r})")
+
+
+def scenario_passthrough(args: argparse.Namespace) -> list[str]:
+    """The scenario and its overrides, as arguments for a child process."""
+    sc = resolve_scenario(args)
+    out = [args.scenario, "-n", str(sc.robots), "--seed", str(sc.seed)]
+    if args.goal:
+        out += ["--goal", args.goal]
+    if args.rate:
+        out += ["--rate", args.rate]
+    if args.duration:
+        out += ["--duration", str(args.duration)]
+    return out
+
+

@@ -1,0 +1,255 @@
+"""The in-memory transport of the lockstep twin: deterministic routing of the nodes'
+messages, queries and liveliness in one process (docs/architecture.md, "Transports").
+
+It behaves like the Zenoh bus as a node sees it: subscriptions by key expression
+(``*`` and ``**``), messages handed over in the order they arrive (a stable order for
+one time: the order they were sent), queries answered by every matching queryable,
+liveliness tokens that come and go.  It adds what the twin needs to emulate a network:
+per-sender latency, jitter and loss (:class:`swarm.net.faults.LinkFaults`), and tokens
+that outlive a frozen process until its lease expires.  Messages are the senders' dicts,
+not copies and not encoded: a node never changes what it received or sent.
+
+Nothing here sleeps or reads a clock: the caller (the twin) says what time it is.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from swarm.net.faults import LinkFaults
+from swarm.nodes.base import Node, Put, Query, Subscription
+from swarm.wire import brief_of, validate
+
+__all__ = ["MemoryBus", "Endpoint"]
+
+
+class _Trie:
+    """Subscriptions by the chunks of their key expressions."""
+
+    __slots__ = ("children", "star", "dstar", "subs")
+
+    def __init__(self) -> None:
+        self.children: dict[str, _Trie] = {}
+        self.star: _Trie | None = None
+        self.dstar: _Trie | None = None
+        self.subs: dict[int, tuple] = {}  # order -> entry
+
+    def _child(self, chunk: str) -> _Trie:
+        if chunk == "*":
+            if self.star is None:
+                self.star = _Trie()
+            return self.star
+        if chunk == "**":
+            if self.dstar is None:
+                self.dstar = _Trie()
+            return self.dstar
+        c = self.children.get(chunk)
+        if c is None:
+            c = self.children[chunk] = _Trie()
+        return c
+
+    def insert(self, chunks: list[str], order: int, entry: tuple) -> None:
+        node = self
+        for c in chunks:
+            node = node._child(c)
+        node.subs[order] = entry
+
+    def remove(self, chunks: list[str], order: int) -> None:
+        node = self
+        for c in chunks:
+            node = node._child(c)
+        node.subs.pop(order, None)
+
+    def match(self, key: list[str], i: int, out: dict[int, tuple]) -> None:
+        if self.dstar is not None:
+            d = self.dstar
+            for j in range(i, len(key) + 1):  # ** takes zero or more chunks
+                d.match(key, j, out)
+        if i == len(key):
+            out.update(self.subs)
+            return
+        c = self.children.get(key[i])
+        if c is not None:
+            c.match(key, i + 1, out)
+        if self.star is not None:
+            self.star.match(key, i + 1, out)
+
+
+@dataclass(eq=False)
+class Endpoint:
+    """One node's attachment to the bus: its inbox and what it declared."""
+
+    node: Node
+    order: int
+    faults: LinkFaults | None = None
+    inbox: list = field(default_factory=list)  # heap of (deliver_ns, n, sub, kind, key, msg)
+    subs: dict[Subscription, int] = field(default_factory=dict)  # sub -> its order
+    subs_version: int = -1
+    queryables: dict[str, str] = field(default_factory=dict)
+    token: tuple[str, str] | None = None
+
+
+class MemoryBus:
+    """The in-memory bus (see the module's docstring)."""
+
+    def __init__(self) -> None:
+        self._trie = _Trie()
+        self._routes: dict[str, list[tuple]] = {}
+        self._version = 0
+        self._route_version = 0
+        self._n = 0  # a counter that orders messages of the same time
+        self._orders = 0
+        self.endpoints: list[Endpoint] = []
+        self._tokens: dict[tuple[str, str], int] = {}  # (role, ident) -> holders
+        self._token_drops: list[tuple[int, int, tuple[str, str]]] = []  # (t, n, token)
+        self._taps: list[Callable[[str, str, dict], None]] = []
+        self._tap_heap: list = []
+
+    # -- nodes -------------------------------------------------------------------------
+    def attach(self, node: Node, now_ns: int, faults: LinkFaults | None = None) -> Endpoint:
+        """Declare a node's subscriptions, queryables and token; it hears the tokens of
+        the roles it watches that exist already (as Zenoh's liveliness history does)."""
+        ep = Endpoint(node, len(self.endpoints), faults)
+        self.endpoints.append(ep)
+        self.sync(ep)
+        ep.queryables = dict(node.queryables())
+        node.on_link(True, now_ns)
+        for (role, ident), holders in sorted(self._tokens.items()):
+            if holders > 0 and role in node.watches:
+                node.on_alive(role, ident, True, now_ns)
+        ep.token = (node.role, str(node.ident))
+        self._token(ep.token, True, now_ns)
+        return ep
+
+    def detach(self, ep: Endpoint, now_ns: int, token_until_ns: int | None = None) -> None:
+        """The node is gone: it hears nothing more and answers nothing.  Its token goes
+        now (a killed process's socket closes at once), or at ``token_until_ns`` (a
+        frozen process, whose lease the hub waits out)."""
+        for sub, order in ep.subs.items():
+            self._trie.remove(sub.key_expr.split("/"), order)
+        ep.subs.clear()
+        ep.queryables = {}
+        ep.inbox.clear()
+        self._version += 1
+        if ep in self.endpoints:
+            self.endpoints.remove(ep)
+        if ep.token is not None:
+            if token_until_ns is None or token_until_ns <= now_ns:
+                self._token(ep.token, False, now_ns)
+            else:
+                self._n += 1
+                heapq.heappush(self._token_drops, (token_until_ns, self._n, ep.token))
+            ep.token = None
+
+    def _token(self, token: tuple[str, str], up: bool, now_ns: int) -> None:
+        n = self._tokens.get(token, 0) + (1 if up else -1)
+        self._tokens[token] = n
+        if (up and n == 1) or (not up and n == 0):
+            for ep in self.endpoints:
+                if token[0] in ep.node.watches and ep.token != token:
+                    ep.node.on_alive(token[0], token[1], up, now_ns)
+
+    def expire_tokens(self, now_ns: int) -> None:
+        """Tokens of frozen nodes whose lease ran out by ``now_ns``."""
+        while self._token_drops and self._token_drops[0][0] <= now_ns:
+            _, _, token = heapq.heappop(self._token_drops)
+            self._token(token, False, now_ns)
+
+    def next_token_drop_ns(self) -> int | None:
+        return self._token_drops[0][0] if self._token_drops else None
+
+    def sync(self, ep: Endpoint) -> None:
+        """Bring an endpoint's declared subscriptions in line with its node's."""
+        node = ep.node
+        if node.subs_version == ep.subs_version:
+            return
+        ep.subs_version = node.subs_version
+        want = set(node.subscriptions())
+        for sub in [s for s in ep.subs if s not in want]:
+            self._trie.remove(sub.key_expr.split("/"), ep.subs.pop(sub))
+        for sub in node.subscriptions():
+            if sub not in ep.subs:
+                self._orders += 1
+                ep.subs[sub] = self._orders
+                self._trie.insert(sub.key_expr.split("/"), self._orders, (ep, sub))
+        self._version += 1
+
+    # -- messages ----------------------------------------------------------------------
+    def tap(self, callback: Callable[[str, str, dict], None]) -> None:
+        """``callback(kind, key, msg)`` for every message as it arrives (the recorder and
+        the summary of the twin: what a subscriber to every key would receive)."""
+        self._taps.append(callback)
+
+    def _route(self, key: str) -> list[tuple]:
+        if self._route_version != self._version:
+            self._routes.clear()
+            self._route_version = self._version
+        r = self._routes.get(key)
+        if r is None:
+            found: dict[int, tuple] = {}
+            self._trie.match(key.split("/"), 0, found)
+            r = self._routes[key] = [found[k] for k in sorted(found)]
+        return r
+
+    def publish(self, sender: Endpoint | None, put: Put, now_ns: int) -> None:
+        """Send ``put`` at ``now_ns``: it reaches every matching subscriber after the
+        sender's injected delay for robot states (or is lost), at once otherwise."""
+        deliver = now_ns
+        if sender is not None and sender.faults is not None and put.kind == "robot_state":
+            d = sender.faults.delay()
+            sender.node.link.lost = sender.faults.lost
+            if d is None:
+                return
+            deliver = now_ns + round(d * 1e9)
+        self._n += 1
+        n = self._n
+        msg, key, kind = put.msg, put.key, put.kind
+        for ep, sub in self._route(key):
+            if ep is sender:  # (Zenoh would hand it back; no node reads its own messages)
+                continue
+            heapq.heappush(ep.inbox, (deliver, n, sub, kind, key, msg))
+        if self._taps:
+            heapq.heappush(self._tap_heap, (deliver, n, kind, key, msg))
+
+    def deliver(self, ep: Endpoint, now_ns: int) -> None:
+        """Hand an endpoint's node what has arrived by ``now_ns``, in arrival order."""
+        inbox, node = ep.inbox, ep.node
+        pop = heapq.heappop
+        while inbox and inbox[0][0] <= now_ns:
+            t, _, sub, kind, key, msg = pop(inbox)
+            recv = t if sub.on_arrival else now_ns
+            if sub.kind == "robot_state_brief":
+                node.on_brief(brief_of(msg), recv)
+            else:
+                node.on_message(sub.kind or kind, key, msg, recv)
+
+    def deliver_taps(self, now_ns: int) -> None:
+        """Hand the taps what has arrived by ``now_ns``."""
+        heap, taps = self._tap_heap, self._taps
+        while heap and heap[0][0] <= now_ns:
+            _, _, kind, key, msg = heapq.heappop(heap)
+            for cb in taps:
+                cb(kind, key, msg)
+
+    def next_delivery_ns(self) -> int | None:
+        """The earliest time something waits to be delivered to a tap."""
+        return self._tap_heap[0][0] if self._tap_heap else None
+
+    def query(self, sender: Endpoint | None, q: Query, now_ns: int) -> list[dict]:
+        """Ask every matching queryable (in the order the nodes were attached); the
+        replies, validated as the query says."""
+        from swarm.wire import key_matches
+
+        replies = []
+        for ep in list(self.endpoints):
+            if ep is sender:
+                continue
+            for key, req_kind in ep.queryables.items():
+                if key_matches(q.selector, key):
+                    validate(q.request, req_kind)
+                    rep = ep.node.on_query(key, q.request, now_ns)
+                    if rep is not None:
+                        replies.append(validate(rep, q.reply_kind))
+        return replies

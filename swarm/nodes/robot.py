@@ -1,0 +1,322 @@
+"""The robot node: one differential-drive robot, its body, its view of the others and its
+control loop (docs/architecture.md, "The robot node").
+
+It owns its emulated body (a unicycle integrated exactly between ticks, docs/math.md
+section 8) and its clock (its own period and phase).  What it hears between two ticks
+(neighbour states as their briefs, the abstract state and goal of its group, memberships,
+events, the observer's list of bodies, liveliness) is handed to it before its tick; the
+tick calls :func:`swarm.core.tick.control_tick`, the one control law, and returns its
+state message.  It answers two queries: a round of a split auction (its bid) and the
+bodies it holds.
+
+The same object runs in a robot process (``swarm agent``) and in the lockstep twin.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import SafetyQP
+from swarm.core.tick import TickResult, control_tick, stop_tick
+from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
+from swarm.nodes.base import Clock, Node, Put, Subscription
+from swarm.nodes.bodies import GoneTracker
+from swarm.nodes.table import NeighbourTable
+from swarm.wire import bid_reply, bodies_msg, keys, robot_state_msg
+
+__all__ = ["RobotConfig", "RobotNode", "cell_of", "block_of", "GOAL_WATCHDOG_S"]
+
+#: A goal older than max(watchdog_s, this) stops the robot: the supervisor publishes its
+#: goals five times a second, so this many seconds of silence mean it is gone.
+GOAL_WATCHDOG_S = 2.0
+_RENEW_BODIES_NS = 500_000_000  # how often rows whose token went are checked for bodies
+
+
+@dataclass
+class RobotConfig:
+    """Everything a robot node is made of (see :func:`swarm.mission.run.robot_config`)."""
+
+    rid: int
+    pose: tuple[float, float, float]  # axle x, y, heading psi at the start
+    period_s: float
+    phase: float  # fraction of a period in [0, 1) before the first tick
+    robot: RobotParams = field(default_factory=RobotParams)
+    control: ControlParams = field(default_factory=ControlParams)
+    group: int = 0
+    prefix: str = "swarm"
+    stale_s: float = 1.0  # a neighbour silent for this long is a static body
+    walls: np.ndarray | None = None  # (E, 4) obstacle edges: safety rows of their own
+    scope: str = "cells"  # "cells": the 3 x 3 cells around; "all": every robot's state
+    cell_m: float = 1.0  # cell size (>= the activation reach, about 0.85 m)
+    latency_probe: bool = False  # stamp the abstract state on arrival, to time it
+    seed: int = 0
+
+
+def cell_of(p, cell_m: float) -> tuple[int, int]:
+    """Integer cell of a point for spatially scoped subscriptions."""
+    return int(math.floor(p[0] / cell_m)), int(math.floor(p[1] / cell_m))
+
+
+def block_of(cell: tuple[int, int]) -> frozenset[tuple[int, int]]:
+    """The 3 x 3 cells around a cell: a robot anywhere in the centre cell sees at least
+    one cell size in every direction."""
+    return frozenset((cell[0] + i, cell[1] + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
+
+
+class RobotNode(Node):
+    """One robot (see the module's docstring).
+
+    Args:
+        cfg: the robot's configuration.
+        start_ns: the time its clock starts; the first tick comes ``phase`` periods later.
+    """
+
+    def __init__(self, cfg: RobotConfig, start_ns: int = 0) -> None:
+        super().__init__("agent", cfg.rid, cfg.prefix)
+        self.watches = ("agent",)
+        self.cfg = cfg
+        self.period_ns = max(1, round(cfg.period_s * 1e9))
+        self.next_ns = start_ns + round(cfg.phase * self.period_ns)
+        self.qp = SafetyQP(cfg.control.max_neighbours)
+        self.pose = tuple(float(v) for v in cfg.pose)  # (x, y, psi) of the axle
+        self.cmd = (0.0, 0.0)  # (v, omega) driven since the last tick
+        self.last_ns: int | None = None
+        self.seq = 0
+        self.missed = 0
+        self.group = cfg.group
+        self._member_t = -1  # t_ns of the membership we follow
+        self.table = NeighbourTable(cfg.rid)
+        self.abstract: dict[int, tuple[np.ndarray, int, int]] = {}  # g -> (x, n, t_ns)
+        self.goal: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}  # g -> (x, K, t_ns)
+        self.bodies_told: list[tuple[int, float, float, int]] = []  # the observer's list
+        self.gone = GoneTracker()
+        self._bodies_at = start_ns
+        self.own_p = reference_point_of(self.pose, cfg.robot.offset_m)
+        self.last_tick: TickResult | None = None
+        self._lat_abstract: list[float] = []
+        self._lat_neighbour: list[float] = []
+        self._drain_ns = start_ns
+        self._block: frozenset[tuple[int, int]] = frozenset()
+        self._cell: tuple[int, int] | None = None
+        self._subs: tuple[Subscription, ...] = ()
+        self._subs_version = 0
+        p = cfg.prefix
+        self._mission_subs = (
+            Subscription(keys.goals(p), "goal", capacity=64),
+            Subscription(keys.all_members(p), "members", capacity=64),
+            Subscription(keys.events(p), "event", capacity=256),
+            Subscription(keys.bodies(p), "bodies", capacity=4),
+            Subscription(keys.abstracts(p), "abstract_brief", on_arrival=cfg.latency_probe,
+                         capacity=16),
+        )
+        self._queryables = {keys.robot_bid(p, cfg.rid): "bid_request",
+                            keys.robot_bodies(p, cfg.rid): "bodies_request"}
+        if cfg.scope == "cells":
+            self._rescope(self.own_p)
+        else:
+            self._set_subs((Subscription(keys.robot_states(p), "robot_state_brief"),))
+        self.state_key = keys.robot_state(p, cfg.rid, self._cell)
+
+    # -- what it listens to ----------------------------------------------------------
+    def subscriptions(self) -> tuple[Subscription, ...]:
+        return self._subs
+
+    @property
+    def subs_version(self) -> int:
+        return self._subs_version
+
+    def queryables(self) -> dict[str, str]:
+        return self._queryables
+
+    def _set_subs(self, states: tuple[Subscription, ...]) -> None:
+        self._subs = states + self._mission_subs
+        self._subs_version += 1
+
+    def _inside(self, p) -> bool:
+        return not self._block or cell_of(p, self.cfg.cell_m) in self._block
+
+    def _rescope(self, q) -> None:
+        """Listen to the 3 x 3 cells around P (the transport subscribes to the new cells
+        before it lets the old ones go, and hands over what they still hold)."""
+        c = cell_of(q, self.cfg.cell_m)
+        self._cell = c
+        self._block = block_of(c)
+        p = self.cfg.prefix
+        self._set_subs(tuple(Subscription(keys.cell_states(p, cc), "robot_state_brief")
+                             for cc in sorted(self._block)))
+        self.table.prune_outside(self._inside)
+        self._apply_bodies()
+
+    def _apply_bodies(self) -> None:
+        """Keep the silent bodies in our cells as obstacles (on each list, and after each
+        move to other cells: a robot that never heard a body learns of it here)."""
+        for rid, x, y, t_ns in self.bodies_told:
+            if self._inside((x, y)):
+                self.table.set_body(rid, x, y, t_ns)
+
+    # -- inputs ------------------------------------------------------------------------
+    def on_brief(self, f: tuple, recv_ns: int) -> None:
+        rid, t_ns = f[0], f[2]
+        if self._block and cell_of(f[3:5], self.cfg.cell_m) not in self._block:
+            self.table.remove(rid)  # it left our cells (its last message says where to)
+            return
+        self.table.update_fields(f)
+        if rid != self.cfg.rid and len(self._lat_neighbour) < 10000:
+            self._lat_neighbour.append(max(0.0, (recv_ns - t_ns) * 1e-6))
+
+    def on_message(self, kind: str, key: str, m: dict, recv_ns: int) -> None:
+        if kind == "abstract_brief":
+            g = m["group"]
+            old = self.abstract.get(g)
+            if old is None or m["t_ns"] > old[2]:
+                self.abstract[g] = (np.asarray(m["x"], dtype=float), m["n"], m["t_ns"])
+            if self.cfg.latency_probe and len(self._lat_abstract) < 10000:
+                self._lat_abstract.append(max(0.0, (recv_ns - m["t_ns"]) * 1e-6))
+        elif kind == "goal":
+            g = m["group"]
+            old = self.goal.get(g)
+            if old is None or m["t_ns"] >= old[2]:
+                self.goal[g] = (np.asarray(m["x"], dtype=float),
+                                np.diag(np.asarray(m["gains"], dtype=float)), m["t_ns"])
+        elif kind == "members":
+            if self.cfg.rid in m["members"] and m["t_ns"] >= self._member_t:
+                self.group = m["group"]
+                self._member_t = m["t_ns"]
+        elif kind == "event":
+            self._on_event(m)
+        elif kind == "bodies":
+            self.bodies_told = [(b["id"], b["x"], b["y"], b["t_ns"]) for b in m["bodies"]]
+            self._apply_bodies()
+
+    def _on_event(self, m: dict) -> None:
+        """The stochastic split rule: the robot draws its own subgroup, no reply."""
+        if m["kind"] != "split-rule" or m.get("group") != self.group:
+            return
+        mem, probs, new = m.get("members"), m.get("probs"), m.get("new_groups")
+        if mem is None or self.cfg.rid not in mem or probs is None or new is None or \
+                len(probs) != len(new) or not probs:
+            return
+        self.group = new[stochastic_choice(np.asarray(probs, dtype=float), self.cfg.seed,
+                                           self.cfg.rid)]
+        self._member_t = m["t_ns"]
+
+    def on_alive(self, role: str, ident: str, up: bool, now_ns: int) -> None:
+        if role != "agent" or not ident.isdigit():
+            return
+        rid = int(ident)
+        self.gone.token(rid, up, now_ns * 1e-9)
+        (self.table.mark_alive if up else self.table.mark_dead)(rid)
+
+    def on_link(self, connected: bool, now_ns: int) -> None:
+        self.gone.hub(connected, now_ns * 1e-9)
+
+    def on_query(self, key: str, req: dict, now_ns: int) -> dict | None:
+        if key.endswith("/bid"):
+            return self.bid(req)
+        return bodies_msg(now_ns, 0, self.table.bodies())
+
+    def bid(self, req: dict) -> dict | None:
+        """One auction round (docs/architecture.md, "Splits"): bid for the best slot, or
+        hold (an answer, so that the supervisor knows this robot is here)."""
+        rid = self.cfg.rid
+        if rid not in req["members"]:
+            return None
+        if rid not in req["unassigned"]:
+            return bid_reply(rid, req["auction"], req["round"], -1, 0.0)
+        c = req["centres"]
+        centres = np.asarray(c, dtype=float).reshape(-1, 2)
+        benefit = split_benefit(np.array([self.own_p]), centres)[0]
+        slot, price = bid(slot_values(benefit, np.asarray(req["slot_group"], dtype=np.int64)),
+                          np.asarray(req["prices"], dtype=float), req["eps"])
+        return bid_reply(rid, req["auction"], req["round"], int(slot), float(price))
+
+    # -- the tick ----------------------------------------------------------------------
+    def next_step_ns(self) -> int:
+        return self.next_ns
+
+    def position_at(self, t_ns: int) -> tuple[float, float]:
+        """P at ``t_ns`` (>= the last tick) under the command being driven."""
+        if self.last_ns is None:
+            return reference_point_of(self.pose, self.cfg.robot.offset_m)
+        x, y, psi = unicycle_step(*self.pose, self.cmd[0], self.cmd[1],
+                                  (t_ns - self.last_ns) * 1e-9)
+        off = self.cfg.robot.offset_m
+        return x + off * math.cos(psi), y + off * math.sin(psi)
+
+    def pose_at(self, t_ns: int) -> tuple[float, float, float]:
+        """The axle pose at ``t_ns`` (>= the last tick)."""
+        if self.last_ns is None:
+            return self.pose
+        return unicycle_step(*self.pose, self.cmd[0], self.cmd[1], (t_ns - self.last_ns) * 1e-9)
+
+    def step(self, now_ns: int, clock: Clock) -> list[Put]:
+        cfg, control, robot = self.cfg, self.cfg.control, self.cfg.robot
+        period = self.period_ns
+        late = now_ns - self.next_ns
+        if late > period:  # skip ticks we are too late for (a late tick is worse)
+            skipped = late // period
+            self.missed += skipped
+            self.next_ns += skipped * period
+        self.next_ns += period
+        dt_actual = 0.0
+        if self.last_ns is not None:
+            dt_actual = (now_ns - self.last_ns) * 1e-9
+            self.pose = unicycle_step(*self.pose, self.cmd[0], self.cmd[1], dt_actual)
+        self.last_ns = now_ns
+        if now_ns >= self._bodies_at:  # robots whose token went long enough ago: bodies
+            self.table.confirm_bodies(self.gone.bodies(now_ns * 1e-9))
+            self._bodies_at = now_ns + _RENEW_BODIES_NS
+        ab = self.abstract.get(self.group)
+        gl = self.goal.get(self.group)
+        age_abs = -1.0 if ab is None else (now_ns - ab[2]) * 1e-9
+        if ab is None or gl is None:
+            res = stop_tick("no-group")
+        elif age_abs > control.watchdog_s or (now_ns - gl[2]) * 1e-9 > max(
+                control.watchdog_s, GOAL_WATCHDOG_S):
+            res = stop_tick("watchdog")
+        else:
+            # the rows must cover the time until the next tick: a loop that runs late (an
+            # overloaded machine) drives its last command for longer than a period
+            nb = self.table.snapshot(now_ns, cfg.stale_s)
+            res = control_tick(self.pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
+                               self.qp, max(period * 1e-9, dt_actual), cfg.walls)
+        self.last_tick = res
+        self.cmd = (res.v, res.omega)
+        self.seq += 1
+        # the state is sent as of the moment of sending, not of the start of the tick: its
+        # t_ns is the time of the state it carries, and receive minus t_ns is the
+        # network's latency alone
+        sent_ns = max(now_ns, clock())
+        busy_s = (sent_ns - now_ns) * 1e-9
+        pose_s, q, u_s = body_state_after(self.pose, res.v, res.omega, robot.offset_m, busy_s)
+        self.own_p = q
+        la, ln = self._lat_abstract, self._lat_neighbour
+        link = self.link
+        extra = {"tick_ms": busy_s * 1e3,
+                 "lat_abstract_ms": float(statistics.median(la)) if la else -1.0,
+                 "lat_neighbour_ms": float(statistics.median(ln)) if ln else -1.0,
+                 "missed": self.missed, "invalid": link.invalid, "lost": link.lost}
+        if link.pid:
+            extra["pid"] = link.pid
+        self._lat_abstract = []
+        self._lat_neighbour = []
+        msg = robot_state_msg(cfg.rid, self.seq, sent_ns, self.group, pose_s, q, res,
+                              period * 1e-9, dt_actual, age_abs, res.neighbour_age_s, u_s,
+                              extra)
+        out = []
+        if cfg.scope == "cells":
+            c = cell_of(q, cfg.cell_m)
+            if c != self._cell:
+                # tell the robots of the old cell where we went (they drop us), then publish
+                # in the new one and listen around it
+                out.append(Put(self.state_key, msg, "robot_state", brief=True))
+                self._rescope(q)
+                self.state_key = keys.robot_state(cfg.prefix, cfg.rid, self._cell)
+        out.append(Put(self.state_key, msg, "robot_state", brief=True))
+        return out

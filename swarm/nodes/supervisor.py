@@ -1,0 +1,189 @@
+"""The supervisor node: the mission (docs/architecture.md, "The supervisor").
+
+It waits until the expected robots are alive (or a start timeout), announces the start,
+then runs :class:`swarm.mission.groups.Mission` on the abstract states it hears: it
+publishes each group's goal (periodically, so that late joiners and restarted processes
+get it, and at once when it changes), announces memberships, splits a group by a market
+auction run as rounds of queries to the robots' bid queryables
+(:class:`swarm.mission.auction.AuctionRounds`) or by the stochastic rule, and merges
+groups.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarm.mission.auction import AuctionRounds, stochastic_choice
+from swarm.mission.groups import Mission, SplitRequest
+from swarm.mission.scenario import Goal, Scenario
+from swarm.nodes.base import Clock, Node, Put, Query, Subscription
+from swarm.wire import bid_request, event_msg, goal_msg, keys, members_msg
+
+__all__ = ["SupervisorNode", "GOAL_PERIOD_S", "WAIT_PERIOD_S"]
+
+#: How often the goals are published once the mission runs.
+GOAL_PERIOD_S = 0.2
+#: How often the robots' tokens are counted before the start.
+WAIT_PERIOD_S = 0.05
+
+
+class SupervisorNode(Node):
+    """Args:
+        sc: the scenario (its goals, plan, split and merge).
+        goals0: the first group's goals when they were planned (None: the scenario's).
+        expected: robots to wait for before the start (default: the scenario's).
+        start_timeout_s: start anyway after this long.
+        start_ns: the time of its first step.
+    """
+
+    def __init__(self, sc: Scenario, goals0: tuple[Goal, ...] | None = None,
+                 expected: int | None = None, start_timeout_s: float = 60.0,
+                 prefix: str = "swarm", start_ns: int = 0) -> None:
+        super().__init__("supervisor", 0, prefix)
+        self.watches = ("agent",)
+        self.sc = sc
+        self.mission = Mission(sc, goals0)
+        self.expected = sc.robots if expected is None else expected
+        self.start_timeout_ns = round(start_timeout_s * 1e9)
+        self.wait_from_ns = start_ns
+        self.next_ns = start_ns
+        self.t0_ns: int | None = None  # the start of the mission
+        self.alive: set[str] = set()
+        self.latest_x: dict[int, np.ndarray] = {}
+        self.seq = 0
+        self.auctions = 0
+        self._auction: AuctionRounds | None = None
+        self._request: SplitRequest | None = None
+        self._auction_t0 = 0
+        self._round_qid = 0
+        self._waiting_qid: int | None = None
+        self._subs = (Subscription(keys.abstracts(prefix), "abstract", capacity=256),)
+
+    @property
+    def started(self) -> bool:
+        return self.t0_ns is not None
+
+    def subscriptions(self) -> tuple[Subscription, ...]:
+        return self._subs
+
+    def next_step_ns(self) -> int:
+        return self.next_ns
+
+    # -- inputs ------------------------------------------------------------------------
+    def on_alive(self, role: str, ident: str, up: bool, now_ns: int) -> None:
+        if role == "agent":
+            (self.alive.add if up else self.alive.discard)(ident)
+
+    def on_message(self, kind: str, key: str, m: dict, recv_ns: int) -> None:
+        g = self.mission.groups.get(m["group"])
+        if kind == "abstract" and g is not None and not g.retired:
+            self.latest_x[m["group"]] = np.asarray(m["x"], dtype=float)
+
+    def on_replies(self, qid: int, replies: list[dict], now_ns: int) -> None:
+        if self._auction is None or qid != self._waiting_qid:
+            return
+        self._waiting_qid = None
+        self._auction.replies(replies)
+        self.next_ns = now_ns  # the next round at once
+
+    # -- messages ------------------------------------------------------------------------
+    def _event(self, now_ns: int, kind: str, text: str, **details) -> Put:
+        return Put(keys.event(self.prefix, kind), event_msg(now_ns, kind, text, **details),
+                   "event")
+
+    def _goals(self, now_ns: int, gids) -> list[Put]:
+        out = []
+        for gid in gids:
+            g = self.mission.groups[gid]
+            if g.retired:
+                continue
+            self.seq += 1
+            out.append(Put(keys.goal(self.prefix, gid), goal_msg(
+                gid, self.seq, now_ns, g.seq.current, self.sc.control.gains, g.seq.index,
+                self.mission.is_final(gid), invalid=self.link.invalid), "goal"))
+        return out
+
+    def _members(self, now_ns: int, changes) -> list[Put]:
+        out = []
+        for gid, mem in changes:
+            self.seq += 1
+            out.append(Put(keys.members(self.prefix, gid),
+                           members_msg(gid, self.seq, now_ns, mem), "members"))
+            if not mem:
+                self.latest_x.pop(gid, None)
+        return out + self._goals(now_ns, [gid for gid, mem in changes if mem])
+
+    # -- the step ----------------------------------------------------------------------
+    def step(self, now_ns: int, clock: Clock) -> list[Put | Query]:
+        if not self.started:
+            if len(self.alive) < self.expected and \
+                    now_ns - self.wait_from_ns <= self.start_timeout_ns:
+                self.next_ns = now_ns + round(WAIT_PERIOD_S * 1e9)
+                return []
+            self.t0_ns = now_ns
+            self.next_ns = now_ns + round(GOAL_PERIOD_S * 1e9)
+            out: list[Put | Query] = [self._event(
+                now_ns, "start", f"mission started with {len(self.alive)} of {self.expected} "
+                                 "robots alive", robots=len(self.alive))]
+            return out + self._members(now_ns, [(g.gid, g.members)
+                                                for g in self.mission.active])
+        if self._auction is not None:
+            return self._auction_step(now_ns, clock)
+        self.next_ns += round(GOAL_PERIOD_S * 1e9)
+        if self.next_ns <= now_ns:
+            self.next_ns = now_ns + round(GOAL_PERIOD_S * 1e9)
+        out = []
+        _changed, mchanges, request = self.mission.update(
+            (now_ns - self.t0_ns) * 1e-9, dict(self.latest_x))
+        if mchanges:
+            out.append(self._event(now_ns, "merge", "groups merged", groups=len(mchanges) - 1))
+            out += self._members(now_ns, mchanges)
+        if request is not None:
+            self.auctions += 1
+            if request.rule == "auction":
+                self._request = request
+                self._auction_t0 = now_ns
+                self._auction = AuctionRounds(self.auctions, request.gid, request.members,
+                                              request.capacities, request.centres,
+                                              request.eps)
+                return out + self._auction_step(now_ns, clock)
+            out += self._stochastic_split(now_ns, request)
+        return out + self._goals(now_ns, [g.gid for g in self.mission.active])
+
+    def _stochastic_split(self, now_ns: int, request: SplitRequest) -> list[Put]:
+        """Each robot draws its subgroup (the event tells them the odds); the supervisor
+        makes the same draws to know the members."""
+        probs = request.capacities / request.capacities.sum()
+        new_ids = [max(self.mission.groups) + 1 + k for k in range(len(probs))]
+        out = [self._event(now_ns, "split-rule", "stochastic split: each robot draws its "
+                           "subgroup", group=request.gid, probs=probs.tolist(),
+                           new_groups=new_ids, members=list(request.members))]
+        choice = {r: stochastic_choice(probs, self.sc.seed, r) for r in request.members}
+        parts = [[r for r in request.members if choice[r] == k] for k in range(len(probs))]
+        out.append(self._event(now_ns, "split", f"group {request.gid} split by stochastic "
+                               f"into {[len(p) for p in parts]}", rule="stochastic",
+                               rounds=0, messages=1, time_s=0.0))
+        return out + self._members(now_ns, self.mission.apply_split(request, parts))
+
+    def _auction_step(self, now_ns: int, clock: Clock) -> list[Put | Query]:
+        """The next round of the auction, or its end: the split."""
+        auction, request = self._auction, self._request
+        assert auction is not None and request is not None
+        if self._waiting_qid is not None:  # a round is out: wait for its replies
+            self.next_ns = now_ns + round(GOAL_PERIOD_S * 1e9)
+            return self._goals(now_ns, [g.gid for g in self.mission.active])
+        if not auction.finished:
+            self._round_qid += 1
+            self._waiting_qid = self._round_qid
+            self.next_ns = now_ns + round(self.sc.split.round_timeout_s * 2e9)
+            return [Query(self._round_qid, keys.robot_bids(self.prefix),
+                          auction.request(bid_request), "bid_reply",
+                          self.sc.split.round_timeout_s)]
+        parts, stats = auction.result()
+        self._auction = self._request = None
+        stats["time_s"] = round(max(0, clock() - self._auction_t0) * 1e-9, 4)
+        self.next_ns = now_ns + round(GOAL_PERIOD_S * 1e9)
+        out = [self._event(now_ns, "split", f"group {request.gid} split by auction into "
+                           f"{[len(p) for p in parts]}", rule="auction", group=request.gid,
+                           **stats)]
+        return out + self._members(now_ns, self.mission.apply_split(request, parts))

@@ -1,0 +1,111 @@
+"""What a robot knows of the others: the latest state of each, and the silent bodies.
+
+Rows are plain tuples keyed by robot id (an update is one dict store);
+:meth:`NeighbourTable.snapshot` builds the arrays the control tick needs.
+
+A row is live, ``GONE`` (its liveliness token went: a static obstacle, kept when this
+robot moves to other cells, since nobody may tell it again) or ``BODY`` (sure: the token
+has been gone long enough, :class:`swarm.nodes.bodies.GoneTracker`, or the observer's list
+says so).  A newer state makes any row live again.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from swarm.core.tick import NO_NEIGHBOURS, Neighbours
+
+__all__ = ["NeighbourTable"]
+
+
+class NeighbourTable:
+    """Latest state of every other robot this robot hears, keyed by id."""
+
+    LIVE, GONE, BODY = 0, 1, 2
+
+    def __init__(self, own_id: int) -> None:
+        self.own_id = own_id
+        # id -> (px, py, ux, uy, t_ns, LIVE | GONE | BODY)
+        self._rows: dict[int, tuple[float, float, float, float, int, int]] = {}
+
+    @property
+    def n(self) -> int:
+        return len(self._rows)
+
+    def __contains__(self, rid: int) -> bool:
+        return rid in self._rows
+
+    def row(self, rid: int) -> tuple[float, float, float, float, int, int] | None:
+        return self._rows.get(rid)
+
+    def update(self, rid: int, p, u, t_ns: int) -> None:
+        self.update_fields((rid, 0, t_ns, p[0], p[1], u[0], u[1]))
+
+    def update_fields(self, f: tuple) -> None:
+        """Store a brief's fields ``(id, group, t_ns, px, py, ux, uy)``; a state older than
+        the stored one is ignored (out of order)."""
+        rid, t_ns = f[0], f[2]
+        if rid == self.own_id:
+            return
+        old = self._rows.get(rid)
+        if old is not None and t_ns <= old[4]:
+            return
+        self._rows[rid] = (f[3], f[4], f[5], f[6], t_ns, 0)
+
+    def remove(self, rid: int) -> None:
+        """Forget a robot (it left the cells this robot listens to)."""
+        self._rows.pop(rid, None)
+
+    def prune_outside(self, inside: Callable[[tuple[float, float]], bool]) -> None:
+        """Forget every live robot whose last position fails ``inside(p)``; bodies and
+        robots whose token went are kept."""
+        for rid in [r for r, row in self._rows.items()
+                    if row[5] == self.LIVE and not inside(row[:2])]:
+            del self._rows[rid]
+
+    def set_body(self, rid: int, px: float, py: float, t_ns: int) -> None:
+        """A body the observer reports: a static obstacle at its last position, unless
+        this robot holds a newer state of it."""
+        if rid == self.own_id:
+            return
+        old = self._rows.get(rid)
+        if old is None or old[4] <= t_ns:
+            self._rows[rid] = (float(px), float(py), 0.0, 0.0, t_ns, self.BODY)
+
+    def mark_dead(self, rid: int) -> None:
+        """Liveliness lost: the body stays where it stopped, as a static obstacle."""
+        row = self._rows.get(rid)
+        if row is not None and row[5] == self.LIVE:
+            self._rows[rid] = (*row[:5], self.GONE)
+
+    def mark_alive(self, rid: int) -> None:
+        """Its token is back (after a hub restart every token goes and comes back): a
+        robot whose token went is live again; a body stays one until it speaks."""
+        row = self._rows.get(rid)
+        if row is not None and row[5] == self.GONE:
+            self._rows[rid] = (*row[:5], self.LIVE)
+
+    def confirm_bodies(self, ids: Iterable[int]) -> None:
+        """Rows of these robots (sure to be bodies) become bodies."""
+        for rid in ids:
+            row = self._rows.get(rid)
+            if row is not None and row[5] != self.BODY:
+                self._rows[rid] = (row[0], row[1], 0.0, 0.0, row[4], self.BODY)
+
+    def bodies(self) -> list[tuple[int, float, float, int]]:
+        """``(id, x, y, t_ns)`` of the rows that are bodies (what the observer asks)."""
+        return [(rid, row[0], row[1], row[4]) for rid, row in sorted(self._rows.items())
+                if row[5] == self.BODY]
+
+    def snapshot(self, now_ns: int, stale_s: float) -> Neighbours:
+        """The neighbours as arrays; a dead robot or one silent for ``stale_s`` is static."""
+        rows = self._rows
+        if not rows:
+            return NO_NEIGHBOURS
+        ids = np.fromiter(rows.keys(), np.int64, len(rows))
+        vals = np.array(list(rows.values()))
+        ages = (now_ns - vals[:, 4]) * 1e-9
+        static = (vals[:, 5] != 0) | (ages > stale_s)
+        return Neighbours(ids, vals[:, 0:2], vals[:, 2:4], ages, static)

@@ -1,0 +1,532 @@
+"""Every message kind, defined once: its fields, their types and ranges (docs/wire.md).
+
+One definition serves three purposes: :func:`validate` checks a decoded message against
+it, :data:`JSON_SCHEMAS` is generated from it (the MCAP schema records, the docs), and the
+builders of :mod:`swarm.wire.messages` are tested against it.  The JSON Schemas follow
+the rules of the viewers' schema parsers (Foxglove, Lichtblick): every property has a
+``type``, no ``const``, no untyped ``enum``, no arrays of arrays, and every object lists
+its properties.
+
+Pure: msgpack is decoded elsewhere; nothing here knows Zenoh.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Any
+
+__all__ = [
+    "SCHEMA_VERSION", "WireError", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES",
+    "QP_STATUSES", "KINDS", "SPECS", "JSON_SCHEMAS", "validate", "DecodeCounter",
+    "Num", "Int", "Bool", "Str", "Vec", "NumList", "Ids", "Obj", "ObjList", "Kind",
+]
+
+#: Version of the payloads; a receiver drops any other.  2: bodies as objects, typed
+#: event details, auction queries and replies validated like every other message.
+SCHEMA_VERSION = 2
+MAX_ID = 1_000_000
+MAX_BODIES = 10_000  # silent bodies in one message
+MAX_ABS = 1e6  # positions, velocities: anything larger is hostile or broken
+_MAX_LIST = 100_000
+
+#: A robot's mode (the ``mode`` of its state): "run" (the control law drove it),
+#: "watchdog" (its abstract state or goal was stale: it stopped), "no-group" (nothing to
+#: steer by yet), "fallback" (the QP failed: it stopped), "detour" (stuck behind a body or
+#: a neighbour, it leaves by the detour rule of docs/math.md section 5), "warmup" (its own
+#: estimate of the abstract state is still settling: it holds still).
+MODES = ("run", "watchdog", "no-group", "fallback", "detour", "warmup")
+QP_STATUSES = ("solved", "relaxed", "fallback")
+
+
+class WireError(ValueError):
+    """A payload that does not fit the schema."""
+
+
+# --- field types -------------------------------------------------------------------------
+
+class _T:
+    """A field type: ``check(value, name)`` raises WireError, ``json()`` is its schema."""
+
+    __slots__ = ("desc",)
+
+    def __init__(self, desc: str = "") -> None:
+        self.desc = desc
+
+    def _with_desc(self, s: dict) -> dict:
+        if self.desc:
+            s["description"] = self.desc
+        return s
+
+
+class Num(_T):
+    """A finite number in [lo, hi] (ints accepted; bools not)."""
+
+    __slots__ = ("lo", "hi")
+
+    def __init__(self, lo: float = -MAX_ABS, hi: float = MAX_ABS, desc: str = "") -> None:
+        super().__init__(desc)
+        self.lo, self.hi = lo, hi
+
+    def check(self, v: Any, name: str) -> None:
+        if v.__class__ is float:
+            if self.lo <= v <= self.hi:  # NaN fails both comparisons
+                return
+            raise WireError(f"{name}: non-finite or out of range")
+        if v.__class__ is not int:
+            raise WireError(f"{name}: expected a number")
+        if not self.lo <= v <= self.hi:
+            raise WireError(f"{name}: out of range")
+
+    def json(self) -> dict:
+        return self._with_desc({"type": "number"})
+
+
+class Int(_T):
+    """An integer in [lo, hi] (not a bool, not a float)."""
+
+    __slots__ = ("lo", "hi")
+
+    def __init__(self, lo: int = 0, hi: int = 2**63 - 1, desc: str = "") -> None:
+        super().__init__(desc)
+        self.lo, self.hi = lo, hi
+
+    def check(self, v: Any, name: str) -> None:
+        if v.__class__ is not int or not self.lo <= v <= self.hi:
+            raise WireError(f"{name}: expected an integer in [{self.lo}, {self.hi}]")
+
+    def json(self) -> dict:
+        return self._with_desc({"type": "integer", "minimum": self.lo, "maximum": self.hi})
+
+
+class Bool(_T):
+    __slots__ = ()
+
+    def check(self, v: Any, name: str) -> None:
+        if v is not True and v is not False:
+            raise WireError(f"{name}: expected a bool")
+
+    def json(self) -> dict:
+        return self._with_desc({"type": "boolean"})
+
+
+class Str(_T):
+    """A string of at most ``maxlen`` characters, one of ``choices`` if given."""
+
+    __slots__ = ("choices", "maxlen")
+
+    def __init__(self, choices: tuple[str, ...] | None = None, maxlen: int = 64,
+                 desc: str = "") -> None:
+        super().__init__(desc)
+        self.choices, self.maxlen = choices, maxlen
+
+    def check(self, v: Any, name: str) -> None:
+        if v.__class__ is not str or len(v) > self.maxlen or (
+                self.choices is not None and v not in self.choices):
+            raise WireError(f"{name}: expected a string"
+                            + (f" in {self.choices}" if self.choices else ""))
+
+    def json(self) -> dict:
+        s: dict = {"type": "string", "maxLength": self.maxlen}
+        if self.choices is not None:
+            s["enum"] = list(self.choices)
+        return self._with_desc(s)
+
+
+def _numbers(v: Any, name: str, lim: float) -> None:
+    for e in v:
+        c = e.__class__
+        if c is float:
+            if -lim <= e <= lim:  # NaN fails both comparisons
+                continue
+            raise WireError(f"{name}: non-finite or out of range")
+        if c is not int:
+            raise WireError(f"{name}: expected numbers")
+        if not -lim <= e <= lim:
+            raise WireError(f"{name}: out of range")
+
+
+class Vec(_T):
+    """Exactly ``n`` finite numbers, each within +-lim."""
+
+    __slots__ = ("n", "lim")
+
+    def __init__(self, n: int, lim: float = MAX_ABS, desc: str = "") -> None:
+        super().__init__(desc)
+        self.n, self.lim = n, lim
+
+    def check(self, v: Any, name: str) -> None:
+        if (v.__class__ is not list and v.__class__ is not tuple) or len(v) != self.n:
+            raise WireError(f"{name}: expected {self.n} numbers")
+        _numbers(v, name, self.lim)
+
+    def json(self) -> dict:
+        return self._with_desc({"type": "array", "items": {"type": "number"},
+                                "minItems": self.n, "maxItems": self.n})
+
+
+class NumList(_T):
+    """Up to ``maxlen`` finite numbers, each within +-lim."""
+
+    __slots__ = ("maxlen", "lim")
+
+    def __init__(self, maxlen: int = _MAX_LIST, lim: float = MAX_ABS, desc: str = "") -> None:
+        super().__init__(desc)
+        self.maxlen, self.lim = maxlen, lim
+
+    def check(self, v: Any, name: str) -> None:
+        if (v.__class__ is not list and v.__class__ is not tuple) or len(v) > self.maxlen:
+            raise WireError(f"{name}: expected a list of at most {self.maxlen} numbers")
+        _numbers(v, name, self.lim)
+
+    def json(self) -> dict:
+        return self._with_desc({"type": "array", "items": {"type": "number"},
+                                "maxItems": self.maxlen})
+
+
+class Ids(_T):
+    """A list of integers in [lo, hi] (robot or group ids, slots)."""
+
+    __slots__ = ("lo", "hi", "maxlen")
+
+    def __init__(self, lo: int = 0, hi: int = MAX_ID, maxlen: int = MAX_ID,
+                 desc: str = "") -> None:
+        super().__init__(desc)
+        self.lo, self.hi, self.maxlen = lo, hi, maxlen
+
+    def check(self, v: Any, name: str) -> None:
+        if (v.__class__ is not list and v.__class__ is not tuple) or len(v) > self.maxlen:
+            raise WireError(f"{name}: expected a list of ids")
+        lo, hi = self.lo, self.hi
+        for e in v:
+            if e.__class__ is not int or not lo <= e <= hi:
+                raise WireError(f"{name}: expected ids in [{lo}, {hi}]")
+
+    def json(self) -> dict:
+        return self._with_desc({"type": "array", "maxItems": self.maxlen, "items": {
+            "type": "integer", "minimum": self.lo, "maximum": self.hi}})
+
+
+class Obj(_T):
+    """A map with ``required`` and ``optional`` fields (unknown fields are ignored, so that
+    a newer sender's extra fields do not break an older receiver)."""
+
+    __slots__ = ("required", "optional", "_req", "_opt")
+
+    def __init__(self, required: dict[str, _T], optional: dict[str, _T] | None = None,
+                 desc: str = "") -> None:
+        super().__init__(desc)
+        self.required = required
+        self.optional = optional or {}
+        self._req = tuple(required.items())
+        self._opt = tuple(self.optional.items())
+
+    def check(self, v: Any, name: str = "") -> None:
+        if v.__class__ is not dict:
+            raise WireError(f"{name or 'payload'}: expected a map")
+        get = v.get
+        for k, t in self._req:
+            x = get(k, _MISSING)
+            if x is _MISSING:
+                raise WireError(f"{_join(name, k)}: missing")
+            t.check(x, _join(name, k))
+        for k, t in self._opt:
+            x = get(k, _MISSING)
+            if x is not _MISSING:
+                t.check(x, _join(name, k))
+
+    def json(self) -> dict:
+        props = {k: t.json() for k, t in (*self._req, *self._opt)}
+        return self._with_desc({"type": "object", "properties": props,
+                                "required": list(self.required)})
+
+
+class ObjList(_T):
+    """A list of up to ``maxlen`` maps of one type."""
+
+    __slots__ = ("item", "maxlen")
+
+    def __init__(self, item: Obj, maxlen: int = _MAX_LIST, desc: str = "") -> None:
+        super().__init__(desc)
+        self.item, self.maxlen = item, maxlen
+
+    def check(self, v: Any, name: str) -> None:
+        if (v.__class__ is not list and v.__class__ is not tuple) or len(v) > self.maxlen:
+            raise WireError(f"{name}: expected a list of at most {self.maxlen} maps")
+        for e in v:
+            self.item.check(e, f"{name}[]")
+
+    def json(self) -> dict:
+        return self._with_desc({"type": "array", "maxItems": self.maxlen,
+                                "items": self.item.json()})
+
+
+_MISSING = object()
+
+
+def _join(a: str, b: str) -> str:
+    return f"{a}.{b}" if a else b
+
+
+class Kind:
+    """One message kind: its name and its top-level map (the schema version is checked
+    for every kind by :func:`validate`)."""
+
+    __slots__ = ("name", "body", "title")
+
+    def __init__(self, name: str, title: str, required: dict[str, _T],
+                 optional: dict[str, _T] | None = None) -> None:
+        self.name, self.title = name, title
+        self.body = Obj({"schema": Int(SCHEMA_VERSION, SCHEMA_VERSION,
+                                       "schema version of the payload"), **required},
+                        optional)
+
+    def subset(self, name: str, title: str, fields: tuple[str, ...]) -> Kind:
+        """The kind restricted to ``fields`` (what a receiver that reads only those
+        checks)."""
+        req = {k: self.body.required[k] for k in fields}
+        return Kind(name, title, req)
+
+    def json(self) -> dict:
+        s = self.body.json()
+        s["title"] = f"swarm.{self.name}"
+        s["description"] = self.title
+        return s
+
+
+# --- the kinds ----------------------------------------------------------------------------
+
+_ID = Int(0, MAX_ID, "robot id")
+_GROUP = Int(0, MAX_ID, "group id")
+_T_NS = Int(0, 2**63 - 1, "sender's clock at sending, ns")
+_SEQ = Int(0, 2**63 - 1, "sequence number of the sender")
+_X = Vec(5, desc="abstract state [mu1 m, mu2 m, theta rad, s1 m^2, s2 m^2]")
+_AGE = Num(-1.0, 1e9)
+_MS = Num(-1.0, 1e9)
+
+_QP = Obj({
+    "status": Str(QP_STATUSES, desc="solved, relaxed (a slack was needed) or fallback"),
+    "conv_active": Bool(desc="the convergence row a_i . u >= 0 is active"),
+    "conv_relaxed": Bool(desc="the convergence row needed its slack"),
+    "safety_active": Int(0, MAX_ID, "active safety rows"),
+    "safety_relaxed": Bool(desc="the safety rows needed their slack"),
+    "slack_c": Num(0.0),
+    "slack_s": Num(0.0),
+})
+
+ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
+    "id": _ID,
+    "seq": _SEQ,
+    "t_ns": _T_NS,
+    "group": Int(-1, MAX_ID, "group id, -1 before the first membership"),
+    "pose": Vec(3, desc="axle x m, y m, heading psi rad, as of t_ns"),
+    "p": Vec(2, desc="reference point P, m, as of t_ns"),
+    "u": Vec(2, desc="inertial velocity of P, m/s, as of t_ns"),
+    "u_star": Vec(2, desc="the tick's unconstrained optimum, inertial, m/s"),
+    "nu": Vec(2, desc="the tick's velocity in the group frame, m/s"),
+    "nu_star": Vec(2, desc="nu* in the group frame, m/s"),
+    "v_mps": Num(),
+    "omega_radps": Num(),
+    "mode": Str(MODES),
+    "period_s": Num(0.0, 3600.0),
+    "dt_s": Num(0.0, 3600.0, "time since the previous tick"),
+    "age_abstract_s": _AGE,
+    "age_neighbour_s": _AGE,
+    "neighbours": Int(0, MAX_ID, "neighbours in range"),
+    "nu_star_violates": Bool(desc="a_i . nu* < 0 (Proposition 1 fails here)"),
+    "qp": _QP,
+}, {
+    "lat_abstract_ms": _MS,
+    "lat_neighbour_ms": _MS,
+    "tick_ms": _MS,
+    "missed": Int(),
+    "invalid": Int(),
+    "pid": Int(),
+    "lost": Int(),
+    "stuck_s": Num(0.0, 1e9, "how long the robot has been stuck (0: it is not)"),
+    "detours": Int(desc="detours this robot started since it began"),
+})
+
+ABSTRACT = Kind("abstract", "a group's abstract state, computed by the observer", {
+    "group": _GROUP,
+    "seq": _SEQ,
+    "t_ns": _T_NS,
+    "x": _X,
+    "n": Int(3, MAX_ID, "robots in the estimate"),
+    "members": Ids(desc="ids of those robots"),
+}, {
+    "lat_in_ms": _MS,
+    "invalid": Int(),
+})
+
+GOAL = Kind("goal", "a group's desired abstract state, from the supervisor", {
+    "group": _GROUP,
+    "seq": _SEQ,
+    "t_ns": _T_NS,
+    "x": _X,
+    "gains": Vec(5, desc="diagonal of K, 1/s"),
+    "index": Int(0, MAX_ID, "index of the goal in the group's list"),
+    "final": Bool(desc="the last goal of the mission"),
+}, {
+    "invalid": Int(),
+})
+
+MEMBERS = Kind("members", "a group's members (empty: the group is retired)", {
+    "group": _GROUP,
+    "seq": _SEQ,
+    "t_ns": _T_NS,
+    "members": Ids(),
+})
+
+EVENT = Kind("event", "something that happened in the run", {
+    "t_ns": _T_NS,
+    "kind": Str(desc="start, stop, drop, freeze, kill-observer, restart-observer, kill-hub, "
+                     "restart-hub, split, split-rule, merge, stall, stall-end"),
+    "text": Str(maxlen=1000),
+}, {
+    "robot": _ID,
+    "robots": Int(0, MAX_ID, "robots alive at the start"),
+    "group": _GROUP,
+    "groups": Int(0, MAX_ID),
+    "rule": Str(("auction", "stochastic")),
+    "rounds": Int(),
+    "messages": Int(),
+    "time_s": Num(0.0, 1e9),
+    "out": Ids(desc="robots that left an auction (no answer in time)"),
+    "unfinished": Ids(desc="robots the auction could not place"),
+    "members": Ids(),
+    "probs": NumList(lim=1.0),
+    "new_groups": Ids(),
+})
+
+CONTROL = Kind("control", "a command to a process", {
+    "t_ns": _T_NS,
+    "command": Str(),
+})
+
+_BODY = Obj({"id": _ID, "x": Num(), "y": Num(), "t_ns": _T_NS},
+            desc="a silent body: P of its last state and that state's t_ns")
+
+BODIES = Kind("bodies", "silent bodies: robots whose token is gone, where they stopped", {
+    "t_ns": _T_NS,
+    "seq": _SEQ,
+    "bodies": ObjList(_BODY, MAX_BODIES),
+})
+
+BODIES_REQUEST = Kind("bodies_request", "the observer asks a robot for the bodies it holds", {
+    "t_ns": _T_NS,
+})
+
+BID_REQUEST = Kind("bid_request", "one round of a split auction (docs/wire.md)", {
+    "auction": Int(),
+    "round": Int(),
+    "group": _GROUP,
+    "members": Ids(),
+    "unassigned": Ids(),
+    "centres": NumList(desc="centre of each subgroup's first goal, flat [x0, y0, x1, y1...]"),
+    "slot_group": Ids(0, MAX_ID, desc="subgroup of each slot"),
+    "prices": NumList(),
+    "eps": Num(1e-12, MAX_ABS),
+})
+
+BID_REPLY = Kind("bid_reply", "a robot's answer to an auction round", {
+    "id": _ID,
+    "auction": Int(),
+    "round": Int(),
+    "slot": Int(-1, MAX_ID, "the slot bid for; -1: holding one"),
+    "bid": Num(),
+})
+
+_KINDS: tuple[Kind, ...] = (ROBOT_STATE, ABSTRACT, GOAL, MEMBERS, EVENT, CONTROL, BODIES,
+                            BODIES_REQUEST, BID_REQUEST, BID_REPLY)
+#: The kinds published (each has keys, :mod:`swarm.wire.keys`), and the query kinds.
+KINDS = ("robot_state", "abstract", "goal", "members", "event", "control", "bodies")
+
+#: What a receiver that reads only a few fields checks (a robot reads a neighbour's id,
+#: time, group, P and u; the abstract state without its member list).
+ROBOT_STATE_BRIEF = ROBOT_STATE.subset("robot_state_brief", "the fields a neighbour reads",
+                                       ("id", "t_ns", "group", "p", "u"))
+ABSTRACT_BRIEF = ABSTRACT.subset("abstract_brief", "the fields a robot reads",
+                                 ("group", "seq", "t_ns", "x", "n"))
+
+SPECS: dict[str, Kind] = {k.name: k for k in (*_KINDS, ROBOT_STATE_BRIEF, ABSTRACT_BRIEF)}
+
+#: The JSON Schema of each kind (MCAP schema records, docs/wire.md).
+JSON_SCHEMAS: dict[str, dict] = {k.name: k.json() for k in _KINDS}
+
+
+def _abstract_ranges(m: dict) -> None:
+    x = m["x"]
+    if not (x[3] >= x[4] >= 0.0):
+        raise WireError("x: needs s1 >= s2 >= 0")
+    if not -math.pi / 2 - 1e-9 <= x[2] <= math.pi / 2 + 1e-9:
+        raise WireError("x: theta must be in (-pi/2, pi/2]")
+
+
+def _abstract_members(m: dict) -> None:
+    _abstract_ranges(m)
+    if len(m["members"]) != m["n"]:
+        raise WireError("members: length must equal n")
+
+
+def _goal_ranges(m: dict) -> None:
+    x, g = m["x"], m["gains"]
+    if not (x[3] > 0.0 and x[4] > 0.0):
+        raise WireError("x: s1, s2 must be > 0")
+    if not all(v > 0 for v in g):
+        raise WireError("gains: must be > 0")
+
+
+def _bid_shapes(m: dict) -> None:
+    c, sg, pr = m["centres"], m["slot_group"], m["prices"]
+    if len(c) % 2 or not c:
+        raise WireError("centres: expected x, y pairs")
+    if len(sg) != len(pr) or any(g >= len(c) // 2 for g in sg):
+        raise WireError("slot_group, prices: one of each per slot, groups among the centres")
+
+
+#: Checks across fields, after the fields themselves.
+_CROSS = {"abstract": _abstract_members, "abstract_brief": _abstract_ranges,
+          "goal": _goal_ranges, "bid_request": _bid_shapes}
+
+
+def validate(m: Any, kind: str) -> dict:
+    """Check a decoded message map of ``kind``; returns it, or raises WireError.
+
+    The schema version, every field's type and range, and the checks across fields (the
+    abstract state's conventions, docs/math.md section 1; a goal's positive shape).
+    """
+    if m.__class__ is not dict:
+        raise WireError("payload is not a map")
+    v = m.get("schema")
+    if v.__class__ is not int or v != SCHEMA_VERSION:
+        raise WireError(f"schema version {v!r} is not {SCHEMA_VERSION}")
+    spec = SPECS.get(kind)
+    if spec is None:
+        raise WireError(f"unknown kind {kind!r}")
+    try:
+        spec.body.check(m)
+        cross = _CROSS.get(kind)
+        if cross is not None:
+            cross(m)
+    except WireError:
+        raise
+    except Exception as exc:  # never let a hostile payload escape as another error type
+        raise WireError(f"invalid ({exc.__class__.__name__})") from None
+    return m
+
+
+class DecodeCounter:
+    """Dropped messages, by kind, and the last reason."""
+
+    def __init__(self) -> None:
+        self.invalid: Counter[str] = Counter()
+        self.last_error: str = ""
+
+    def drop(self, kind: str, err: Exception) -> None:
+        self.invalid[kind] += 1
+        self.last_error = f"{kind}: {err}"
+
+    @property
+    def total(self) -> int:
+        return sum(self.invalid.values())
