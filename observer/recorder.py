@@ -20,6 +20,7 @@ import msgpack
 
 from swarm.log.mcaplog import McapRecorder
 from swarm.net.zenoh_bus import Bus, install_stop_handlers
+from swarm.wire import keys
 
 __all__ = ["run_recorder", "publish_time_of", "open_bus"]
 
@@ -107,7 +108,7 @@ def run_recorder(
     try:
         bus = open_bus(prefix, connect)
         try:
-            bus.subscribe_raw(f"{prefix}/**", on_sample)
+            bus.subscribe_raw(keys.everything(prefix), on_sample)
             rec = McapRecorder(path, metadata=metadata)
             try:
                 bus.declare_alive("recorder", 0)

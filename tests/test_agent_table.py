@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import numpy as np
+
 from swarm.nodes.robot import block_of, cell_of
 from swarm.nodes.table import NeighbourTable
 
 S = 1_000_000_000  # one second in ns
+
+
+def _snap(t: NeighbourTable, now_ns: int, stale_s: float):
+    """The table's snapshot with numpy arrays for its fields (the tick reads lists)."""
+    nb = t.snapshot(now_ns, stale_s)
+    return type(nb)(*(np.asarray(f) for f in (nb.ids, nb.positions, nb.velocities,
+                                                 nb.ages, nb.static)))
 
 
 def test_snapshot_holds_the_newest_state_of_each_other_robot():
@@ -16,7 +24,7 @@ def test_snapshot_holds_the_newest_state_of_each_other_robot():
     t.update(2, [3.0, 4.0], [0.0, 0.2], 1 * S)
     t.update(1, [1.5, 2.5], [0.2, 0.0], 2 * S)  # newer: replaces
     t.update(1, [7.0, 7.0], [0.0, 0.0], 1 * S + 1)  # older than what it holds: dropped
-    nb = t.snapshot(3 * S, stale_s=5.0)
+    nb = _snap(t, 3 * S, stale_s=5.0)
     order = np.argsort(nb.ids)
     assert nb.ids[order].tolist() == [1, 2]
     assert np.allclose(nb.positions[order], [[1.5, 2.5], [3.0, 4.0]])
@@ -31,13 +39,13 @@ def test_dead_and_silent_robots_are_static_bodies_until_they_speak_again():
     t.update(2, [1.0, 0.0], [0.0, 0.3], 10 * S)
     t.mark_dead(1)
     t.mark_dead(99)  # unknown: nothing happens
-    nb = t.snapshot(10 * S + S // 2, stale_s=1.0)
+    nb = _snap(t, 10 * S + S // 2, stale_s=1.0)
     static = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))
     assert static == {1: True, 2: False}
-    nb = t.snapshot(12 * S, stale_s=1.0)  # 2 s of silence: both static
+    nb = _snap(t, 12 * S, stale_s=1.0)  # 2 s of silence: both static
     assert nb.static.all()
     t.update(1, [0.1, 0.0], [0.3, 0.0], 12 * S)  # it is back
-    nb = t.snapshot(12 * S, stale_s=1.0)
+    nb = _snap(t, 12 * S, stale_s=1.0)
     static = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))
     assert static == {1: False, 2: True}
 
@@ -50,13 +58,13 @@ def test_a_body_the_observer_reports_is_static_unless_a_newer_state_is_held():
     t.set_body(2, 0.8, 0.0, 4 * S)  # older than the state held: that one stands
     t.update(3, [2.0, 0.0], [0.0, 0.3], 4 * S)
     t.set_body(3, 2.0, 0.0, 4 * S)  # its last state: now a body, with no velocity
-    nb = t.snapshot(5 * S, stale_s=10.0)
+    nb = _snap(t, 5 * S, stale_s=10.0)
     rows = {int(i): (p.tolist(), v.tolist(), bool(s))
             for i, p, v, s in zip(nb.ids, nb.positions, nb.velocities, nb.static, strict=True)}
     assert rows == {1: ([0.5, 0.5], [0.0, 0.0], True), 2: ([1.0, 0.0], [0.3, 0.0], False),
                     3: ([2.0, 0.0], [0.0, 0.0], True)}
     t.update(1, [0.6, 0.5], [0.1, 0.0], 6 * S)  # it speaks again: a robot, not a body
-    nb = t.snapshot(6 * S, stale_s=10.0)
+    nb = _snap(t, 6 * S, stale_s=10.0)
     assert dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True)) == \
         {1: False, 2: False, 3: True}
 
@@ -73,7 +81,7 @@ def test_bodies_and_robots_whose_token_went_outlive_a_move_to_other_cells():
     t.mark_alive(2)  # a body stays one until it speaks
     assert t.bodies() == [(2, 7.0, 0.0, S)]
     t.prune_outside(lambda p: p[0] < 1.0)  # moved far away: only live robots go
-    nb = t.snapshot(S, stale_s=10.0)
+    nb = _snap(t, S, stale_s=10.0)
     rows = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))
     assert rows == {1: True, 2: True}
     assert nb.velocities[nb.ids.tolist().index(2)].tolist() == [0.0, 0.0]
@@ -87,10 +95,10 @@ def test_remove_and_prune_forget_robots_outside_the_cells():
         t.update(rid, [x, 0.5], [0.0, 0.0], S)
     block = block_of(cell_of((0.2, 0.2), 1.0))
     t.prune_outside(lambda p: cell_of(p, 1.0) in block)
-    assert sorted(t.snapshot(S, 1.0).ids.tolist()) == [1, 2]
+    assert sorted(_snap(t, S, 1.0).ids.tolist()) == [1, 2]
     t.remove(2)
     t.remove(42)
-    assert t.snapshot(S, 1.0).ids.tolist() == [1]
+    assert _snap(t, S, 1.0).ids.tolist() == [1]
     assert t.n == 1
 
 

@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
+
 from swarm.core.drive import reference_point_of
 from swarm.core.tick import stop_tick
 from swarm.mission.scenario import initial_poses, load_scenario

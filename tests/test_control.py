@@ -362,6 +362,7 @@ def test_safety_rows_activation_radius():
     nb = Neighbours(np.arange(dists.size), pos, np.zeros_like(pos), np.zeros(dists.size),
                     np.zeros(dists.size, dtype=bool))
     normals, bounds, sel = safety_rows(q, nb, ROBOT, RECIPROCAL, DT)
+    normals, bounds = np.array(normals), np.array(bounds)
     assert list(sel) == [0, 1, 2, 3]  # closest first, nothing beyond the radius
     expected = (q - pos[sel]) / dists[sel, None]
     assert np.allclose(normals, expected)
@@ -376,7 +377,7 @@ def test_safety_rows_paper_mode_uses_the_neighbour_velocity():
     nb = _neighbour((0.55, 0.0), (-0.2, 0.1))
     normals, bounds, _ = safety_rows(q, nb, ROBOT, PAPER_MODE, DT)
     assert np.allclose(normals, [[-1.0, 0.0]])
-    assert bounds[0] == pytest.approx(normals[0] @ np.array([-0.2, 0.1]))
+    assert bounds[0] == pytest.approx(np.array(normals[0]) @ np.array([-0.2, 0.1]))
     _, bounds_r, _ = safety_rows(q, nb, ROBOT, RECIPROCAL, DT)
     assert bounds_r[0] == 0.0
 
@@ -408,12 +409,12 @@ def test_extrapolation_brings_a_far_neighbour_into_range():
     q = np.zeros(2)
     pos, vel = np.array([1.0, 0.0]), np.array([-0.3, 0.0])
     _, _, sel = safety_rows(q, _neighbour(pos, vel, age=0.0), ROBOT, RECIPROCAL, DT)
-    assert sel.size == 0
+    assert len(sel) == 0
     _, _, sel = safety_rows(q, _neighbour(pos, vel, age=1.0), ROBOT, RECIPROCAL, DT)
-    assert sel.size == 1
+    assert len(sel) == 1
     # driving away, the same age leaves it out of range
     _, _, sel = safety_rows(q, _neighbour(pos, -vel, age=1.0), ROBOT, RECIPROCAL, DT)
-    assert sel.size == 0
+    assert len(sel) == 0
 
 
 def test_stop_tick_is_a_zero_command():

@@ -15,9 +15,9 @@ import msgpack
 import numpy as np
 import pytest
 from helpers_proc import EXAMPLES, end_process, launch_summary, swarm_cmd, wait_until
-from swarm.mission.faults import FaultError, parse_fault_args
 
 from swarm.log.mcaplog import read_messages
+from swarm.mission.faults import FaultError, parse_fault_args
 from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
 from swarm.wire import BRIEF, SCHEMA_VERSION, encode, encode_brief
 

@@ -12,7 +12,13 @@ import math
 
 import numpy as np
 
-from swarm.core.abstraction import abstract_error, abstract_state, body_coordinates, in_guard_band
+from swarm.core.abstraction import (
+    abstract_error,
+    abstract_state,
+    body_coordinates,
+    in_guard_band,
+    wrap_angle,
+)
 
 __all__ = [
     "commanded_zeta",
@@ -43,9 +49,18 @@ def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.nd
         (5,) zeta = (xi1, xi2, xi3, sigma1, sigma2).  Inside the guard band near
         s1 = s2 the rotation component xi3 is zero (MATH.md section 1, item 3).
     """
-    w = (np.asarray(gains, dtype=float) @ abstract_error(x_des, x)).tolist()
-    c, s = math.cos(x[2]), math.sin(x[2])
-    xi3 = 0.0 if in_guard_band(float(x[3]), float(x[4])) else w[2]
+    # on floats (a robot's every tick): x~ = x_des - x, the angle wrapped mod pi and
+    # zeroed in the guard band (abstract_error), then w = K x~
+    xs = x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
+    xd = x_des.tolist() if isinstance(x_des, np.ndarray) else [float(v) for v in x_des]
+    guard = in_guard_band(xs[3], xs[4])
+    e = [xd[0] - xs[0], xd[1] - xs[1], 0.0 if guard else float(wrap_angle(xd[2] - xs[2])),
+         xd[3] - xs[3], xd[4] - xs[4]]
+    k = gains.tolist() if isinstance(gains, np.ndarray) else gains
+    w = [k[i][0] * e[0] + k[i][1] * e[1] + k[i][2] * e[2] + k[i][3] * e[3] + k[i][4] * e[4]
+         for i in range(5)]
+    c, s = math.cos(xs[2]), math.sin(xs[2])
+    xi3 = 0.0 if guard else w[2]
     return np.array([c * w[0] + s * w[1], -s * w[0] + c * w[1], xi3, w[3], w[4]])
 
 

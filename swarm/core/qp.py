@@ -15,8 +15,8 @@ the convergence weight, so the convergence row is relaxed first and the
 collision rows last.  A single slack is shared by all safety rows: relaxing
 them minimises the worst violation, and the problem keeps a fixed size.
 
-One dense PIQP solver per robot with a fixed row count; unused rows are padded
-as ``0 . z >= -1`` (DESIGN.md section 5: infinities warn on every update).
+A few dense PIQP solvers per robot, each with a fixed row count; unused rows are padded
+as ``0 . z >= -1`` (infinities warn on every update).
 """
 
 from __future__ import annotations
@@ -58,34 +58,20 @@ class QPReport:
     iterations: int
 
 
-class SafetyQP:
-    """A reusable PIQP dense solver for one robot.
+class _Dense:
+    """One PIQP dense solver with a fixed number of safety rows."""
 
-    Args:
-        max_rows: the fixed number of safety rows; callers pass the closest
-            neighbours first and rows beyond this are dropped.
-        w_convergence: linear penalty on the convergence slack.
-        w_safety: linear penalty on the safety slack (much larger).
-    """
-
-    def __init__(
-        self, max_rows: int = 16, w_convergence: float = 100.0, w_safety: float = 10000.0
-    ) -> None:
-        if max_rows < 1:
-            raise ValueError("max_rows must be >= 1")
-        self.max_rows = max_rows
-        m = 1 + max_rows + 2
-        self._P = np.asfortranarray(np.diag([2.0, 2.0, 1e-4, 1e-4]))
-        self._c = np.array([0.0, 0.0, w_convergence, w_safety])
-        self._G = np.zeros((m, 4), order="F")
-        self._G[0, 2] = 1.0
-        self._G[1 : 1 + max_rows, 3] = 0.0
-        self._hl = np.full(m, -1.0)
-        self._hu = np.full(m, _INF)
-        self._xl = np.array([-_INF, -_INF, 0.0, 0.0])
-        self._xu = np.full(4, _INF)
-        self._solver = piqp.DenseSolver()
-        st = self._solver.settings
+    def __init__(self, rows: int, w_convergence: float, w_safety: float) -> None:
+        self.rows = rows
+        m = 1 + rows + 2
+        self.P = np.asfortranarray(np.diag([2.0, 2.0, 1e-4, 1e-4]))
+        self.c = np.array([0.0, 0.0, w_convergence, w_safety])
+        self.G = np.zeros((m, 4), order="F")
+        self.G[0, 2] = 1.0
+        self.hl = np.full(m, -1.0)
+        self.hu = np.full(m, _INF)
+        self.solver = piqp.DenseSolver()
+        st = self.solver.settings
         st.verbose = False
         st.max_iter = 50
         st.eps_abs = 1e-10
@@ -96,25 +82,70 @@ class SafetyQP:
         st.check_duality_gap = True
         st.eps_duality_gap_abs = 1e-10
         st.eps_duality_gap_rel = 0.0
-        self._solver.setup(self._P, self._c, None, None, self._G, self._hl, self._hu,
-                           self._xl, self._xu)
-        self._n_rows = 0
-        self._sigma = 1.0
+        self.solver.setup(self.P, self.c, None, None, self.G, self.hl, self.hu,
+                          np.array([-_INF, -_INF, 0.0, 0.0]), np.full(4, _INF))
+        self.n_rows = 0
+        self.sigma = 1.0
 
-    def _run(self, G: np.ndarray, hl: np.ndarray, hu: np.ndarray, update_p: bool = True):
+    def run(self, update_p: bool):
         if update_p:
-            self._solver.update(P=self._P, c=self._c, G=G, h_l=hl, h_u=hu)
+            self.solver.update(P=self.P, c=self.c, G=self.G, h_l=self.hl, h_u=self.hu)
         else:
-            self._solver.update(c=self._c, G=G, h_l=hl, h_u=hu)
-        status = self._solver.solve()
-        return status, self._solver.result
+            self.solver.update(c=self.c, G=self.G, h_l=self.hl, h_u=self.hu)
+        status = self.solver.solve()
+        return status, self.solver.result
+
+
+def _buckets(max_rows: int) -> tuple[int, ...]:
+    """Row counts of the solvers: 2, 4, 8, ... below max_rows, and max_rows."""
+    out, b = [], 2
+    while b < max_rows:
+        out.append(b)
+        b *= 2
+    return tuple(out) + (max_rows,)
+
+
+class SafetyQP:
+    """A robot's reusable PIQP dense solvers.
+
+    The problem's size is fixed per solver (PIQP's dense ``update`` keeps its sizes):
+    one solver for each of a few row counts (2, 4, 8, ... up to ``max_rows``), set up on
+    first use, and each tick takes the smallest that holds its rows.  A solver with the
+    few rows a tick has costs a third less than one padded to ``max_rows``
+    (``bench/bench_tick.py``); the padding rows ``0 . z >= -1`` change no solution.
+
+    Args:
+        max_rows: at most this many safety rows; callers pass the closest neighbours
+            first and rows beyond this are dropped.
+        w_convergence: linear penalty on the convergence slack.
+        w_safety: linear penalty on the safety slack (much larger).
+    """
+
+    def __init__(
+        self, max_rows: int = 16, w_convergence: float = 100.0, w_safety: float = 10000.0
+    ) -> None:
+        if max_rows < 1:
+            raise ValueError("max_rows must be >= 1")
+        self.max_rows = max_rows
+        self.w = (w_convergence, w_safety)
+        self._sizes = _buckets(max_rows)
+        self._dense: dict[int, _Dense] = {}
+
+    def _for(self, m: int) -> _Dense:
+        for b in self._sizes:
+            if b >= m:
+                break
+        d = self._dense.get(b)
+        if d is None:
+            d = self._dense[b] = _Dense(b, *self.w)
+        return d
 
     def solve(
         self,
-        u_star: np.ndarray,
-        a: np.ndarray | None,
-        safety_normals: np.ndarray,
-        safety_bounds: np.ndarray,
+        u_star,
+        a,
+        safety_normals,
+        safety_bounds,
         box_rows: np.ndarray,
         box_half: np.ndarray,
     ) -> tuple[np.ndarray, QPReport]:
@@ -124,7 +155,8 @@ class SafetyQP:
             u_star: (2,) unconstrained optimum u* (inertial).
             a: (2,) inertial convergence row, or None when there is nothing to
                 converge to (|a| ~ 0); it is normalised here.
-            safety_normals: (M, 2) unit normals n_j = (q_i - q_j)/|q_i - q_j|.
+            safety_normals: (M, 2) unit normals n_j = (q_i - q_j)/|q_i - q_j| (an array,
+                or a sequence of pairs).
             safety_bounds: (M,) right-hand sides b_j of n_j . u >= b_j.
             box_rows: (2, 2) rows e and n of the speed set.
             box_half: (2,) half-widths (v_max, l omega_max).
@@ -132,77 +164,93 @@ class SafetyQP:
         Returns:
             (u (2,), report).  u is a copy; on fallback it is zero.
         """
-        m = safety_normals.shape[0] if safety_normals.ndim == 2 else -1
-        if safety_normals.shape != (m, 2) or safety_bounds.shape != (m,):
-            raise ValueError("safety rows must be (M, 2) with bounds (M,)")
+        m = len(safety_normals)
         # piqp's update() does not check sizes and solves a wrong problem on a bad shape
-        if len(u_star) != 2 or (a is not None and len(a) != 2) or \
+        try:
+            bad = len(safety_bounds) != m or any(len(r) != 2 for r in safety_normals) or \
+                any(hasattr(b, "__len__") for b in safety_bounds)
+        except TypeError:
+            bad = True
+        if bad or len(u_star) != 2 or (a is not None and len(a) != 2) or \
                 np.shape(box_rows) != (2, 2) or len(box_half) != 2:
-            raise ValueError("u_star and a must be (2,), box_rows (2, 2), box_half (2,)")
+            raise ValueError("safety rows must be (M, 2) with bounds (M,); u_star and a "
+                             "(2,), box_rows (2, 2), box_half (2,)")
         u0, u1 = float(u_star[0]), float(u_star[1])
         if m > self.max_rows:
             m = self.max_rows
-        G, hl, hu = self._G, self._hl, self._hu
+        d = self._for(m)
+        G, hl, hu, c = d.G, d.hl, d.hu, d.c
         # The objective is divided by sigma = max(1, |u*|) (same minimiser), so that the
         # multipliers of the rows stay O(1) however far the goal is and the exact-penalty
         # weights above them hold: a slack is then used only when the hard problem is
         # infeasible.
         sigma = max(1.0, math.hypot(u0, u1))
-        update_p = sigma != self._sigma
+        update_p = sigma != d.sigma
         if update_p:
-            self._sigma = sigma
-            self._P[0, 0] = self._P[1, 1] = 2.0 / sigma
-        self._c[0] = -2.0 * u0 / sigma
-        self._c[1] = -2.0 * u1 / sigma
+            d.sigma = sigma
+            d.P[0, 0] = d.P[1, 1] = 2.0 / sigma
+        c[0] = -2.0 * u0 / sigma
+        c[1] = -2.0 * u1 / sigma
         a0, a1 = (0.0, 0.0) if a is None else (float(a[0]), float(a[1]))
         na = math.hypot(a0, a1)
         if na > 1e-12:
-            G[0, 0] = a0 / na
-            G[0, 1] = a1 / na
+            ca, sa = a0 / na, a1 / na
+            G[0, 0] = ca
+            G[0, 1] = sa
             hl[0] = 0.0
         else:
+            ca = sa = 0.0
             G[0, 0] = G[0, 1] = 0.0
             hl[0] = -1.0
-        # safety rows 1..max_rows: real rows first, then padding 0 . z >= -1
-        G[1 : 1 + m, 0:2] = safety_normals[:m]
-        G[1 : 1 + m, 3] = 1.0
-        hl[1 : 1 + m] = safety_bounds[:m]
-        if self._n_rows > m:
-            G[1 + m : 1 + self._n_rows, :] = 0.0
-            hl[1 + m : 1 + self._n_rows] = -1.0
-        self._n_rows = m
-        r = 1 + self.max_rows
-        G[r : r + 2, 0:2] = box_rows
-        hl[r : r + 2] = -box_half
-        hu[r : r + 2] = box_half
-        status, res = self._run(G, hl, hu, update_p)
-        z = res.x.copy()  # result.x is a view that the next solve overwrites
-        if status == piqp.PIQP_SOLVED and (z[2] > _SLACK_TOL or z[3] > _SLACK_TOL):
+        # safety rows 1..rows: real rows first, then padding 0 . z >= -1
+        rows = [(float(safety_normals[j][0]), float(safety_normals[j][1]),
+                 float(safety_bounds[j])) for j in range(m)]
+        for j, (nx, ny, b) in enumerate(rows, 1):
+            G[j, 0] = nx
+            G[j, 1] = ny
+            G[j, 3] = 1.0
+            hl[j] = b
+        if d.n_rows > m:
+            G[1 + m: 1 + d.n_rows, :] = 0.0
+            hl[1 + m: 1 + d.n_rows] = -1.0
+        d.n_rows = m
+        r = 1 + d.rows
+        G[r: r + 2, 0:2] = box_rows
+        hl[r] = -box_half[0]
+        hl[r + 1] = -box_half[1]
+        hu[r] = box_half[0]
+        hu[r + 1] = box_half[1]
+        status, res = d.run(update_p)
+        z = res.x
+        z0, z1, z2, z3 = float(z[0]), float(z[1]), float(z[2]), float(z[3])
+        if status == piqp.PIQP_SOLVED and (z2 > _SLACK_TOL or z3 > _SLACK_TOL):
             # A slack was used: the hard problem is infeasible, or a row's multiplier
             # exceeded its exact-penalty weight (two rows meeting at a very small angle).
             # Solve once more with much larger weights before calling it infeasible.
-            self._c[2:] *= _RETRY_FACTOR
-            status, res = self._run(G, hl, hu)
-            self._c[2:] /= _RETRY_FACTOR
-            z = res.x.copy()
-        z0, z1, z2, z3 = float(z[0]), float(z[1]), float(z[2]), float(z[3])
+            # If that solve does not converge (the weights make it stiff), the first
+            # answer stands: it is optimal for the first weights, slack and all.
+            c[2:] *= _RETRY_FACTOR
+            status2, res2 = d.run(True)
+            c[2:] /= _RETRY_FACTOR
+            z = res2.x
+            if status2 == piqp.PIQP_SOLVED and all(math.isfinite(float(v)) for v in z):
+                status, res = status2, res2
+                z0, z1, z2, z3 = float(z[0]), float(z[1]), float(z[2]), float(z[3])
         if status != piqp.PIQP_SOLVED or not (math.isfinite(z0) and math.isfinite(z1)
                                               and math.isfinite(z2) and math.isfinite(z3)):
             return np.zeros(2), QPReport("fallback", False, False, False, 0, False,
                                          math.nan, math.nan, int(res.info.iter))
-        u = z[:2]
         s_c = max(z2, 0.0)
         s_s = max(z3, 0.0)
         conv_relaxed = s_c > _SLACK_TOL
         safe_relaxed = s_s > _SLACK_TOL
-        conv_active = na > 1e-12 and (G[0, 0] * z0 + G[0, 1] * z1 + s_c) <= _ACTIVE_TOL
-        if m:
-            resid = safety_normals[:m] @ u + s_s - safety_bounds[:m]
-            n_active = int(np.count_nonzero(resid <= _ACTIVE_TOL))
-        else:
-            n_active = 0
+        conv_active = na > 1e-12 and (ca * z0 + sa * z1 + s_c) <= _ACTIVE_TOL
+        n_active = 0
+        for nx, ny, b in rows:
+            if nx * z0 + ny * z1 + s_s - b <= _ACTIVE_TOL:
+                n_active += 1
         relaxed = conv_relaxed or safe_relaxed
-        return u, QPReport(
+        return np.array([z0, z1]), QPReport(
             "relaxed" if relaxed else "solved",
             not relaxed,
             bool(conv_active),

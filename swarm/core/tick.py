@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarm.core.control import commanded_zeta, convergence_matrix, nu_star_matrix
-from swarm.core.drive import drive_to_velocity, saturate, speed_set, velocity_to_drive
+from swarm.core.drive import saturate, speed_set, velocity_to_drive
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import QPReport, SafetyQP
 
@@ -34,6 +34,7 @@ class Neighbours:
     velocities: (M, 2) inertial velocities u as published; ages: (M,) seconds
     since each was sent; static: (M,) True for bodies that no longer move (a
     dead or frozen robot, kept as an obstacle at its last known position).
+    Arrays or lists (a robot's table hands lists: the tick reads them one by one).
     """
 
     ids: np.ndarray
@@ -72,20 +73,24 @@ class TickResult:
 
 
 def safety_rows(
-    q: np.ndarray,
+    q,
     neighbours: Neighbours,
     robot: RobotParams,
     control: ControlParams,
     dt: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Pairwise safety rows n_j . u >= b_j for neighbours in range (MATH.md section 6).
+) -> tuple[list[tuple[float, float]], list[float], list[int]]:
+    """Pairwise safety rows n_j . u >= b_j for neighbours in range (docs/math.md section 6).
 
-    The neighbour's position is extrapolated by its age (q_j + u_j * age, age
-    capped); a row is active within epsilon plus the distance the pair can close
-    in one tick (2 v_max dt, note (b)) plus what the neighbour may have moved
-    unseen (its top speed times its age).  In "reciprocal" mode b_j = 0 (note
-    (a)); in "paper" mode b_j = n_j . u_j.  Inside the required separation
-    2 rho (grown by the age margin) a recovery term k (D - d) pushes apart.
+    The neighbour's position is extrapolated by its age (q_j + u_j * age, age capped at
+    ``max_extrapolation_s``; static bodies are not extrapolated).  A row is active within
+    epsilon, plus the distance the pair can close in one tick (2 v_top dt, note (b)),
+    plus what the neighbour may have moved unseen (its top speed v_top times its age).
+    In "reciprocal" mode b_j = 0 (note (a)); in "paper" mode b_j = n_j . u_j.  Inside
+    the required separation 2 rho (grown by the age margin) a recovery term
+    k (2 rho + margin - d) pushes apart.
+
+    On floats, one pass over the neighbours: a robot holds a few of them (its cells), and
+    numpy's cost per call on such short arrays is most of the work.
 
     Args:
         q: (2,) own reference point.
@@ -94,35 +99,55 @@ def safety_rows(
         dt: own control period (s).
 
     Returns:
-        (normals (M', 2), bounds (M',), selected (M',) indices into
-        ``neighbours``) sorted by distance, closest first.
+        (normals [(nx, ny)], bounds [b], selected [indices into ``neighbours``]), sorted
+        by distance, closest first.
     """
-    if neighbours.ids.shape[0] == 0:
-        return _NO_ROWS
-    # effective extrapolation time: the capped age for moving robots, 0 for static bodies
-    w = np.minimum(np.maximum(neighbours.ages, 0.0), control.max_extrapolation_s)
-    w[neighbours.static] = 0.0
-    d = q - (neighbours.positions + neighbours.velocities * w[:, None])
-    dist = np.hypot(d[:, 0], d[:, 1])
+    ids = neighbours.ids
+    if len(ids) == 0:
+        return [], [], []
+    pos, vel, ages, static = (_seq(neighbours.positions), _seq(neighbours.velocities),
+                              _seq(neighbours.ages), _seq(neighbours.static))
+    qx, qy = float(q[0]), float(q[1])
+    cap = control.max_extrapolation_s
     top = robot.top_speed_mps
-    margin = top * w
-    sel = np.flatnonzero(dist <= margin + (robot.epsilon + 2.0 * top * dt))
-    if sel.size == 0:
-        return _NO_ROWS
-    if sel.size > 1:
-        sel = sel[np.argsort(dist[sel], kind="stable")]
-    dd = dist[sel]
-    normals = d[sel] / np.maximum(dd, 1e-9)[:, None]
-    normals[dd < 1e-9] = (1.0, 0.0)
-    bounds = control.recovery_gain * np.maximum(0.0, (2.0 * robot.rho) + margin[sel] - dd)
-    if control.safety == "paper":
-        vel = neighbours.velocities[sel]
-        vel[neighbours.static[sel]] = 0.0
-        bounds += vel[:, 0] * normals[:, 0] + vel[:, 1] * normals[:, 1]
+    reach = robot.epsilon + 2.0 * top * dt
+    hypot = math.hypot
+    found = []
+    for k in range(len(ids)):
+        if static[k]:
+            w = 0.0
+        else:
+            w = ages[k]
+            w = 0.0 if w < 0.0 else (cap if w > cap else w)
+        p, v = pos[k], vel[k]
+        dx = qx - (p[0] + v[0] * w)
+        dy = qy - (p[1] + v[1] * w)
+        d = hypot(dx, dy)
+        margin = top * w
+        if d <= margin + reach:
+            found.append((d, k, dx, dy, margin))
+    if not found:
+        return [], [], []
+    found.sort()
+    gain, two_rho = control.recovery_gain, 2.0 * robot.rho
+    paper = control.safety == "paper"
+    normals, bounds, sel = [], [], []
+    for d, k, dx, dy, margin in found:
+        nx, ny = (dx / d, dy / d) if d >= 1e-9 else (1.0, 0.0)
+        b = gain * max(0.0, two_rho + margin - d)
+        if paper and not static[k]:
+            b += vel[k][0] * nx + vel[k][1] * ny
+        normals.append((nx, ny))
+        bounds.append(b)
+        sel.append(k)
     return normals, bounds, sel
 
 
-_NO_ROWS = (np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.int64))
+def _seq(a):
+    """A numpy array as nested Python lists (floats and bools are cheaper one by one)."""
+    return a.tolist() if isinstance(a, np.ndarray) else a
+
+
 
 
 def obstacle_edges(polygons: list[np.ndarray] | tuple[np.ndarray, ...]) -> np.ndarray:
@@ -142,24 +167,25 @@ def segment_distances(q: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.
     return np.hypot(d[:, 0], d[:, 1]), d
 
 
-def wall_rows(q: np.ndarray, edges: np.ndarray, robot: RobotParams, control: ControlParams,
-              dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Safety rows for static walls (obstacle edges), MATH.md section 6 with u_j = 0.
+def wall_rows(q, edges: np.ndarray, robot: RobotParams, control: ControlParams,
+              dt: float) -> tuple[list[tuple[float, float]], list[float]]:
+    """Safety rows for static walls (obstacle edges), docs/math.md section 6 with u_j = 0.
 
     The robot's disc of radius rho about P must stay off the wall: a row
-    n . u >= k max(0, rho - d) for every edge within rho + eps_s + 2 v dt, n the unit
+    n . u >= k max(0, rho - d) for every edge within rho + eps_s + 2 v_top dt, n the unit
     vector from the closest point of the edge to P.
     """
     if edges.shape[0] == 0:
-        return _NO_ROWS[0], _NO_ROWS[1]
-    dist, d = segment_distances(q, edges)
+        return [], []
+    dist, d = segment_distances(np.asarray(q, dtype=float), edges)
     top = robot.top_speed_mps
     sel = np.flatnonzero(dist <= robot.rho + robot.safety_margin_m + 2.0 * top * dt)
     if sel.size == 0:
-        return _NO_ROWS[0], _NO_ROWS[1]
+        return [], []
     dd = dist[sel]
     normals = d[sel] / np.maximum(dd, 1e-9)[:, None]
-    return normals, control.recovery_gain * np.maximum(0.0, robot.rho - dd)
+    bounds = control.recovery_gain * np.maximum(0.0, robot.rho - dd)
+    return [tuple(r) for r in normals.tolist()], bounds.tolist()
 
 
 def control_tick(
@@ -211,21 +237,20 @@ def control_tick(
     abx, aby = b1 + b11 * px + b12 * py, b2 + b12 * px + b22 * py
     usx, usy = c * nsx - s * nsy, s * nsx + c * nsy  # to the inertial frame
     aix, aiy = c * abx - s * aby, s * abx + c * aby
-    q = np.array([qx, qy])
+    q = (qx, qy)
     normals, bounds, sel = safety_rows(q, neighbours, robot, control, dt)
-    n_rows = normals.shape[0]
+    n_rows = len(normals)
     if walls is not None and walls.shape[0]:
         wn, wb = wall_rows(q, walls, robot, control, dt)
-        if wn.shape[0]:  # walls first: they are never dropped for lack of rows
-            normals, bounds = np.vstack((wn, normals)), np.concatenate((wb, bounds))
+        if wn:  # walls first: they are never dropped for lack of rows
+            normals, bounds = wn + normals, wb + bounds
     box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, l_off)
     u_qp, report = qp.solve((usx, usy), (aix, aiy), normals, bounds, box_rows, box_half)
     v, omega = velocity_to_drive(u_qp, psi, l_off)
     v, omega = saturate(float(v), float(omega), robot.v_max_mps, robot.omega_max_radps)
-    u = drive_to_velocity(v, omega, psi, l_off)
-    ux, uy = float(u[0]), float(u[1])
+    ux, uy = cpsi * v - l_off * spsi * omega, spsi * v + l_off * cpsi * omega
     return TickResult(
-        v, omega, u, np.array([usx, usy]),
+        v, omega, np.array([ux, uy]), np.array([usx, usy]),
         np.array([c * ux + s * uy, -s * ux + c * uy]), np.array([nsx, nsy]), report, n_rows,
         _live_age(neighbours, sel),
         aix * ux + aiy * uy, bool(aix * usx + aiy * usy < 0.0),
@@ -233,13 +258,14 @@ def control_tick(
     )
 
 
-def _live_age(neighbours: Neighbours, sel: np.ndarray) -> float:
+def _live_age(neighbours: Neighbours, sel: list[int]) -> float:
     """Median age of the moving neighbours in range (-1 if none): static bodies have no age
     that matters."""
-    if sel.size == 0:
+    if not sel:
         return -1.0
-    ages = neighbours.ages[sel][~neighbours.static[sel]].tolist()
-    return float(statistics.median(ages)) if ages else -1.0
+    ages, static = neighbours.ages, neighbours.static
+    live = [float(ages[k]) for k in sel if not static[k]]
+    return float(statistics.median(live)) if live else -1.0
 
 
 _STOP_REPORT = QPReport("solved", True, False, False, 0, False, 0.0, 0.0, 0)

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 
-import numpy as np
-
 from swarm.core.tick import NO_NEIGHBOURS, Neighbours
 
 __all__ = ["NeighbourTable"]
@@ -100,12 +98,13 @@ class NeighbourTable:
                 if row[5] == self.BODY]
 
     def snapshot(self, now_ns: int, stale_s: float) -> Neighbours:
-        """The neighbours as arrays; a dead robot or one silent for ``stale_s`` is static."""
+        """The neighbours (as lists, what the tick reads one by one); a dead robot or one
+        silent for ``stale_s`` is static."""
         rows = self._rows
         if not rows:
             return NO_NEIGHBOURS
-        ids = np.fromiter(rows.keys(), np.int64, len(rows))
-        vals = np.array(list(rows.values()))
-        ages = (now_ns - vals[:, 4]) * 1e-9
-        static = (vals[:, 5] != 0) | (ages > stale_s)
-        return Neighbours(ids, vals[:, 0:2], vals[:, 2:4], ages, static)
+        stale_ns = stale_s * 1e9
+        vals = rows.values()
+        return Neighbours(list(rows), [(r[0], r[1]) for r in vals],
+                          [(r[2], r[3]) for r in vals], [(now_ns - r[4]) * 1e-9 for r in vals],
+                          [r[5] != 0 or now_ns - r[4] > stale_ns for r in vals])

@@ -31,6 +31,7 @@ import numpy as np
 
 from swarm.core.abstraction import abstract_state
 from swarm.core.control import lyapunov
+from swarm.core.drive import integrate_unicycle, reference_point
 from swarm.core.neighbors import candidate_pairs
 from swarm.core.tick import obstacle_edges
 from swarm.log.summary import SummaryBuilder
@@ -85,10 +86,26 @@ class _World:
         self.heap = [(r.next_step_ns(), r.cfg.rid) for r in self.robots]
         heapq.heapify(self.heap)
         self.robot_ticks = 0
+        # every body, as arrays (the nodes' own, copied after each step): the true
+        # positions at any time in a few numpy calls
+        n = len(self.robots)
+        self._pose = np.array([r.pose for r in self.robots], dtype=float).reshape(n, 3)
+        self._cmd = np.zeros((n, 2))
+        self._since = np.full(n, float(t0_ns))
+        self._offset = sc.robot.offset_m
+
+    def _keep(self, r: RobotNode) -> None:
+        i = r.cfg.rid
+        self._pose[i] = r.pose
+        self._cmd[i] = r.cmd
+        self._since[i] = r.last_ns if r.last_ns is not None else self.t0_ns
 
     def positions(self, t_ns: int) -> np.ndarray:
-        """(N, 2) true reference points of every robot at ``t_ns``."""
-        return np.array([r.position_at(t_ns) for r in self.robots])
+        """(N, 2) true reference points of every robot at ``t_ns`` (the exact arc of each
+        body's command since its last tick, docs/math.md section 8)."""
+        dt = (t_ns - self._since) * 1e-9
+        return reference_point(integrate_unicycle(self._pose, self._cmd[:, 0], self._cmd[:, 1],
+                                                  dt), self._offset)
 
     def run_node(self, node: Node, ep: Endpoint, t_ns: int) -> None:
         """Deliver, step and publish one node; a query is answered at once and the node
@@ -121,6 +138,7 @@ class _World:
             r, ep = self.robots[rid], self.robot_ep[rid]
             bus.deliver(ep, t_ns)
             outs.append((ep, r.step(t_ns, clock)))
+            self._keep(r)
             heapq.heappush(heap, (r.next_step_ns(), rid))
         for ep, puts in outs:
             bus.sync(ep)
@@ -153,6 +171,7 @@ class _World:
                 return
             self.stopped.add(f.target)
             r.pose, r.cmd, r.last_ns = r.pose_at(t_ns), (0.0, 0.0), t_ns  # the body stays
+            self._keep(r)
             ep = self.robot_ep[f.target]
             self.robot_ep[f.target] = None
             until = None if f.action == "drop" else t_ns + round(LEASE_S * 1e9)
@@ -165,14 +184,8 @@ class _World:
             self.observer_ep = self.bus.attach(self.observer, t_ns)
 
 
-def _pairwise_min(points: np.ndarray, pairs: np.ndarray | None):
+def _pairwise_min(points: np.ndarray, pairs: np.ndarray):
     """Smallest distance and the (K, 2) index pairs with their distances."""
-    if pairs is None:
-        d = points[:, None, :] - points[None, :, :]
-        dist = np.hypot(d[..., 0], d[..., 1])
-        iu = np.triu_indices(points.shape[0], 1)
-        dv = dist[iu]
-        return float(dv.min()), np.column_stack(iu), dv
     if pairs.shape[0] == 0:
         return math.inf, pairs, np.zeros(0)
     d = points[pairs[:, 0]] - points[pairs[:, 1]]
@@ -240,6 +253,7 @@ def run_twin(
     rebuild_ns = round(_REBUILD_S * 1e9)
     rebuild_next = t0_ns
     pairs: np.ndarray | None = None
+    every_pair = np.column_stack(np.triu_indices(n, 1))
     min_true = math.inf
     true_collisions: set[tuple[int, int]] = set()
     tr_t: list[float] = []
@@ -278,7 +292,7 @@ def run_twin(
             if big and t >= rebuild_next:
                 pairs = candidate_pairs(q, list_radius)
                 rebuild_next = t + rebuild_ns
-            m, pr, dv = _pairwise_min(q, pairs if big else None)
+            m, pr, dv = _pairwise_min(q, pairs if big else every_pair)
             min_true = min(min_true, m)
             if m < 2 * robot.rho:
                 for a, b in pr[dv < 2 * robot.rho]:
