@@ -80,7 +80,7 @@ def test_bodies_and_robots_whose_token_went_outlive_a_move_to_other_cells():
     t.mark_alive(3)  # its token is back: a live robot again
     t.mark_alive(2)  # a body stays one until it speaks
     assert t.bodies() == [(2, 7.0, 0.0, S)]
-    t.prune_outside(lambda p: p[0] < 1.0)  # moved far away: only live robots go
+    t.prune_outside(lambda p: p[0] < 1.0, S, S)  # moved far away: only live robots go
     nb = _snap(t, S, stale_s=10.0)
     rows = dict(zip(nb.ids.tolist(), nb.static.tolist(), strict=True))
     assert rows == {1: True, 2: True}
@@ -94,7 +94,7 @@ def test_remove_and_prune_forget_robots_outside_the_cells():
     for rid, x in ((1, 0.5), (2, 1.5), (3, 4.5)):
         t.update(rid, [x, 0.5], [0.0, 0.0], S)
     block = block_of(cell_of((0.2, 0.2), 1.0))
-    t.prune_outside(lambda p: cell_of(p, 1.0) in block)
+    t.prune_outside(lambda p: cell_of(p, 1.0) in block, S, S)
     assert sorted(_snap(t, S, 1.0).ids.tolist()) == [1, 2]
     t.remove(2)
     t.remove(42)
@@ -113,3 +113,24 @@ def test_a_block_of_cells_sees_one_cell_size_in_every_direction():
         p = rng.uniform(-5, 5, 2)
         q = p + rng.uniform(-1.0, 1.0, 2) * 0.999  # within one cell size on each axis
         assert cell_of(q, 1.0) in block_of(cell_of(p, 1.0))
+
+
+def test_a_silent_robot_is_kept_out_of_the_cells_until_it_lives_elsewhere():
+    """A robot that stopped speaking may be frozen where it stands (it will never say so
+    again): moving away does not forget it, until it has been silent a long while with
+    its token up (alive, then, in cells this robot does not hear)."""
+    t = NeighbourTable(own_id=0)
+    t.update(1, [5.0, 0.0], [0.2, 0.0], 1 * S)  # silent since 1 s
+    t.update(2, [6.0, 0.0], [0.2, 0.0], 3 * S)  # spoke just now
+    up = {1: True, 2: True}
+    far = lambda p: p[0] < 1.0  # noqa: E731 - both are out of the new cells
+    t.prune_outside(far, 3 * S, S // 2, up.get, 4 * S)
+    assert 1 in t and 2 not in t  # the fresh one left, the silent one stays
+    t.prune_outside(far, 4 * S, S // 2, up.get, 4 * S)
+    assert 1 in t  # 3 s of silence: could still be frozen
+    up[1] = False  # its token went: a body in the making, kept whatever its silence
+    t.prune_outside(far, 9 * S, S // 2, up.get, 4 * S)
+    assert 1 in t
+    up[1] = True
+    t.prune_outside(far, 9 * S, S // 2, up.get, 4 * S)
+    assert 1 not in t  # 8 s of silence with a token: alive, elsewhere

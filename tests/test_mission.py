@@ -401,7 +401,7 @@ class _Sink:
     def __init__(self) -> None:
         self.messages: list[tuple[str, dict]] = []
 
-    def __call__(self, key: str, msg: dict) -> None:
+    def __call__(self, key: str, msg: dict, recv_ns: int) -> None:
         self.messages.append((key, msg))
 
     def of(self, kind: str) -> list[tuple[int, dict]]:

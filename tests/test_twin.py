@@ -148,7 +148,7 @@ def test_sink_sees_every_published_message():
     seen: dict[str, int] = {}
     states: set[tuple[int, int]] = set()
 
-    def sink(key: str, msg: dict) -> None:
+    def sink(key: str, msg: dict, recv_ns: int) -> None:
         kind = kind_of_key(key)
         seen[kind] = seen.get(kind, 0) + 1
         if kind == "robot_state":

@@ -282,7 +282,7 @@ def test_every_message_the_twin_publishes_decodes():
     counts: dict[str, int] = {}
     states: set[tuple[int, int]] = set()
 
-    def sink(key: str, msg: dict) -> None:
+    def sink(key: str, msg: dict, recv_ns: int) -> None:
         kind = kind_of_key(key)
         assert kind is not None
         assert decode(encode(msg), kind, key) == msg

@@ -421,11 +421,11 @@ class McapRecorder:
                 self.messages += n
         return n
 
-    def write_message(self, key: str, msg: dict) -> None:
-        """Encode and store a message dict with log = publish time = ``msg["t_ns"]``
-        (the lockstep twin's sink)."""
+    def write_message(self, key: str, msg: dict, log_ns: int | None = None) -> None:
+        """Encode and store a message dict: publish time ``msg["t_ns"]``, log time
+        ``log_ns`` (when it arrived; default: the publish time).  The twin's sink."""
         t = int(msg["t_ns"])
-        self.write_raw(key, encode(msg), t, t)
+        self.write_raw(key, encode(msg), t if log_ns is None else int(log_ns), t)
 
     def flush(self, fsync: bool = False) -> None:
         """End the chunk in progress and push everything written so far to the file,

@@ -104,7 +104,7 @@ class MemoryBus:
         self.endpoints: list[Endpoint] = []
         self._tokens: dict[tuple[str, str], int] = {}  # (role, ident) -> holders
         self._token_drops: list[tuple[int, int, tuple[str, str]]] = []  # (t, n, token)
-        self._taps: list[Callable[[str, str, dict], None]] = []
+        self._taps: list[Callable[[str, str, dict, int], None]] = []
         self._tap_heap: list = []
 
     # -- nodes -------------------------------------------------------------------------
@@ -177,9 +177,9 @@ class MemoryBus:
         self._version += 1
 
     # -- messages ----------------------------------------------------------------------
-    def tap(self, callback: Callable[[str, str, dict], None]) -> None:
-        """``callback(kind, key, msg)`` for every message as it arrives (the recorder and
-        the summary of the twin: what a subscriber to every key would receive)."""
+    def tap(self, callback: Callable[[str, str, dict, int], None]) -> None:
+        """``callback(kind, key, msg, recv_ns)`` for every message as it arrives (the
+        recorder and the summary of the twin: what a subscriber to every key receives)."""
         self._taps.append(callback)
 
     def _route(self, key: str) -> list[tuple]:
@@ -229,9 +229,9 @@ class MemoryBus:
         """Hand the taps what has arrived by ``now_ns``."""
         heap, taps = self._tap_heap, self._taps
         while heap and heap[0][0] <= now_ns:
-            _, _, kind, key, msg = heapq.heappop(heap)
+            t, _, kind, key, msg = heapq.heappop(heap)
             for cb in taps:
-                cb(kind, key, msg)
+                cb(kind, key, msg, t)
 
     def next_delivery_ns(self) -> int | None:
         """The earliest time something waits to be delivered to a tap."""

@@ -61,6 +61,7 @@ class ObserverNode(Node):
         self._lat_in: list[float] = []
         self._next_bodies = start_ns
         self._asked_at: int | None = None
+        self._asks = 0
         self._asking = False
         self._qid = 0
         self._hub_since: int | None = None
@@ -160,9 +161,14 @@ class ObserverNode(Node):
                   for rid in ids if rid in self.states]
         missing = len(bodies) < len(ids)
         out: list[Put | Query] = []
-        if not self._asking and self.tracker.hub_up_for(now) >= 1.0 and (
-                self._asked_at is None or (
-                    missing and now_ns - self._asked_at >= ASK_EVERY_S * 1e9)):
+        # once the hub has been up for a second, and again once every token has had the
+        # grace to come back and the robots to be sure of their bodies
+        up = self.tracker.hub_up_for(now)
+        due = self._asked_at is None or (
+            missing and now_ns - self._asked_at >= ASK_EVERY_S * 1e9) or (
+            self._asks == 1 and up >= BODY_GRACE_S + 1.0)
+        if not self._asking and up >= 1.0 and due:
+            self._asks += 1
             self._asked_at = now_ns
             self._asking = True
             self._qid += 1

@@ -36,6 +36,12 @@ __all__ = ["RobotConfig", "RobotNode", "cell_of", "block_of", "GOAL_WATCHDOG_S"]
 #: goals five times a second, so this many seconds of silence mean it is gone.
 GOAL_WATCHDOG_S = 2.0
 _RENEW_BODIES_NS = 500_000_000  # how often rows whose token went are checked for bodies
+#: A robot silent this long is kept when this robot moves to other cells (it may be
+#: frozen there, and will never say so) ...
+KEEP_SILENT_S = 0.5
+#: ... until it has been silent this long with its token up: then it lives, elsewhere
+#: (a frozen robot loses its token when its lease of 2 s runs out).
+FORGET_SILENT_S = 4.0
 
 
 @dataclass
@@ -97,6 +103,7 @@ class RobotNode(Node):
         self.bodies_told: list[tuple[int, float, float, int]] = []  # the observer's list
         self.gone = GoneTracker()
         self._bodies_at = start_ns
+        self._last_seen_ns = start_ns  # the latest time this node was told
         self.own_p = reference_point_of(self.pose, cfg.robot.offset_m)
         self.last_tick: TickResult | None = None
         self._lat_abstract: list[float] = []
@@ -150,8 +157,13 @@ class RobotNode(Node):
         p = self.cfg.prefix
         self._set_subs(tuple(Subscription(keys.cell_states(p, cc), "robot_state_brief")
                              for cc in sorted(self._block)))
-        self.table.prune_outside(self._inside)
+        self._prune(self._last_seen_ns)
         self._apply_bodies()
+
+    def _prune(self, now_ns: int) -> None:
+        self.table.prune_outside(self._inside, now_ns, round(KEEP_SILENT_S * 1e9),
+                                 lambda rid: not self.gone.gone(rid),
+                                 round(FORGET_SILENT_S * 1e9))
 
     def _apply_bodies(self) -> None:
         """Keep the silent bodies in our cells as obstacles (on each list, and after each
@@ -219,7 +231,7 @@ class RobotNode(Node):
     def on_query(self, key: str, req: dict, now_ns: int) -> dict | None:
         if key.endswith("/bid"):
             return self.bid(req)
-        return bodies_msg(now_ns, 0, self.table.bodies())
+        return bodies_msg(now_ns, 0, self.table.bodies(gone_too=True))
 
     def bid(self, req: dict) -> dict | None:
         """One auction round (docs/architecture.md, "Splits"): bid for the best slot, or
@@ -269,8 +281,11 @@ class RobotNode(Node):
             dt_actual = (now_ns - self.last_ns) * 1e-9
             self.pose = unicycle_step(*self.pose, self.cmd[0], self.cmd[1], dt_actual)
         self.last_ns = now_ns
+        self._last_seen_ns = now_ns
         if now_ns >= self._bodies_at:  # robots whose token went long enough ago: bodies
             self.table.confirm_bodies(self.gone.bodies(now_ns * 1e-9))
+            if self._block:
+                self._prune(now_ns)
             self._bodies_at = now_ns + _RENEW_BODIES_NS
         ab = self.abstract.get(self.group)
         gl = self.goal.get(self.group)

@@ -56,12 +56,27 @@ class NeighbourTable:
         """Forget a robot (it left the cells this robot listens to)."""
         self._rows.pop(rid, None)
 
-    def prune_outside(self, inside: Callable[[tuple[float, float]], bool]) -> None:
-        """Forget every live robot whose last position fails ``inside(p)``; bodies and
-        robots whose token went are kept."""
-        for rid in [r for r, row in self._rows.items()
-                    if row[5] == self.LIVE and not inside(row[:2])]:
-            del self._rows[rid]
+    def prune_outside(self, inside: Callable[[tuple[float, float]], bool], now_ns: int,
+                      keep_silent_ns: int, token_up: Callable[[int], bool] | None = None,
+                      forget_silent_ns: int | None = None) -> None:
+        """Forget every live robot whose last position fails ``inside(p)`` (it is out of
+        the cells this robot hears), except one silent for ``keep_silent_ns``: it may be
+        frozen where it stands, and it will not speak again to say so.  Such a row goes
+        only once it has been silent for ``forget_silent_ns`` while its token is up
+        (``token_up``): a live robot then, publishing in cells we do not hear (a frozen
+        one loses its token with its lease).  Bodies and robots whose token went stay."""
+        rows = self._rows
+        drop = []
+        for rid, row in rows.items():
+            if row[5] != self.LIVE or inside(row[:2]):
+                continue
+            silent = now_ns - row[4]
+            if silent < keep_silent_ns or (
+                    forget_silent_ns is not None and silent >= forget_silent_ns and
+                    token_up is not None and token_up(rid)):
+                drop.append(rid)
+        for rid in drop:
+            del rows[rid]
 
     def set_body(self, rid: int, px: float, py: float, t_ns: int) -> None:
         """A body the observer reports: a static obstacle at its last position, unless
@@ -92,10 +107,11 @@ class NeighbourTable:
             if row is not None and row[5] != self.BODY:
                 self._rows[rid] = (row[0], row[1], 0.0, 0.0, row[4], self.BODY)
 
-    def bodies(self) -> list[tuple[int, float, float, int]]:
-        """``(id, x, y, t_ns)`` of the rows that are bodies (what the observer asks)."""
+    def bodies(self, gone_too: bool = False) -> list[tuple[int, float, float, int]]:
+        """``(id, x, y, t_ns)`` of the rows that are bodies, and with ``gone_too`` of the
+        rows whose token went (what the observer asks: it knows who holds a token)."""
         return [(rid, row[0], row[1], row[4]) for rid, row in sorted(self._rows.items())
-                if row[5] == self.BODY]
+                if row[5] == self.BODY or (gone_too and row[5] == self.GONE)]
 
     def snapshot(self, now_ns: int, stale_s: float) -> Neighbours:
         """The neighbours (as lists, what the tick reads one by one); a dead robot or one

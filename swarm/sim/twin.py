@@ -46,8 +46,8 @@ from swarm.wire import event_msg, keys
 
 __all__ = ["run_twin", "TwinResult", "Sink", "LEASE_S"]
 
-#: A message sink: (key expression, message dict); the recorder is one.
-Sink = Callable[[str, dict], None]
+#: A message sink: (key expression, message dict, receive time ns); the recorder is one.
+Sink = Callable[[str, dict, int], None]
 
 #: How long a frozen robot's token outlives it (the lease the agents announce).
 LEASE_S = 2.0
@@ -170,7 +170,9 @@ class _World:
             if f.target in self.stopped:
                 return
             self.stopped.add(f.target)
-            r.pose, r.cmd, r.last_ns = r.pose_at(t_ns), (0.0, 0.0), t_ns  # the body stays
+            # the body stays where its last state put it: a robot process's body moves only
+            # in its ticks, and a killed or stopped process ticks no more
+            r.cmd = (0.0, 0.0)
             self._keep(r)
             ep = self.robot_ep[f.target]
             self.robot_ep[f.target] = None
@@ -208,7 +210,8 @@ def run_twin(
 
     Args:
         sc: the scenario (with overrides applied).
-        sink: receives every message as it arrives (key, dict), e.g. a recorder.
+        sink: receives every message as it arrives (key, dict, receive time), e.g. a
+            recorder's ``write_message``.
         progress: called about every simulated second with (t_s, partial status).
         trace: keep per-tick traces (true abstract state, L, relaxations) in the result.
         stop_when_converged: stop once converged and held for ``hold_s``.
@@ -230,10 +233,10 @@ def run_twin(
     builder = SummaryBuilder(robot.rho, sc.tolerance, sc.hold_s, t0_ns, walls)
     feed = builder.feed
 
-    def tap(kind: str, key: str, msg: dict) -> None:
+    def tap(kind: str, key: str, msg: dict, recv_ns: int) -> None:
         feed(kind, msg)
         if sink is not None:
-            sink(key, msg)
+            sink(key, msg, recv_ns)
 
     world.bus.tap(tap)
     for text in plan.net_descriptions():  # announced like the launcher does

@@ -1,0 +1,68 @@
+"""One summary, whoever computes it: ``swarm analyze`` of a log agrees with the run that
+wrote it, for the twin on every example scenario and for the emulator with a split, a
+merge and faults (swarm/log/summary.py fed by the twin, the launcher and the analysis)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from helpers_proc import ROOT, end_process
+
+from swarm.log.analysis import analyze
+from swarm.log.mcaplog import McapRecorder, run_metadata
+from swarm.mission.faults import parse_fault_args
+from swarm.mission.scenario import EXAMPLES_DIR, load_scenario
+from swarm.net.zenoh_bus import free_port
+from swarm.sim.twin import run_twin
+
+EXAMPLES = sorted(p.stem for p in EXAMPLES_DIR.glob("*.toml"))
+SAME = ("robots", "converged", "collisions", "min_separation_m", "splits", "merges",
+        "groups", "faults", "dropped", "frozen", "drop_detected_s", "messages_lost",
+        "final_error", "qp")
+
+
+def _agree(ran: dict, logged: dict) -> None:
+    for k in SAME:
+        assert logged[k] == ran[k], (k, logged[k], ran[k])
+    if ran["converged"]:
+        assert abs(logged["time_to_converge_s"] - ran["time_to_converge_s"]) <= 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_analyze_of_a_twin_log_agrees_with_sim(tmp_path, name):
+    sc = load_scenario(name)
+    log = tmp_path / f"{name}.mcap"
+    faults = None
+    if name == "paper-20-robots":  # and a run with faults of every kind the twin has
+        faults = parse_fault_args(sc.robots, sc.seed, latency="20:10", loss="0.02",
+                                  drops=["random:2@4"], freezes=["3@5"],
+                                  kill_observer=["6:1"])
+    with McapRecorder(log, metadata=run_metadata(sc, ["test"], "sim")) as rec:
+        ran = run_twin(sc, sink=rec.write_message, faults=faults).summary
+    logged, _ = analyze(log)
+    _agree(ran, logged)
+
+
+@pytest.mark.slow
+def test_analyze_of_an_emulator_log_with_split_merge_and_faults_agrees_with_launch(tmp_path):
+    log, out = tmp_path / "run.mcap", tmp_path / "run.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swarm", "launch", "split-auction", "--headless", "--record",
+         str(log), "--json", str(out), "--port", str(free_port()), "--latency", "10:5",
+         "--drop", "5@3"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        proc.wait(300)
+    finally:
+        end_process(proc)
+    ran = json.loads(out.read_text())
+    assert ran["splits"] == 1 and ran["merges"] == 1 and ran["dropped"] == [5]
+    logged, _ = analyze(log)
+    # the launcher's own counters (its bus, its children) are not in the log
+    _agree(ran, logged)
+    assert logged["net_latency_ms"] == ran["net_latency_ms"]
+    assert logged["messages_invalid_by"]["agents"] == ran["messages_invalid_by"]["agents"]
