@@ -1,4 +1,4 @@
-"""Analysis time of a 10-minute, 20-robot log (DESIGN.md section 10: <= 10 s).
+"""Analysis time of a 10-minute, 20-robot log (README, "Benchmarks": <= 10 s).
 
 Makes the log once with the lockstep twin (paper-20-robots, not stopped at
 convergence, every message through McapRecorder.write_message) and caches it

@@ -1,4 +1,4 @@
-"""Benchmark of the split auction over Zenoh (DESIGN.md section 7).
+"""Benchmark of the split auction over Zenoh (docs/architecture.md, "Splits and merges").
 
 The supervisor's market auction (:func:`swarm.observer.supervisor.run_auction`) runs its
 rounds as one Zenoh ``get`` to every robot's bid queryable.  Here a hub subprocess

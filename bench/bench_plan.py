@@ -1,4 +1,4 @@
-"""Benchmark of the abstract-space planner (swarm.mission.planning; MATH.md section 9).
+"""Benchmark of the abstract-space planner (swarm.mission.planning; docs/math.md section 9).
 
 Two scenarios, each on a lattice of about 260k nodes (about 30 x 30 centroids,
 8 angles, 6 x 6 shapes):

@@ -1,4 +1,4 @@
-"""Recorder throughput (DESIGN.md section 10: >= 50,000 messages/s without loss).
+"""Recorder throughput (README, "Benchmarks": >= 50,000 messages/s without loss).
 
 1. In process: McapRecorder.write_raw in a loop on robot-state-sized payloads (and
    with the recorder's per-message work: reading t_ns), then the file read back.

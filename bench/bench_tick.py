@@ -1,4 +1,4 @@
-"""Benchmark of one control tick (DESIGN.md section 10): prints figures, asserts nothing.
+"""Benchmark of one control tick (README, "Benchmarks"): prints figures, asserts nothing.
 
     python bench/bench_tick.py [--ticks 5000] [--seed 0] [--rounds 3]
 
@@ -16,7 +16,7 @@ problems so that no pass pays for another's instrumentation:
 Figures are medians and 99th percentiles in microseconds; "tick/piqp" is the ratio of
 the medians.  Each measurement is repeated ``--rounds`` times and the round with the
 lowest median is shown (best of N: other processes on a shared machine only add time).
-Targets (DESIGN.md section 10): tick with 10 neighbours, median <= 60 us
+Targets (README, "Benchmarks"): tick with 10 neighbours, median <= 60 us
 and p99 <= 150 us.
 """
 

@@ -1,4 +1,4 @@
-"""Throughput of the lockstep twin (DESIGN.md section 10): prints figures, asserts nothing.
+"""Throughput of the lockstep twin (README, "Benchmarks"): prints figures, asserts nothing.
 
     python bench/bench_twin.py
 

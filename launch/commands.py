@@ -224,7 +224,7 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.set_defaults(func=cmd_launch)
 
     p = sub.add_parser("plan", help="plan the ensemble's motion through obstacles",
-                       description="Minimum-energy path in the abstract space (MATH.md "
+                       description="Minimum-energy path in the abstract space (docs/math.md "
                                    "section 9) for a scenario with a [plan] table.")
     p.add_argument("scenario", help="scenario TOML file or example name")
     p.add_argument("--r0", type=positive_float, help="radius of zero energy (overrides)")

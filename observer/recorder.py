@@ -1,4 +1,4 @@
-"""The recorder process: every message under the prefix to an MCAP file (DESIGN.md
+"""The recorder process: every message under the prefix to an MCAP file (docs/architecture.md
 sections 2 and 8).
 
 The Zenoh callback only appends (key, bytes, receive time) to a deque, so it

@@ -1,5 +1,5 @@
 """Shared helpers for the tests of the pure core: reference computations that do not
-use the code under test (MATH.md's advice: compare closed forms with generic numerics)."""
+use the code under test (docs/math.md's advice: compare closed forms with generic numerics)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def fd_jacobian_of(q: np.ndarray, h: float = 1e-6) -> np.ndarray:
 
 def spread_configuration_of(rng: np.random.Generator, n: int, half: float = 2.0) -> np.ndarray:
     """(n, 2) uniform points, redrawn until the shape is well away from the singular sets
-    (s1 = s2 makes theta ill-conditioned, s2 = 0 makes phi lose rank; MATH.md section 1)."""
+    (s1 = s2 makes theta ill-conditioned, s2 = 0 makes phi lose rank; docs/math.md section 1)."""
     while True:
         q = rng.uniform(-half, half, (n, 2))
         x = abstract_state(q)

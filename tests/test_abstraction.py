@@ -1,4 +1,4 @@
-"""The abstraction map and its Jacobians (MATH.md sections 1, 2 and 4)."""
+"""The abstraction map and its Jacobians (docs/math.md sections 1, 2 and 4)."""
 
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ def _row_close(a: np.ndarray, b: np.ndarray, rtol: float) -> None:
 @pytest.mark.parametrize("theta", [-1.2, -0.3, 0.0, 0.7, 1.5])
 def test_abstract_state_of_a_constructed_ellipse(theta, rot):
     # Four robots at (+-a, 0), (0, +-b) in B: sum x y = 0, so B is the principal frame and
-    # s1 = kappa 2 a^2, s2 = kappa 2 b^2 with kappa = 1/3 (MATH.md section 1).
+    # s1 = kappa 2 a^2, s2 = kappa 2 b^2 with kappa = 1/3 (docs/math.md section 1).
     a, b = 1.2, 0.5
     mu = np.array([0.4, -2.0])
     p = np.array([[a, 0.0], [-a, 0.0], [0.0, b], [0.0, -b]])
@@ -65,7 +65,7 @@ def test_abstract_state_of_a_constructed_ellipse(theta, rot):
 
 
 def test_ring_has_the_documented_variance(rot):
-    # MATH.md section 1: a ring of N robots of radius r has s = N r^2 / (2 (N - 1)).
+    # docs/math.md section 1: a ring of N robots of radius r has s = N r^2 / (2 (N - 1)).
     n, r = 12, 1.7
     ang = 2 * np.pi * np.arange(n) / n
     q = r * np.column_stack((np.cos(ang), np.sin(ang)))
@@ -105,7 +105,7 @@ def test_inertial_jacobian_matches_finite_differences(n, seed, fd_jacobian,
 @pytest.mark.parametrize("seed", SEEDS)
 def test_body_jacobian_is_the_moving_frame_version(n, seed, fd_jacobian, spread_configuration,
                                                    rot):
-    # MATH.md section 2: J_inertial = Gamma J_body blockdiag(R^T, ..., R^T).
+    # docs/math.md section 2: J_inertial = Gamma J_body blockdiag(R^T, ..., R^T).
     q = spread_configuration(np.random.default_rng(100 + seed), n)
     x = abstract_state(q)
     r = rot(x[2])
@@ -156,7 +156,7 @@ def test_abstract_state_ignores_robot_order(n, seed):
 @pytest.mark.parametrize("n", SIZES)
 @pytest.mark.parametrize("seed", SEEDS)
 def test_abstract_state_is_equivariant_under_rigid_motions(n, seed, spread_configuration, rot):
-    # phi(R0 q + t0) = (R0 mu + t0, theta + a0, s1, s2)  (MATH.md section 1)
+    # phi(R0 q + t0) = (R0 mu + t0, theta + a0, s1, s2)  (docs/math.md section 1)
     rng = np.random.default_rng(400 + seed)
     q = spread_configuration(rng, n)
     a0 = rng.uniform(-np.pi, np.pi)
@@ -260,7 +260,7 @@ def test_wrap_angle_on_arrays():
 
 @pytest.mark.parametrize("theta", [-1.4, -0.2, 0.0, 0.9, 1.5])
 def test_abstract_error_wraps_the_angle(theta):
-    # A goal at theta_des = 0.5 + pi is the same ellipse as 0.5 (MATH.md section 1, item 2).
+    # A goal at theta_des = 0.5 + pi is the same ellipse as 0.5 (docs/math.md section 1, item 2).
     x = np.array([0.1, -0.2, theta, 1.0, 0.4])
     g = np.array([3.0, 3.0, 0.5, 1.5, 1.0])
     g_pi = g.copy()

@@ -1,5 +1,5 @@
 """The minimum-energy law, the per-robot convergence row and the control tick
-(MATH.md sections 3, 5, 6 and 7; DESIGN.md section 5).
+(docs/math.md sections 3, 5, 6 and 7; docs/math.md section 6).
 
 The control tick (swarm/tick.py) is tested here too, at the end of the file.
 """
@@ -85,14 +85,14 @@ def test_min_energy_realises_the_command_and_avoids_the_null_space(seed, n,
     xdot = k @ abstract_error(goal, x)
     assert np.allclose(jac @ u, xdot, rtol=1e-10, atol=1e-12 * np.abs(xdot).max())
     kernel = null_space(jac)
-    assert kernel.shape[1] == 2 * n - 5  # MATH.md section 5: null(J) has dimension 2N - 5
+    assert kernel.shape[1] == 2 * n - 5  # docs/math.md section 5: null(J) has dimension 2N - 5
     assert np.abs(kernel.T @ u).max() <= 1e-10 * np.abs(u).max()
 
 
 @pytest.mark.parametrize("n", SIZES)
 @pytest.mark.parametrize("seed", SEEDS)
 def test_kinetic_energy_of_nu_star(seed, n, spread_configuration):
-    # 1/2 sum |nu_i*|^2 = 1/2 zeta^T D^-1 zeta (MATH.md section 3)
+    # 1/2 sum |nu_i*|^2 = 1/2 zeta^T D^-1 zeta (docs/math.md section 3)
     _, q, x, goal, k = _setup(seed, n, spread_configuration)
     zeta = commanded_zeta(x, goal, k)
     nu = min_energy_velocity_body(body_coordinates(q, x), x, zeta)
@@ -116,7 +116,7 @@ def test_commanded_zeta_is_gamma_transpose_k_error(rot):
 @pytest.mark.parametrize("n", SIZES)
 @pytest.mark.parametrize("seed", SEEDS)
 def test_per_robot_split_identity(seed, n, kind, fd_jacobian, spread_configuration, rot):
-    # For any nu: sum_i a_i . nu_i = x~^T K xdot, xdot = J u, u_i = R(theta) nu_i (MATH.md 5)
+    # For any nu: sum_i a_i . nu_i = x~^T K xdot, xdot = J u, u_i = R(theta) nu_i (docs/math.md 5)
     rng, q, x, goal, k = _setup(seed, n, spread_configuration, kind)
     zeta = commanded_zeta(x, goal, k)
     a = convergence_rows(body_coordinates(q, x), x, zeta, n)
@@ -153,7 +153,7 @@ def test_lyapunov_is_half_error_k_error():
     assert lyapunov(PAPER_GOAL, PAPER_GOAL, PAPER_K) == 0.0
 
 
-# --- closed-form reference trajectory (MATH.md section 7) -----------------------------------
+# --- closed-form reference trajectory (docs/math.md section 7) -----------------------------------
 
 def test_unconstrained_law_decays_exponentially():
     rng = np.random.default_rng(2024)
@@ -161,7 +161,7 @@ def test_unconstrained_law_decays_exponentially():
     k = PAPER_K
     dt, steps = 1e-3, 4000
     e0 = abstract_error(PAPER_GOAL, abstract_state(q))
-    # MATH.md section 7 gives x~(0) for this draw
+    # docs/math.md section 7 gives x~(0) for this draw
     assert np.allclose(e0, [3.006, 3.256, 0.867, 0.557, 0.361], atol=1e-3)
     rates = np.diag(k)
     worst = 0.0
@@ -175,11 +175,11 @@ def test_unconstrained_law_decays_exponentially():
         cur_l = lyapunov(x, PAPER_GOAL, k)
         assert cur_l < last_l
         last_l = cur_l
-    # Euler's own error is about k^2 dt / 2 in the rate, i.e. <= 2.7e-4 |x~_k(0)| (MATH.md 7)
+    # Euler's own error is about k^2 dt / 2 in the rate, i.e. <= 2.7e-4 |x~_k(0)| (docs/math.md 7)
     assert worst <= 5e-4
 
 
-# --- Proposition 1 is false (MATH.md section 5) -------------------------------------------
+# --- Proposition 1 is false (docs/math.md section 5) -------------------------------------------
 
 @pytest.mark.parametrize("n", SIZES)
 def test_proposition_1_counterexample(n, spread_configuration, rot):
@@ -352,7 +352,7 @@ def test_tick_backs_away_inside_the_footprint(spread_configuration):
 
 
 def test_safety_rows_activation_radius():
-    reach = ROBOT.epsilon + 2 * ROBOT.top_speed_mps * DT  # MATH.md section 6, note (b)
+    reach = ROBOT.epsilon + 2 * ROBOT.top_speed_mps * DT  # docs/math.md section 6, note (b)
     assert ROBOT.top_speed_mps >= ROBOT.v_max_mps
     q = np.array([1.0, -2.0])
     dists = np.array([0.3, ROBOT.epsilon, ROBOT.epsilon + 2 * ROBOT.v_max_mps * DT,

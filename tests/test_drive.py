@@ -1,4 +1,4 @@
-"""Differential drive through the off-axle point P (MATH.md section 8)."""
+"""Differential drive through the off-axle point P (docs/math.md section 8)."""
 
 from __future__ import annotations
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -150,8 +151,21 @@ def regular_install(tmp_path_factory):
     for name in ("agents", "observer"):
         (dummy / name).mkdir()
         (dummy / name / "__init__.py").write_text("raise ImportError('not ours')\n")
+    # from a copy of the tracked files: a build writes build/ into the tree it builds
+    src = base / "src"
+    try:
+        files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                               check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):  # not a git checkout: the source tree
+        skip = {".git", ".venv", "build", "runs", ".pytest_cache"}
+        files = [str(f.relative_to(ROOT)) for f in ROOT.rglob("*")
+                 if f.is_file() and not skip & set(f.relative_to(ROOT).parts)]
+    for f in files:
+        if (ROOT / f).is_file():
+            (src / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / f, src / f)
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target",
-                    str(target), str(ROOT)], check=True, capture_output=True, timeout=600)
+                    str(target), str(src)], check=True, capture_output=True, timeout=600)
     env = dict(os.environ, PYTHONPATH=f"{dummy}{os.pathsep}{target}")
     return base, target, env
 

@@ -1,6 +1,5 @@
 """The mission features in process: goal sequencing, split and merge logic, the scenario
-tables that describe them, and twin runs through walls, gaps and merges (DESIGN.md
-section 7; swarm/mission.py, swarm/scenario.py, swarm/twin.py, ``swarm plan``)."""
+tables that describe them, and twin runs through walls, gaps and merges (docs/architecture.md, "Splits and merges"; swarm/mission.py, swarm/scenario.py, swarm/twin.py, ``swarm plan``)."""
 
 from __future__ import annotations
 

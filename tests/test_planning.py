@@ -1,6 +1,6 @@
 """Tests of swarm.mission.planning: energy metric, admissibility and the lattice planner.
 
-MATH.md section 9 (metric, potential, edge cost), DESIGN.md section 7 (planning).
+docs/math.md section 9 (metric, potential, edge cost), docs/architecture.md, "Splits and merges" (planning).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def test_kinetic_energy_known_numbers() -> None:
 def test_kinetic_energy_of_rigid_motion_is_robots_kinetic_energy(seed: int) -> None:
     # For a rigid translation v plus rotation omega about the centroid, the robots'
     # kinetic energy 1/2 sum |u_i|^2 (unit masses) equals T with m = N and
-    # I11 + I22 = (N-1)(s1 + s2) (MATH.md section 9).
+    # I11 + I22 = (N-1)(s1 + s2) (docs/math.md section 9).
     rng = np.random.default_rng(seed)
     n = int(rng.integers(3, 20))
     q = rng.normal(size=(n, 2)) * rng.uniform(0.5, 3.0, size=2)

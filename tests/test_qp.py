@@ -1,4 +1,4 @@
-"""The per-robot safety QP (paper eq. (15), MATH.md sections 5, 6, 8; DESIGN.md section 5).
+"""The per-robot safety QP (paper eq. (15), docs/math.md sections 5, 6, 8; docs/math.md section 6).
 
 The reference is the exact optimum of the 2-variable QP found by brute force: a convex
 QP in the plane has its optimum at u* itself, at the projection of u* onto one
@@ -304,7 +304,7 @@ def test_max_rows_must_be_positive():
         SafetyQP(max_rows=0)
 
 
-# DESIGN.md section 5: piqp's update() with a wrongly sized array does not raise and
+# docs/math.md section 6: piqp's update() with a wrongly sized array does not raise and
 # yields a wrong answer, so SafetyQP must check shapes.  Only the safety rows are checked;
 # these are silently broadcast or truncated.
 @pytest.mark.parametrize("which", ["box_rows", "box_half", "u_star", "a"])

@@ -79,7 +79,7 @@ def _one_rate(path, seed: int):
 def test_lyapunov_does_not_increase_between_ticks(path, seed):
     # With one rate, aligned phases and the true abstract state, every robot ticks at once
     # and, on ticks whose convergence rows all held, dL/dt = -sum_i a_i . u_i <= 0 right
-    # after the tick (MATH.md section 5).  Over the tick period h each robot drives a
+    # after the tick (docs/math.md section 5).  Over the tick period h each robot drives a
     # constant (v, omega), so L can only rise through second-order terms: with L quadratic,
     # L(k+1) - L(k) = -x~^T K dx + 1/2 dx^T K dx, whose second part is at most
     # 1/2 lambda_max(K) |dx|^2 with |dx| about top_speed * h (the centroid moves at most

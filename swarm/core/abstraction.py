@@ -2,8 +2,8 @@
 
 The ensemble of N robots at reference points ``q`` (N, 2) is summarised by the
 abstract state ``x = (mu1, mu2, theta, s1, s2)``: the centroid, the orientation
-of the principal axes and the two sample variances along them (MATH.md section
-1).  Conventions, fixed here once for the whole project (MATH.md section 1,
+of the principal axes and the two sample variances along them (docs/math.md section
+1).  Conventions, fixed here once for the whole project (docs/math.md section 1,
 "Recommended convention"):
 
 * principal axes, ``s1 >= s2``, ``theta`` in (-pi/2, pi/2];
@@ -35,12 +35,12 @@ __all__ = [
     "error_within",
 ]
 
-#: Relative guard band near s1 = s2 (MATH.md section 1, item 3).
+#: Relative guard band near s1 = s2 (docs/math.md section 1, item 3).
 GUARD_ETA = 5e-3
 
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
-    """Wrap an angle difference mod pi into [-pi/2, pi/2) (MATH.md section 0).
+    """Wrap an angle difference mod pi into [-pi/2, pi/2) (docs/math.md section 0).
 
     The ellipse is symmetric under theta -> theta + pi, so angle errors are only
     defined mod pi.  Works elementwise on arrays.
@@ -51,7 +51,7 @@ def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
 
 
 def rot(a: float) -> np.ndarray:
-    """Rotation matrix R(a), shape (2, 2) (MATH.md section 0)."""
+    """Rotation matrix R(a), shape (2, 2) (docs/math.md section 0)."""
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s], [s, c]])
 
@@ -63,7 +63,7 @@ def _theta_to_principal(theta: float) -> float:
 
 
 def abstract_state(q: np.ndarray) -> np.ndarray:
-    """Abstract state phi(q) (MATH.md section 1).
+    """Abstract state phi(q) (docs/math.md section 1).
 
     Args:
         q: (N, 2) positions of the reference points, N >= 3.
@@ -97,7 +97,7 @@ def normalize_goal(x: np.ndarray) -> np.ndarray:
     """Normalise a desired abstract state to the principal convention.
 
     If s1 < s2, swap them and turn theta by pi/2; theta is then reduced into
-    (-pi/2, pi/2] (MATH.md section 1, item 1).
+    (-pi/2, pi/2] (docs/math.md section 1, item 1).
 
     Args:
         x: (5,) abstract state.
@@ -118,16 +118,16 @@ def normalize_goal(x: np.ndarray) -> np.ndarray:
 def in_guard_band(s1: float, s2: float, eta: float = GUARD_ETA) -> bool:
     """True when the shape is so close to isotropic that theta is unobservable.
 
-    MATH.md section 1, item 3: (s1 - s2) < eta (s1 + s2).
+    docs/math.md section 1, item 3: (s1 - s2) < eta (s1 + s2).
     """
     return (s1 - s2) < eta * (s1 + s2)
 
 
 def abstract_error(x_des: np.ndarray, x: np.ndarray, eta: float = GUARD_ETA) -> np.ndarray:
-    """Error x~ = x_des - x with the angle wrapped mod pi (MATH.md section 5).
+    """Error x~ = x_des - x with the angle wrapped mod pi (docs/math.md section 5).
 
     Inside the guard band near s1 = s2 the angle error is set to 0, which removes
-    the ill-conditioned theta term from the convergence row (MATH.md section 1).
+    the ill-conditioned theta term from the convergence row (docs/math.md section 1).
 
     Args:
         x_des: (5,) desired abstract state (normalised).
@@ -144,7 +144,7 @@ def abstract_error(x_des: np.ndarray, x: np.ndarray, eta: float = GUARD_ETA) -> 
 
 
 def body_coordinates(q: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Body coordinates p_i = R(theta)^T (q_i - mu) (MATH.md section 0).
+    """Body coordinates p_i = R(theta)^T (q_i - mu) (docs/math.md section 0).
 
     Args:
         q: (N, 2) inertial positions.
@@ -160,7 +160,7 @@ def body_coordinates(q: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def jacobian(q: np.ndarray, frame: str = "inertial") -> np.ndarray:
-    """Jacobian of the abstraction map (MATH.md section 2).
+    """Jacobian of the abstraction map (docs/math.md section 2).
 
     Args:
         q: (N, 2) positions, N >= 3, not collinear, s1 != s2.
@@ -204,7 +204,7 @@ def jacobian(q: np.ndarray, frame: str = "inertial") -> np.ndarray:
 
 
 def frame_map(theta: float) -> np.ndarray:
-    """Gamma = blockdiag(R(theta), 1, 1, 1), shape (5, 5) (MATH.md section 4).
+    """Gamma = blockdiag(R(theta), 1, 1, 1), shape (5, 5) (docs/math.md section 4).
 
     xdot = Gamma zeta.  Gamma is orthogonal, so zeta = Gamma^T xdot.
     """
@@ -214,7 +214,7 @@ def frame_map(theta: float) -> np.ndarray:
 
 
 def jjt_diagonal(s1: float, s2: float, n: int) -> np.ndarray:
-    """Diagonal of D = J J^T, shape (5,) (MATH.md section 2).
+    """Diagonal of D = J J^T, shape (5,) (docs/math.md section 2).
 
     D = diag(1/N, 1/N, kappa (s1+s2)/(s1-s2)^2, 4 kappa s1, 4 kappa s2).
     """

@@ -1,6 +1,6 @@
 """Minimum-energy abstract-state control and the per-robot constraint rows.
 
-Implements MATH.md sections 3 (minimum-energy law), 5 (feedback and the
+Implements docs/math.md sections 3 (minimum-energy law), 5 (feedback and the
 per-robot convergence row a_i) and 6 (pairwise safety rows).  All functions are
 pure and vectorised over robots; the same functions serve the agent processes
 (one robot, arrays of length 1) and the lockstep twin.
@@ -32,13 +32,13 @@ __all__ = [
 ]
 
 #: Floor on the shape variables, so that a (nearly) collinear ensemble gives a
-#: large but finite velocity instead of a division by zero (MATH.md section 1,
+#: large but finite velocity instead of a division by zero (docs/math.md section 1,
 #: singularities: nu* contains 1/s2).
 S_FLOOR = 1e-6
 
 
 def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """Commanded body-frame abstract velocity zeta = Gamma^T K x~ (MATH.md (11), section 5).
+    """Commanded body-frame abstract velocity zeta = Gamma^T K x~ (docs/math.md (11), section 5).
 
     Args:
         x: (5,) current abstract state.
@@ -47,7 +47,7 @@ def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.nd
 
     Returns:
         (5,) zeta = (xi1, xi2, xi3, sigma1, sigma2).  Inside the guard band near
-        s1 = s2 the rotation component xi3 is zero (MATH.md section 1, item 3).
+        s1 = s2 the rotation component xi3 is zero (docs/math.md section 1, item 3).
     """
     # on floats (a robot's every tick): x~ = x_des - x, the angle wrapped mod pi and
     # zeroed in the guard band (abstract_error), then w = K x~
@@ -65,7 +65,7 @@ def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.nd
 
 
 def nu_star_matrix(x: np.ndarray, zeta: np.ndarray) -> tuple[float, float, float]:
-    """The symmetric matrix A of nu_i* = xi12 + A p_i (MATH.md section 3, eq. (8)).
+    """The symmetric matrix A of nu_i* = xi12 + A p_i (docs/math.md section 3, eq. (8)).
 
     A = [[sigma1 / (2 s1), c1 xi3], [c1 xi3, sigma2 / (2 s2)]], c1 = (s1 - s2)/(s1 + s2).
 
@@ -83,7 +83,7 @@ def nu_star_matrix(x: np.ndarray, zeta: np.ndarray) -> tuple[float, float, float
 
 
 def min_energy_velocity_body(p: np.ndarray, x: np.ndarray, zeta: np.ndarray) -> np.ndarray:
-    """Minimum-energy velocities nu_i* in the group frame B (MATH.md section 3, eq. (8)).
+    """Minimum-energy velocities nu_i* in the group frame B (docs/math.md section 3, eq. (8)).
 
     nu_i* = (xi1 + c1 xi3 y_i + sigma1 x_i / (2 s1),
              xi2 + c1 xi3 x_i + sigma2 y_i / (2 s2)),   c1 = (s1 - s2)/(s1 + s2).
@@ -103,7 +103,7 @@ def min_energy_velocity_body(p: np.ndarray, x: np.ndarray, zeta: np.ndarray) -> 
 
 def convergence_matrix(x: np.ndarray, zeta: np.ndarray, n: int
                        ) -> tuple[float, float, float, float, float]:
-    """The terms of a_i = b + B p_i (MATH.md section 5, (14)).
+    """The terms of a_i = b + B p_i (docs/math.md section 5, (14)).
 
     B = kappa [[2 sigma1, xi3/(s1-s2)], [xi3/(s1-s2), 2 sigma2]], kappa = 1/(N-1), and
     b = xi12 / N.  Inside the guard band zeta[2] is already 0, so the 1/(s1-s2) term
@@ -125,7 +125,7 @@ def convergence_matrix(x: np.ndarray, zeta: np.ndarray, n: int
 
 
 def convergence_rows(p: np.ndarray, x: np.ndarray, zeta: np.ndarray, n: int) -> np.ndarray:
-    """Per-robot convergence rows a_i in the group frame (MATH.md section 5, (14)).
+    """Per-robot convergence rows a_i in the group frame (docs/math.md section 5, (14)).
 
     a_i = (xi1/N + kappa (xi3 y_i/(s1-s2) + 2 sigma1 x_i),
            xi2/N + kappa (xi3 x_i/(s1-s2) + 2 sigma2 y_i)),  kappa = 1/(N-1),
@@ -153,7 +153,7 @@ def _to_inertial(v: np.ndarray, theta: float) -> np.ndarray:
 
 
 def min_energy_velocities(q: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """Inertial minimum-energy velocities u* = J^T (J J^T)^-1 K x~ (MATH.md section 3, eq. (5)).
+    """Inertial minimum-energy velocities u* = J^T (J J^T)^-1 K x~ (docs/math.md section 3, eq. (5)).
 
     Args:
         q: (N, 2) positions of the reference points.
@@ -170,6 +170,6 @@ def min_energy_velocities(q: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -
 
 
 def lyapunov(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> float:
-    """L = 1/2 x~^T K x~ with the angle error wrapped (MATH.md section 5)."""
+    """L = 1/2 x~^T K x~ with the angle error wrapped (docs/math.md section 5)."""
     e = abstract_error(x_des, x)
     return 0.5 * float(e @ np.asarray(gains, dtype=float) @ e)

@@ -1,4 +1,4 @@
-"""Differential-drive robots driven through an off-axle point (MATH.md section 8).
+"""Differential-drive robots driven through an off-axle point (docs/math.md section 8).
 
 A robot has its axle centre c = (x, y) and heading psi; the ensemble controller
 steers the reference point P = c + l (cos psi, sin psi).  The map between the
@@ -26,7 +26,7 @@ __all__ = [
 
 
 def reference_point(pose: np.ndarray, offset: float) -> np.ndarray:
-    """P = c + l (cos psi, sin psi) (MATH.md section 8).
+    """P = c + l (cos psi, sin psi) (docs/math.md section 8).
 
     Args:
         pose: (..., 3) axle poses (x, y, psi).
@@ -49,13 +49,13 @@ def drive_to_velocity(v: float, omega: float, psi: float, offset: float) -> np.n
 
 
 def velocity_to_drive(u: np.ndarray, psi: float, offset: float) -> tuple[float, float]:
-    """(v, omega) = [[cos psi, sin psi], [-sin psi / l, cos psi / l]] u (MATH.md section 8)."""
+    """(v, omega) = [[cos psi, sin psi], [-sin psi / l, cos psi / l]] u (docs/math.md section 8)."""
     c, s = math.cos(psi), math.sin(psi)
     return c * u[0] + s * u[1], (-s * u[0] + c * u[1]) / offset
 
 
 def speed_set(psi: float, v_max: float, omega_max: float, offset: float):
-    """The exact speed set U of P as two two-sided linear rows (MATH.md section 8).
+    """The exact speed set U of P as two two-sided linear rows (docs/math.md section 8).
 
     |e . u| <= v_max and |n . u| <= l omega_max with e = (cos psi, sin psi),
     n = (-sin psi, cos psi).
@@ -68,7 +68,7 @@ def speed_set(psi: float, v_max: float, omega_max: float, offset: float):
 
 
 def saturate(v: float, omega: float, v_max: float, omega_max: float) -> tuple[float, float]:
-    """Scale v and omega together into the box (MATH.md section 8, last guard).
+    """Scale v and omega together into the box (docs/math.md section 8, last guard).
 
     lambda = min(1, v_max/|v|, omega_max/|omega|) keeps the direction of Pdot.
     The QP already returns a velocity inside U; this only removes round-off.
@@ -135,7 +135,7 @@ def reference_point_of(pose, offset: float) -> tuple[float, float]:
 def body_state_after(pose, v: float, omega: float, offset: float, dt: float
                      ) -> tuple[tuple[float, float, float], tuple[float, float],
                                 tuple[float, float]]:
-    """The body dt seconds after ``pose`` under a constant (v, omega) (MATH.md section 8).
+    """The body dt seconds after ``pose`` under a constant (v, omega) (docs/math.md section 8).
 
     An agent computes its command at the start of a tick and sends its state when the
     computation is done; this is its state at the moment of sending, so that the time

@@ -1,8 +1,8 @@
 """Default physical and control parameters: the one place for these numbers.
 
-Paper parameters (Sec. VII-B, DESIGN.md section 5): K = diag(1, 1, 0.8, 0.8, 0.8),
+Paper parameters (Sec. VII-B, docs/math.md section 6): K = diag(1, 1, 0.8, 0.8, 0.8),
 r = 0.15 m, eps_s = 0.1 m, l = 0.1 m, v_max = 0.3 m/s, omega_max = 1 rad/s, so
-rho = r + l = 0.25 m and epsilon = 2 rho + eps_s = 0.6 m (MATH.md section 8).
+rho = r + l = 0.25 m and epsilon = 2 rho + eps_s = 0.6 m (docs/math.md section 8).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class ControlParams:
     """Controller settings shared by the agents and the twin.
 
     safety: "reciprocal" (each robot of a pair imposes (q_i - q_j).u_i >= 0, which
-    implies the paper's row (10) for the pair and always admits u = 0, MATH.md
+    implies the paper's row (10) for the pair and always admits u = 0, docs/math.md
     section 6 note (a)) or "paper" ((q_i - q_j).u_i >= (q_i - q_j).u_j with the
     neighbour's broadcast velocity, eq. (15), which can be infeasible and lets two
     reactive robots chatter toward each other).

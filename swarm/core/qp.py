@@ -1,13 +1,13 @@
 """The per-robot safety QP (paper eq. (15)) solved with PIQP, always feasible.
 
     minimise   |u - u*|^2 + w_c s_c + w_s s_s + (tiny) (s_c^2 + s_s^2)
-    subject to a . u + s_c >= 0                       (convergence row, MATH.md section 5)
-               n_j . u + s_s >= b_j     for each row j (safety rows, MATH.md section 6)
-               |e . u| <= v_max, |n . u| <= l omega_max (speed set U, hard; MATH.md section 8)
+    subject to a . u + s_c >= 0                       (convergence row, docs/math.md section 5)
+               n_j . u + s_s >= b_j     for each row j (safety rows, docs/math.md section 6)
+               |e . u| <= v_max, |n . u| <= l omega_max (speed set U, hard; docs/math.md section 8)
                s_c, s_s >= 0
 
 Variables are z = (u_x, u_y, s_c, s_s), in the inertial frame (the pairwise rows
-do not depend on the frame, MATH.md section 6, and the speed set is a rectangle
+do not depend on the frame, docs/math.md section 6, and the speed set is a rectangle
 turned with the robot's heading).  The slacks carry linear (exact-penalty)
 weights, so a slack is zero whenever the hard problem is feasible and the
 weight exceeds the row's multiplier; the safety weight is much larger than

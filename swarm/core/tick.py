@@ -2,9 +2,9 @@
 
 ``control_tick(own pose, neighbour states with ages, abstract state, goal,
 parameters, solver) -> TickResult``.  The process around it only adds timing,
-I/O and state keeping (STYLE.md, "The control tick").
+I/O and state keeping (docs/architecture.md, "Nodes").
 
-Per tick (DESIGN.md section 2): minimum-energy velocity (MATH.md section 3),
+Per tick (docs/architecture.md, "Processes"): minimum-energy velocity (docs/math.md section 3),
 convergence row (section 5), pairwise safety rows for neighbours within the
 activation radius (section 6, note (b)), the QP with the exact speed set U
 (section 8), and the map to (v, omega) with a last saturation guard.
@@ -68,7 +68,7 @@ class TickResult:
     neighbours_in_range: int
     neighbour_age_s: float  # median age of the neighbour states in range, -1 if none
     convergence_value: float  # a_i . u (>= 0 when the row held)
-    nu_star_violates: bool  # a_i . nu* < 0: Proposition 1 fails here (MATH.md 5)
+    nu_star_violates: bool  # a_i . nu* < 0: Proposition 1 fails here (docs/math.md 5)
     mode: str  # "run" or the reason for stopping
 
 

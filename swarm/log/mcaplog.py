@@ -1,4 +1,4 @@
-"""MCAP recording and reading of the wire messages (DESIGN.md section 8).
+"""MCAP recording and reading of the wire messages (docs/architecture.md, "Recording").
 
 Layout of a log: one channel per key expression (topic = key), the msgpack
 bytes stored as they came (``message_encoding`` "msgpack"), one schema record
@@ -152,7 +152,7 @@ def run_metadata(sc: Any | None, argv: Iterable[str], mode: str, prefix: str = "
 
 
 class _ChunkWriter:
-    """An MCAP writer with a fast message path (DESIGN.md section 10: >= 50,000 msg/s).
+    """An MCAP writer with a fast message path (README, "Benchmarks": >= 50,000 msg/s).
 
     ``mcap.writer.Writer`` costs about 6-10 us per message (a Message object, a
     RecordBuilder write per field); the recorder's budget is a few us.  This

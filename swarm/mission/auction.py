@@ -1,8 +1,8 @@
 """Splitting a group into subgroups: Bertsekas' auction and the stochastic rule.
 
 Paper: Michael & Kumar, RSS 2008, Sec. VI.  When a group must squeeze (V(s) > V_max,
-MATH.md section 9, eq. (17)) it splits into k subgroups that keep the current shape
-(theta, s1, s2) with n_k robots each, sum n_k = N (DESIGN.md section 7).  Who goes
+docs/math.md section 9, eq. (17)) it splits into k subgroups that keep the current shape
+(theta, s1, s2) with n_k robots each, sum n_k = N (docs/architecture.md, "Splits and merges").  Who goes
 where is decided either by
 
 * a market auction (Sec. VI-A, the paper's ref. [19], built on Bertsekas' forward
@@ -16,7 +16,7 @@ where is decided either by
   probability n_k / N, no communication, no capacity guarantee.
 
 The auction is written as building blocks that a distributed supervisor can run as
-rounds over the network (DESIGN.md section 7): it owns an :class:`AuctionState`,
+rounds over the network (docs/architecture.md, "Splits and merges"): it owns an :class:`AuctionState`,
 sends ``prices`` and ``slot_group`` to the robots, each robot answers with
 :func:`bid` computed from its own row of benefits (:func:`slot_values`), and the
 supervisor calls :meth:`AuctionState.resolve` on the bids of the round.  A robot that
@@ -92,7 +92,7 @@ def _check_benefit(benefit: np.ndarray, n_groups: int) -> np.ndarray:
 
 
 def slot_groups(capacities: Sequence[int] | np.ndarray) -> np.ndarray:
-    """Subgroup of every slot of the expanded problem (DESIGN.md section 7).
+    """Subgroup of every slot of the expanded problem (docs/architecture.md, "Splits and merges").
 
     Args:
         capacities: (K,) non-negative ints n_k.
@@ -119,7 +119,7 @@ def slot_values(benefit_row: np.ndarray, slot_group: np.ndarray) -> np.ndarray:
 
 
 def bid(values_row: np.ndarray, prices: np.ndarray, eps: float) -> tuple[int, float]:
-    """One robot's bid in a forward-auction round (Bertsekas; DESIGN.md section 7).
+    """One robot's bid in a forward-auction round (Bertsekas; docs/architecture.md, "Splits and merges").
 
     The robot picks the slot j of largest net value w1 = values[j] - prices[j] and
     bids ``prices[j] + (w1 - w2) + eps``, where w2 is the best net value among the
@@ -469,8 +469,7 @@ def run_rounds(
 def auction(benefit: np.ndarray, capacities: Sequence[int], eps: float) -> np.ndarray:
     """Assign N robots to K subgroups of fixed sizes, maximising total benefit.
 
-    Forward auction on the slot-expanded problem (module docstring, DESIGN.md
-    section 7), built on :class:`AuctionState` and :func:`bid`, run in Jacobi rounds.
+    Forward auction on the slot-expanded problem (module docstring, docs/architecture.md, "Splits and merges"), built on :class:`AuctionState` and :func:`bid`, run in Jacobi rounds.
 
     Args:
         benefit: (N, K) finite benefit of robot i for subgroup k (for example
@@ -539,7 +538,7 @@ def stochastic_split(
 def split_benefit(positions: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """Benefit of each robot for each subgroup: minus the squared distance to its centre.
 
-    DESIGN.md section 7.  Maximising the total benefit minimises the sum of squared
+    docs/architecture.md, "Splits and merges".  Maximising the total benefit minimises the sum of squared
     distances the robots travel to their subgroups' desired centres.
 
     Args:
@@ -579,13 +578,13 @@ def split_goals(x: np.ndarray, n: int, k: int = 2) -> np.ndarray:
     original shape but each with half the number of robots".  The centres lie on
     the major axis e = (cos theta, sin theta), spaced 2 sqrt(s1) apart and symmetric
     about mu: for k = 2 at mu -+ sqrt(s1) e.  With that spacing the subgroups'
-    1-sigma ellipses (semi-major axis sqrt(s1), MATH.md section 1) touch end to end
+    1-sigma ellipses (semi-major axis sqrt(s1), docs/math.md section 1) touch end to end
     and do not overlap.
 
     Args:
         x: (5,) abstract state (mu1, mu2, theta, s1, s2) of the group, s1 >= s2 > 0.
         n: number of robots in the group; each subgroup needs at least one (the
-            abstract state of a subgroup is only well defined with >= 3, MATH.md
+            abstract state of a subgroup is only well defined with >= 3, docs/math.md
             section 1; that is the caller's choice of when to split).
         k: number of subgroups, >= 1.
 

@@ -1,6 +1,6 @@
 """The mission logic of the supervisor: groups, their goals, splits and merges.
 
-Pure and shared by the supervisor process and the lockstep twin (DESIGN.md
+Pure and shared by the supervisor process and the lockstep twin (docs/architecture.md
 sections 2 and 7).  The shell feeds abstract states in and carries out what
 comes back: publish a goal, announce a membership, or run an auction for a
 split (over Zenoh queries in the supervisor, in process in the twin) and hand
@@ -75,7 +75,7 @@ class GoalSequencer:
 
 
 def split_potential(x: np.ndarray, n: int, eps: float) -> float:
-    """V(s) of eq. (17) with r0 = N eps / 2 (MATH.md section 9), beta = 1, gamma = 2.
+    """V(s) of eq. (17) with r0 = N eps / 2 (docs/math.md section 9), beta = 1, gamma = 2.
 
     Splitting halves N, hence r0, which lowers V for the same shape: the paper's
     reason for splitting when V(s) > V_max (Sec. VI).
@@ -224,7 +224,7 @@ class Mission:
         sp = self.sc.split
         assert sp is not None
         # The stochastic rule guarantees no sizes: a subgroup of fewer than 3 robots has no
-        # abstract state (MATH.md section 1), so its robots join the largest subgroup.
+        # abstract state (docs/math.md section 1), so its robots join the largest subgroup.
         parts = [list(p) for p in parts]
         big = max(range(len(parts)), key=lambda k: len(parts[k]))
         for k, part in enumerate(parts):

@@ -1,16 +1,16 @@
-"""Motion planning in the abstract space (paper Sec. V; MATH.md section 9).
+"""Motion planning in the abstract space (paper Sec. V; docs/math.md section 9).
 
 The ensemble is planned as one body with state x = (mu1, mu2, theta, s1, s2)
-(MATH.md sections 0-1: s are variances in m^2, the 1-sigma semi-axes are sqrt(s_i),
+(docs/math.md sections 0-1: s are variances in m^2, the 1-sigma semi-axes are sqrt(s_i),
 theta is defined mod pi and every angle difference is wrapped).  The cost of a motion
 is the paper's energy E = T + V (eq. (18)): the kinetic energy T of eq. (16) and a
 potential V of the shape (eq. (17)).  A lattice over the abstract space is searched
 with A* (Dijkstra with an admissible, consistent heuristic) through admissible states
 only: the ensemble's ellipse, k_sigma standard deviations grown by the robot radius
-rho, must not meet an obstacle (DESIGN.md section 7).  The waypoints are the goals the
+rho, must not meet an obstacle (docs/architecture.md, "Splits and merges").  The waypoints are the goals the
 supervisor feeds to the controller.
 
-Edge cost (MATH.md section 9, midpoint rule), from node a to node b:
+Edge cost (docs/math.md section 9, midpoint rule), from node a to node b:
 
     A = 1/2 [ N |dmu|^2 + (N-1)(sbar1 + sbar2) dth^2 + alpha |ds|^2 ],  dth wrapped
     cost = A/dt + P(sbar) dt          (fixed traversal time dt), or
@@ -18,7 +18,7 @@ Edge cost (MATH.md section 9, midpoint rule), from node a to node b:
 
 where P >= 0 is the cost per unit time of holding a shape.  Which P:
 
-* ``"shifted"``: P = V+ = beta (s1 s2)^(-(gamma-1)/2), MATH.md's fix for the negative
+* ``"shifted"``: P = V+ = beta (s1 s2)^(-(gamma-1)/2), the fix (docs/math.md section 9) for the negative
   V of (17).  It is positive, so graph search is valid, but it no longer depends on
   the zero-energy radius r0: the constant that was added is beta r0^(-2(gamma-1)).
   Every plan then behaves as if r0 were infinite: bigger shapes are always cheaper.
@@ -35,7 +35,7 @@ where P >= 0 is the cost per unit time of holding a shape.  Which P:
   Why not |V| alone, zero at the reference?  With the time-free cost, P = 0 makes
   every motion at the reference shape free (the Jacobi metric degenerates where the
   potential vanishes), and plans at that shape become arbitrary; with a fixed dt it
-  would only charge the kinetic term.  The floor is the same constant MATH.md adds to
+  would only charge the kinetic term.  The floor is the same constant docs/math.md adds to
   obtain V+, so the two kinds agree for every shape smaller than the reference.
 
 The unshifted (17) is available as :func:`potential` for reporting (for example the
@@ -46,7 +46,7 @@ s1 and s2 value lists; only nodes with s1 >= s2 exist.  Neighbours differ by one
 in one index (theta wraps) or, optionally, diagonally in (mu1, mu2).  Only nodes are
 checked for admissibility, not the states between them: make the lattice fine enough
 for the obstacles.  At isotropic nodes (s1 = s2) theta is physically undefined
-(MATH.md section 1) but the paper's metric still charges rotation there.
+(docs/math.md section 1) but the paper's metric still charges rotation there.
 
 Performance: admissibility and edge costs are computed for the whole lattice in
 vectorised numpy passes; the A* loop itself is plain Python with heapq.
@@ -93,7 +93,7 @@ _CHUNK = 32768  # states per vectorised admissibility block (bounds memory to a 
 
 
 def reference_radius(n: int, eps: float) -> float:
-    """Zero-energy radius r0(N) = N eps / 2 (paper Sec. V, MATH.md section 9)."""
+    """Zero-energy radius r0(N) = N eps / 2 (paper Sec. V, docs/math.md section 9)."""
     return n * eps / 2.0
 
 
@@ -137,7 +137,7 @@ def _check_gamma(gamma: float) -> float:
 
 
 def kinetic_energy(s: np.ndarray, zeta: np.ndarray, n: int, alpha: float) -> float:
-    """Kinetic energy of a body-frame abstract velocity, MATH.md section 9 eq. (16).
+    """Kinetic energy of a body-frame abstract velocity, docs/math.md section 9 eq. (16).
 
         T = 1/2 [ N (xi1^2 + xi2^2) + (N-1)(s1 + s2) xi3^2 + alpha (sigma1^2 + sigma2^2) ]
 
@@ -168,7 +168,7 @@ def kinetic_energy(s: np.ndarray, zeta: np.ndarray, n: int, alpha: float) -> flo
 def potential(
     s: np.ndarray, n: int, eps: float, beta: float, gamma: float, r0: float | None = None
 ) -> float:
-    """Potential energy of a shape, MATH.md section 9 eq. (17) (may be negative).
+    """Potential energy of a shape, docs/math.md section 9 eq. (17) (may be negative).
 
         V(s) = beta [ (s1 s2)^(-(gamma-1)/2) - r0^(-2(gamma-1)) ]
 
@@ -191,7 +191,7 @@ def potential_shifted(
 ) -> float:
     """Shifted potential V+ = V + beta r0^(-2(gamma-1)) = beta (s1 s2)^(-(gamma-1)/2) >= 0.
 
-    MATH.md section 9.  The result depends on neither n, eps nor r0 (they cancel); the
+    docs/math.md section 9.  The result depends on neither n, eps nor r0 (they cancel); the
     parameters are kept so that all potentials share one signature.
     """
     s = _check_shape(s)
@@ -207,7 +207,7 @@ def potential_reference(
 
     Equal to V+ for s1 s2 <= r0^4, V+ mirrored about the reference level beyond;
     smallest (beta r0^(-2(gamma-1))) on the reference curve s1 s2 = r0^4.
-    MATH.md section 9, eq. (17).
+    docs/math.md section 9, eq. (17).
     """
     s = _check_shape(s)
     gamma = _check_gamma(gamma)
@@ -234,7 +234,7 @@ def potential_rate(
 
 
 def _action(dmu_sq, dth, ds_sq, sbar_sum, n: int, alpha: float):
-    """A of MATH.md section 9 from precomputed differences, elementwise."""
+    """A of docs/math.md section 9 from precomputed differences, elementwise."""
     return 0.5 * (n * dmu_sq + (n - 1) * sbar_sum * dth * dth + alpha * ds_sq)
 
 
@@ -256,7 +256,7 @@ def edge_cost(
     potential_kind: PotentialKind = "shifted",
     r0: float | None = None,
 ) -> float:
-    """Energy cost of moving from abstract state xa to xb, MATH.md section 9.
+    """Energy cost of moving from abstract state xa to xb, docs/math.md section 9.
 
         A = 1/2 [ N |dmu|^2 + (N-1)(sbar1 + sbar2) dth^2 + alpha |ds|^2 ]
         cost = A/dt + P(sbar) dt,  or  2 sqrt(A P(sbar)) when dt is None
@@ -360,7 +360,7 @@ def admissible_states(
     rho: float,
     bounds: Bounds | None = None,
 ) -> np.ndarray:
-    """Vectorised :func:`ellipse_clear` for many abstract states (DESIGN.md section 7).
+    """Vectorised :func:`ellipse_clear` for many abstract states (docs/architecture.md, "Splits and merges").
 
     Args:
         states: (M, 5) abstract states (mu1, mu2, theta, s1, s2).
@@ -422,10 +422,10 @@ def ellipse_clear(
     rho: float,
     bounds: Bounds | None = None,
 ) -> bool:
-    """Is abstract state x admissible?  DESIGN.md section 7.
+    """Is abstract state x admissible?  docs/architecture.md, "Splits and merges".
 
     The ellipse centred at mu with axes along theta and semi-axes
-    k_sigma sqrt(s1) + rho and k_sigma sqrt(s2) + rho (MATH.md section 1: sqrt(s_i)
+    k_sigma sqrt(s1) + rho and k_sigma sqrt(s2) + rho (docs/math.md section 1: sqrt(s_i)
     are the 1-sigma semi-axes) must meet no obstacle polygon (touching counts as
     meeting), and stay inside ``bounds`` = (xmin, xmax, ymin, ymax) if given.
 
@@ -456,7 +456,7 @@ def _increasing(name: str, values, positive: bool = False) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Lattice:
-    """A grid over the abstract space (DESIGN.md section 7, MATH.md section 9 "Grid").
+    """A grid over the abstract space (docs/architecture.md, "Splits and merges", docs/math.md section 9 "Grid").
 
     Attributes:
         mu1: (n1,) strictly increasing centroid x values (m).
@@ -539,7 +539,7 @@ class Lattice:
         return np.stack([g.reshape(-1) for g in grids], axis=1)
 
     def valid(self) -> np.ndarray:
-        """(size,) bool, True where s1 >= s2 (principal convention, MATH.md section 1)."""
+        """(size,) bool, True where s1 >= s2 (principal convention, docs/math.md section 1)."""
         ok = self.s1[:, None] >= self.s2[None, :]
         return np.broadcast_to(ok, self.shape).reshape(-1).copy()
 
@@ -628,7 +628,7 @@ class PlanResult:
     Attributes:
         waypoints: (W, 5) abstract states: the start, the lattice nodes of the path,
             the goal (start and goal exactly as given, normalised); (0, 5) if not found.
-        cost: total edge cost of the waypoint sequence (MATH.md section 9), inf if
+        cost: total edge cost of the waypoint sequence (docs/math.md section 9), inf if
             not found.
         nodes_expanded: nodes popped and closed by A*.
         search_time_s: wall time of the A* loop.
@@ -694,7 +694,7 @@ def plan(
 ) -> PlanResult:
     """Minimum-energy path of the ensemble through admissible abstract states.
 
-    Paper Sec. V, MATH.md section 9, DESIGN.md section 7.  A* on ``lattice`` from the
+    Paper Sec. V, docs/math.md section 9, docs/architecture.md, "Splits and merges".  A* on ``lattice`` from the
     node nearest the start to the node nearest the goal, through nodes whose ellipse is
     clear (:func:`admissible_states`), with the edge cost of :func:`edge_cost`
     (module docstring for the potential).  The heuristic
@@ -703,7 +703,7 @@ def plan(
     is optimal on the lattice (``heuristic=False`` gives plain Dijkstra).
 
     Args:
-        start, goal: (5,) abstract states; normalised (s1 >= s2, MATH.md section 1).
+        start, goal: (5,) abstract states; normalised (s1 >= s2, docs/math.md section 1).
         obstacles: polygons, each an (V, 2) vertex array.
         lattice: the grid to search.
         n: number of robots N (>= 2).

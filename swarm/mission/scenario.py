@@ -57,7 +57,7 @@ class GroupSpec:
 
 @dataclass(frozen=True, slots=True)
 class PlanSpec:
-    """[plan]: plan the group's goals through the obstacles (MATH.md section 9)."""
+    """[plan]: plan the group's goals through the obstacles (docs/math.md section 9)."""
 
     goal: tuple[float, float, float, float, float]
     start: tuple[float, float, float, float, float] | None

@@ -1,4 +1,4 @@
-"""The one module that talks to Eclipse Zenoh (DESIGN.md sections 2, 4 and 9).
+"""The one module that talks to Eclipse Zenoh (docs/architecture.md, "Transports"; docs/wire.md).
 
 Session configuration (a star: one router hub on loopback, every other
 process a client of it, multicast scouting off), key expressions under a
@@ -79,7 +79,7 @@ def zenoh_config(
     connect: list[str] | None = None,
     lease_ms: int = 2000,
 ) -> zenoh.Config:
-    """Build a Zenoh config for the star topology of DESIGN.md section 9.
+    """Build a Zenoh config for the star topology of docs/architecture.md, "Zenoh, as measured".
 
     Args:
         mode: "router" for the hub, "client" for every other process.
@@ -317,7 +317,7 @@ class Bus:
         No Python callback runs per sample: Zenoh queues samples (keeping the newest
         ``capacity``), and :meth:`Drained.drain` decodes and validates them when the
         control loop asks, once per tick.  A Python callback per sample costs a thread
-        hand-over and a decode each time (DESIGN.md section 9); with every robot
+        hand-over and a decode each time (docs/architecture.md, "Zenoh, as measured"); with every robot
         receiving every other robot's state that dominates an agent's CPU.
         """
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
@@ -497,7 +497,7 @@ def install_stop_handlers(stop: threading.Event) -> Callable[[], None]:
     """Let SIGINT and SIGTERM set ``stop``; returns a function restoring the old handlers.
 
     A handler that only sets a flag while the main thread blocks in Zenoh hangs the
-    process (DESIGN.md section 9): loops wait on the Event instead.  Handlers can only
+    process (docs/architecture.md, "Zenoh, as measured"): loops wait on the Event instead.  Handlers can only
     be installed from the main thread; elsewhere (tests) nothing is installed.
     """
     import signal
