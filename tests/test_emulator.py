@@ -46,8 +46,11 @@ def test_four_robots_converge_as_separate_processes(tmp_path):
     assert s["robots"] == 4
     assert s["crashed"] == []
     assert s["qp"]["ticks"] > 100
-    # robot 0 is a latency probe (every 5th robot by default): the hop is timed
-    assert s["net_latency_ms"]["observer_to_robot"]["p99"] >= 0
+    # robot 0 is a latency probe (every 5th robot by default): the hop is timed, a
+    # loopback hop of a millisecond or so, stamped on arrival (not at the robot's tick,
+    # which would add half a period: 30 ms and more)
+    lat = s["net_latency_ms"]["observer_to_robot"]
+    assert 0 < lat["median"] < 15, lat
     # each tick's computation, as the robots measured it: more than nothing, well
     # within the shortest period (robots run at 8 to 15 Hz: 67 ms)
     assert 0 < s["tick_ms"]["median"] <= s["tick_ms"]["p99"] < 60
@@ -66,7 +69,7 @@ def test_only_latency_probes_time_the_abstract_state(tmp_path):
     assert set(timed) == {0, 1, 2, 3}
     assert timed[0] > 10 and timed[2] > 10  # probes: robots 0 and 2
     assert timed[1] == 0 and timed[3] == 0  # the others read it at their tick
-    assert s["net_latency_ms"]["observer_to_robot"]["median"] >= 0
+    assert 0 < s["net_latency_ms"]["observer_to_robot"]["median"] < 15
 
 
 def test_a_robot_state_is_its_body_at_the_moment_of_sending(tmp_path):

@@ -60,6 +60,9 @@ def test_latency_loss_and_dropped_robots(tmp_path):
     assert set(s["drop_detected_s"]) == {str(i) for i in s["dropped"]}
     assert max(s["drop_detected_s"].values()) < 1.0
     assert s["groups"]["0"]["n"] == 15
+    # the observer, stamping each state on arrival, saw the injected 50 +- 20 ms
+    lat = s["net_latency_ms"]["robot_to_observer"]
+    assert 45 <= lat["median"] <= 62, lat
     # some messages were really lost, none crashed anything
     assert s["messages_lost"] > 0
     assert s["crashed"] == []

@@ -396,9 +396,10 @@ def test_validation_in_a_helper_process_gives_the_same_messages(tmp_path):
     for (kind, key, data), ok in zip(items, flags, strict=True):
         try:
             decode(data, kind, key) if kind else msgpack.unpackb(data)
-            assert ok == 1
-        except Exception:
-            assert ok == 0
+            accepted = True
+        except Exception:  # WireError, or msgpack's errors for a key of no kind
+            accepted = False
+        assert ok == int(accepted), (kind, key)
 
 
 def test_recorder_counts_and_closed_state(tmp_path):

@@ -32,6 +32,7 @@ from swarm.wire import (
     prefix_of_key,
     robot_state_msg,
     unpack_brief,
+    validate,
 )
 
 
@@ -365,3 +366,77 @@ def test_abstract_brief_skips_only_the_member_list():
             decode(encode({**VALID["abstract"], field: bad}), "abstract_brief", key)
     with pytest.raises(WireError):  # another group's key
         decode(encode(VALID["abstract"]), "abstract_brief", keys.abstract("swarm", 9))
+
+
+def test_the_wire_document_holds_the_tables_of_the_code():
+    from pathlib import Path
+
+    from swarm.wire.doc import markdown
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "wire.md").read_text()
+    assert markdown() in doc, "docs/wire.md is stale: run python -m swarm.wire.doc --write"
+
+
+def _viewer_parses(schema: dict, where: str = "") -> list[str]:
+    """What a viewer's JSON-Schema channel parser (Lichtblick's parseJsonSchema, the rules
+    it applies to each property) would reject in ``schema``: an object must list its
+    properties, each with a type it knows; array items must be typed, not arrays."""
+    bad = []
+    if schema.get("type") != "object" or not isinstance(schema.get("properties"), dict):
+        return [f"{where or 'root'}: an object with properties"]
+    for name, prop in schema["properties"].items():
+        at = f"{where}.{name}" if where else name
+        t = prop.get("type")
+        if "const" in prop or ("enum" in prop and t is None):
+            bad.append(f"{at}: const or untyped enum")
+        if t == "object":
+            bad += _viewer_parses(prop, at)
+        elif t == "array":
+            it = prop.get("items", {}).get("type")
+            if it == "object":
+                bad += _viewer_parses(prop["items"], at + "[]")
+            elif it not in ("boolean", "string", "number", "integer"):
+                bad.append(f"{at}: array items of type {it!r}")
+        elif t not in ("boolean", "string", "number", "integer"):
+            bad.append(f"{at}: type {t!r}")
+    return bad
+
+
+@pytest.mark.parametrize("kind", sorted(JSON_SCHEMAS))
+def test_every_json_schema_is_one_a_viewer_parses(kind):
+    assert _viewer_parses(JSON_SCHEMAS[kind]) == []
+
+
+def test_the_viewer_rules_reject_what_they_should():
+    assert _viewer_parses({"type": "object", "properties": {"a": {"const": 2}}})
+    assert _viewer_parses({"type": "object", "properties": {"a": {"enum": ["x"]}}})
+    assert _viewer_parses({"type": "object", "properties": {
+        "a": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}}})
+    assert _viewer_parses({"type": "object"})
+    assert _viewer_parses({"type": "object", "properties": {"a": {"type": "object"}}})
+
+
+@pytest.mark.parametrize("kind", ["robot_state", "abstract", "goal", "members", "event",
+                                  "bodies", "control", "bodies_request", "bid_request",
+                                  "bid_reply"])
+def test_every_builder_makes_a_message_its_kind_accepts(kind):
+    from swarm import wire
+
+    built = {
+        "robot_state": lambda: _robot_state(),
+        "abstract": lambda: wire.abstract_msg(1, 2, 3, [0.0, 1.0, 0.2, 1.0, 0.5], [4, 5, 6],
+                                              lat_in_ms=0.5, invalid=0),
+        "goal": lambda: wire.goal_msg(1, 2, 3, [1, 2, 0.1, 1.0, 0.4], [1, 1, 0.8, 0.8, 0.8],
+                                      0, True, invalid=2),
+        "members": lambda: wire.members_msg(1, 2, 3, (4, 5)),
+        "event": lambda: wire.event_msg(3, "split", "x", rule="auction", rounds=4, messages=9,
+                                        time_s=0.01, out=[], unfinished=[], group=0),
+        "bodies": lambda: wire.bodies_msg(3, 1, [(4, 0.5, 1.0, 7)]),
+        "control": lambda: wire.control_msg(3, "stop"),
+        "bodies_request": lambda: wire.bodies_request(3),
+        "bid_request": lambda: wire.bid_request(1, 0, 0, [1, 2], [1], [(0.0, 1.0), (2.0, 3.0)],
+                                                [0, 1], [0.0, 0.5], 0.01),
+        "bid_reply": lambda: wire.bid_reply(2, 1, 0, 1, 0.52),
+    }[kind]()
+    assert validate(built, kind) is built
+    assert decode(encode(built), kind) == built

@@ -301,17 +301,15 @@ _GROUP = Int(0, MAX_ID, "group id")
 _T_NS = Int(0, 2**63 - 1, "sender's clock at sending, ns")
 _SEQ = Int(0, 2**63 - 1, "sequence number of the sender")
 _X = Vec(5, desc="abstract state [mu1 m, mu2 m, theta rad, s1 m^2, s2 m^2]")
-_AGE = Num(-1.0, 1e9)
-_MS = Num(-1.0, 1e9)
 
-_QP = Obj({
+_QP = Obj(desc="what the tick's QP did", required={
     "status": Str(QP_STATUSES, desc="solved, relaxed (a slack was needed) or fallback"),
     "conv_active": Bool(desc="the convergence row a_i . u >= 0 is active"),
     "conv_relaxed": Bool(desc="the convergence row needed its slack"),
     "safety_active": Int(0, MAX_ID, "active safety rows"),
     "safety_relaxed": Bool(desc="the safety rows needed their slack"),
-    "slack_c": Num(0.0),
-    "slack_s": Num(0.0),
+    "slack_c": Num(0.0, desc="the convergence row's slack"),
+    "slack_s": Num(0.0, desc="the safety rows' shared slack, m/s"),
 })
 
 ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
@@ -325,24 +323,27 @@ ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
     "u_star": Vec(2, desc="the tick's unconstrained optimum, inertial, m/s"),
     "nu": Vec(2, desc="the tick's velocity in the group frame, m/s"),
     "nu_star": Vec(2, desc="nu* in the group frame, m/s"),
-    "v_mps": Num(),
-    "omega_radps": Num(),
-    "mode": Str(MODES),
-    "period_s": Num(0.0, 3600.0),
+    "v_mps": Num(desc="forward speed of the axle, m/s"),
+    "omega_radps": Num(desc="turn rate, rad/s"),
+    "mode": Str(MODES, desc="what drove the robot this tick (swarm.wire.schema.MODES)"),
+    "period_s": Num(0.0, 3600.0, "the robot's control period"),
     "dt_s": Num(0.0, 3600.0, "time since the previous tick"),
-    "age_abstract_s": _AGE,
-    "age_neighbour_s": _AGE,
+    "age_abstract_s": Num(-1.0, 1e9, "age of the abstract state the tick used (-1: none)"),
+    "age_neighbour_s": Num(-1.0, 1e9, "median age of the neighbours' states in range "
+                                      "(-1: none)"),
     "neighbours": Int(0, MAX_ID, "neighbours in range"),
     "nu_star_violates": Bool(desc="a_i . nu* < 0 (Proposition 1 fails here)"),
     "qp": _QP,
 }, {
-    "lat_abstract_ms": _MS,
-    "lat_neighbour_ms": _MS,
-    "tick_ms": _MS,
-    "missed": Int(),
-    "invalid": Int(),
-    "pid": Int(),
-    "lost": Int(),
+    "lat_abstract_ms": Num(-1.0, 1e9, "median one-way latency of the abstract states since "
+                                      "the previous tick (latency probes; -1: none)"),
+    "lat_neighbour_ms": Num(-1.0, 1e9, "median age of the neighbours' states when read at "
+                                       "the tick, since the previous tick (-1: none)"),
+    "tick_ms": Num(-1.0, 1e9, "the tick's computation, from its start to sending"),
+    "missed": Int(desc="ticks skipped so far (too late for them)"),
+    "invalid": Int(desc="malformed messages this process dropped so far"),
+    "pid": Int(desc="the robot process's id"),
+    "lost": Int(desc="outgoing states dropped so far by an injected loss"),
     "stuck_s": Num(0.0, 1e9, "how long the robot has been stuck (0: it is not)"),
     "detours": Int(desc="detours this robot started since it began"),
 })
@@ -355,8 +356,9 @@ ABSTRACT = Kind("abstract", "a group's abstract state, computed by the observer"
     "n": Int(3, MAX_ID, "robots in the estimate"),
     "members": Ids(desc="ids of those robots"),
 }, {
-    "lat_in_ms": _MS,
-    "invalid": Int(),
+    "lat_in_ms": Num(-1.0, 1e9, "median one-way latency of the robots' states to the "
+                                "observer since its previous step (-1: none)"),
+    "invalid": Int(desc="malformed messages the observer dropped so far"),
 })
 
 GOAL = Kind("goal", "a group's desired abstract state, from the supervisor", {
@@ -368,49 +370,50 @@ GOAL = Kind("goal", "a group's desired abstract state, from the supervisor", {
     "index": Int(0, MAX_ID, "index of the goal in the group's list"),
     "final": Bool(desc="the last goal of the mission"),
 }, {
-    "invalid": Int(),
+    "invalid": Int(desc="malformed messages the supervisor dropped so far"),
 })
 
 MEMBERS = Kind("members", "a group's members (empty: the group is retired)", {
     "group": _GROUP,
     "seq": _SEQ,
     "t_ns": _T_NS,
-    "members": Ids(),
+    "members": Ids(desc="robot ids; empty: the group is retired"),
 })
 
 EVENT = Kind("event", "something that happened in the run", {
     "t_ns": _T_NS,
     "kind": Str(desc="start, stop, drop, freeze, kill-observer, restart-observer, kill-hub, "
                      "restart-hub, split, split-rule, merge, stall, stall-end"),
-    "text": Str(maxlen=1000),
+    "text": Str(maxlen=1000, desc="what happened, in words"),
 }, {
-    "robot": _ID,
+    "robot": Int(0, MAX_ID, "the robot concerned (a fault, a stall)"),
     "robots": Int(0, MAX_ID, "robots alive at the start"),
-    "group": _GROUP,
-    "groups": Int(0, MAX_ID),
-    "rule": Str(("auction", "stochastic")),
-    "rounds": Int(),
-    "messages": Int(),
-    "time_s": Num(0.0, 1e9),
+    "group": Int(0, MAX_ID, "the group concerned (a split)"),
+    "groups": Int(0, MAX_ID, "groups merged away"),
+    "rule": Str(("auction", "stochastic"), desc="how a split assigned the robots"),
+    "rounds": Int(desc="auction rounds of a split"),
+    "messages": Int(desc="queries and replies of a split"),
+    "time_s": Num(0.0, 1e9, "how long a split took"),
     "out": Ids(desc="robots that left an auction (no answer in time)"),
     "unfinished": Ids(desc="robots the auction could not place"),
-    "members": Ids(),
-    "probs": NumList(lim=1.0),
-    "new_groups": Ids(),
+    "members": Ids(desc="the robots of a stochastic split"),
+    "probs": NumList(lim=1.0, desc="odds of each subgroup (stochastic split)"),
+    "new_groups": Ids(desc="ids of the subgroups (stochastic split)"),
 })
 
 CONTROL = Kind("control", "a command to a process", {
     "t_ns": _T_NS,
-    "command": Str(),
+    "command": Str(desc="what to do"),
 })
 
-_BODY = Obj({"id": _ID, "x": Num(), "y": Num(), "t_ns": _T_NS},
+_BODY = Obj({"id": _ID, "x": Num(desc="P, m"), "y": Num(desc="P, m"),
+             "t_ns": Int(0, 2**63 - 1, "the time of that state, ns")},
             desc="a silent body: P of its last state and that state's t_ns")
 
 BODIES = Kind("bodies", "silent bodies: robots whose token is gone, where they stopped", {
     "t_ns": _T_NS,
     "seq": _SEQ,
-    "bodies": ObjList(_BODY, MAX_BODIES),
+    "bodies": ObjList(_BODY, MAX_BODIES, "every silent body known"),
 })
 
 BODIES_REQUEST = Kind("bodies_request", "the observer asks a robot for the bodies it holds", {
@@ -418,23 +421,23 @@ BODIES_REQUEST = Kind("bodies_request", "the observer asks a robot for the bodie
 })
 
 BID_REQUEST = Kind("bid_request", "one round of a split auction (docs/wire.md)", {
-    "auction": Int(),
-    "round": Int(),
-    "group": _GROUP,
-    "members": Ids(),
-    "unassigned": Ids(),
+    "auction": Int(desc="the auction's id"),
+    "round": Int(desc="the round, from 0"),
+    "group": Int(0, MAX_ID, "the group being split"),
+    "members": Ids(desc="robots still in the auction"),
+    "unassigned": Ids(desc="robots without a slot: they bid"),
     "centres": NumList(desc="centre of each subgroup's first goal, flat [x0, y0, x1, y1...]"),
     "slot_group": Ids(0, MAX_ID, desc="subgroup of each slot"),
-    "prices": NumList(),
-    "eps": Num(1e-12, MAX_ABS),
+    "prices": NumList(desc="price of each slot"),
+    "eps": Num(1e-12, MAX_ABS, "the round's bid increment"),
 })
 
 BID_REPLY = Kind("bid_reply", "a robot's answer to an auction round", {
     "id": _ID,
-    "auction": Int(),
-    "round": Int(),
+    "auction": Int(desc="the auction's id"),
+    "round": Int(desc="the round answered"),
     "slot": Int(-1, MAX_ID, "the slot bid for; -1: holding one"),
-    "bid": Num(),
+    "bid": Num(desc="the price bid"),
 })
 
 _KINDS: tuple[Kind, ...] = (ROBOT_STATE, ABSTRACT, GOAL, MEMBERS, EVENT, CONTROL, BODIES,
