@@ -1,5 +1,6 @@
 """The mission features in process: goal sequencing, split and merge logic, the scenario
-tables that describe them, and twin runs through walls, gaps and merges (docs/architecture.md, "Splits and merges"; swarm/mission.py, swarm/scenario.py, swarm/twin.py, ``swarm plan``)."""
+tables that describe them, and twin runs through walls, gaps and merges
+(docs/architecture.md, "Splits and merges"; swarm/mission, swarm/sim, ``swarm plan``)."""
 
 from __future__ import annotations
 

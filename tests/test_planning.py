@@ -1,6 +1,6 @@
 """Tests of swarm.mission.planning: energy metric, admissibility and the lattice planner.
 
-docs/math.md section 9 (metric, potential, edge cost), docs/architecture.md, "Splits and merges" (planning).
+docs/math.md section 9 (metric, potential, edge cost, planning).
 """
 
 from __future__ import annotations

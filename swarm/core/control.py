@@ -153,7 +153,8 @@ def _to_inertial(v: np.ndarray, theta: float) -> np.ndarray:
 
 
 def min_energy_velocities(q: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """Inertial minimum-energy velocities u* = J^T (J J^T)^-1 K x~ (docs/math.md section 3, eq. (5)).
+    """Inertial minimum-energy velocities u* = J^T (J J^T)^-1 K x~ (docs/math.md section 3,
+    eq. (5)).
 
     Args:
         q: (N, 2) positions of the reference points.

@@ -2,8 +2,8 @@
 
 Paper: Michael & Kumar, RSS 2008, Sec. VI.  When a group must squeeze (V(s) > V_max,
 docs/math.md section 9, eq. (17)) it splits into k subgroups that keep the current shape
-(theta, s1, s2) with n_k robots each, sum n_k = N (docs/architecture.md, "Splits and merges").  Who goes
-where is decided either by
+(theta, s1, s2) with n_k robots each, sum n_k = N (docs/architecture.md, "Splits and
+merges").  Who goes where is decided either by
 
 * a market auction (Sec. VI-A, the paper's ref. [19], built on Bertsekas' forward
   auction): subgroup k is expanded into n_k identical *slots* (S = N slots in all),
@@ -16,8 +16,8 @@ where is decided either by
   probability n_k / N, no communication, no capacity guarantee.
 
 The auction is written as building blocks that a distributed supervisor can run as
-rounds over the network (docs/architecture.md, "Splits and merges"): it owns an :class:`AuctionState`,
-sends ``prices`` and ``slot_group`` to the robots, each robot answers with
+rounds over the network (docs/architecture.md, "Splits and merges"): it owns an
+:class:`AuctionState`, sends ``prices`` and ``slot_group`` to the robots, each robot answers with
 :func:`bid` computed from its own row of benefits (:func:`slot_values`), and the
 supervisor calls :meth:`AuctionState.resolve` on the bids of the round.  A robot that
 does not answer is dropped with :meth:`AuctionState.remove_bidder`, which frees its
@@ -119,7 +119,8 @@ def slot_values(benefit_row: np.ndarray, slot_group: np.ndarray) -> np.ndarray:
 
 
 def bid(values_row: np.ndarray, prices: np.ndarray, eps: float) -> tuple[int, float]:
-    """One robot's bid in a forward-auction round (Bertsekas; docs/architecture.md, "Splits and merges").
+    """One robot's bid in a forward-auction round (Bertsekas; docs/architecture.md, "Splits
+    and merges").
 
     The robot picks the slot j of largest net value w1 = values[j] - prices[j] and
     bids ``prices[j] + (w1 - w2) + eps``, where w2 is the best net value among the
@@ -469,7 +470,9 @@ def run_rounds(
 def auction(benefit: np.ndarray, capacities: Sequence[int], eps: float) -> np.ndarray:
     """Assign N robots to K subgroups of fixed sizes, maximising total benefit.
 
-    Forward auction on the slot-expanded problem (module docstring, docs/architecture.md, "Splits and merges"), built on :class:`AuctionState` and :func:`bid`, run in Jacobi rounds.
+    Forward auction on the slot-expanded problem (module docstring; docs/architecture.md,
+    "Splits and merges"), built on :class:`AuctionState` and :func:`bid`, run in Jacobi
+    rounds.
 
     Args:
         benefit: (N, K) finite benefit of robot i for subgroup k (for example
@@ -538,8 +541,8 @@ def stochastic_split(
 def split_benefit(positions: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """Benefit of each robot for each subgroup: minus the squared distance to its centre.
 
-    docs/architecture.md, "Splits and merges".  Maximising the total benefit minimises the sum of squared
-    distances the robots travel to their subgroups' desired centres.
+    docs/architecture.md, "Splits and merges".  Maximising the total benefit minimises the
+    sum of squared distances the robots travel to their subgroups' desired centres.
 
     Args:
         positions: (N, 2) robot positions q_i (m).

@@ -7,8 +7,8 @@ is the paper's energy E = T + V (eq. (18)): the kinetic energy T of eq. (16) and
 potential V of the shape (eq. (17)).  A lattice over the abstract space is searched
 with A* (Dijkstra with an admissible, consistent heuristic) through admissible states
 only: the ensemble's ellipse, k_sigma standard deviations grown by the robot radius
-rho, must not meet an obstacle (docs/architecture.md, "Splits and merges").  The waypoints are the goals the
-supervisor feeds to the controller.
+rho, must not meet an obstacle (docs/math.md section 9).  The waypoints are the goals
+the supervisor feeds to the controller.
 
 Edge cost (docs/math.md section 9, midpoint rule), from node a to node b:
 
@@ -18,8 +18,8 @@ Edge cost (docs/math.md section 9, midpoint rule), from node a to node b:
 
 where P >= 0 is the cost per unit time of holding a shape.  Which P:
 
-* ``"shifted"``: P = V+ = beta (s1 s2)^(-(gamma-1)/2), the fix (docs/math.md section 9) for the negative
-  V of (17).  It is positive, so graph search is valid, but it no longer depends on
+* ``"shifted"``: P = V+ = beta (s1 s2)^(-(gamma-1)/2), the fix (docs/math.md section 9)
+  for the negative V of (17).  It is positive, so graph search is valid, but it no longer depends on
   the zero-energy radius r0: the constant that was added is beta r0^(-2(gamma-1)).
   Every plan then behaves as if r0 were infinite: bigger shapes are always cheaper.
 * ``"reference"`` (the default of :func:`plan`):
@@ -360,7 +360,7 @@ def admissible_states(
     rho: float,
     bounds: Bounds | None = None,
 ) -> np.ndarray:
-    """Vectorised :func:`ellipse_clear` for many abstract states (docs/architecture.md, "Splits and merges").
+    """Vectorised :func:`ellipse_clear` for many abstract states (docs/math.md section 9).
 
     Args:
         states: (M, 5) abstract states (mu1, mu2, theta, s1, s2).
@@ -422,7 +422,7 @@ def ellipse_clear(
     rho: float,
     bounds: Bounds | None = None,
 ) -> bool:
-    """Is abstract state x admissible?  docs/architecture.md, "Splits and merges".
+    """Is abstract state x admissible?  docs/math.md section 9.
 
     The ellipse centred at mu with axes along theta and semi-axes
     k_sigma sqrt(s1) + rho and k_sigma sqrt(s2) + rho (docs/math.md section 1: sqrt(s_i)
@@ -456,7 +456,7 @@ def _increasing(name: str, values, positive: bool = False) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Lattice:
-    """A grid over the abstract space (docs/architecture.md, "Splits and merges", docs/math.md section 9 "Grid").
+    """A grid over the abstract space (docs/math.md section 9, "Grid").
 
     Attributes:
         mu1: (n1,) strictly increasing centroid x values (m).
@@ -694,7 +694,7 @@ def plan(
 ) -> PlanResult:
     """Minimum-energy path of the ensemble through admissible abstract states.
 
-    Paper Sec. V, docs/math.md section 9, docs/architecture.md, "Splits and merges".  A* on ``lattice`` from the
+    Paper Sec. V, docs/math.md section 9.  A* on ``lattice`` from the
     node nearest the start to the node nearest the goal, through nodes whose ellipse is
     clear (:func:`admissible_states`), with the edge cost of :func:`edge_cost`
     (module docstring for the potential).  The heuristic

@@ -317,8 +317,8 @@ class Bus:
         No Python callback runs per sample: Zenoh queues samples (keeping the newest
         ``capacity``), and :meth:`Drained.drain` decodes and validates them when the
         control loop asks, once per tick.  A Python callback per sample costs a thread
-        hand-over and a decode each time (docs/architecture.md, "Zenoh, as measured"); with every robot
-        receiving every other robot's state that dominates an agent's CPU.
+        hand-over and a decode each time (docs/architecture.md, "Zenoh, as measured"); with
+        every robot receiving every other robot's state that dominates an agent's CPU.
         """
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
         self._keep.append(sub)
@@ -497,8 +497,9 @@ def install_stop_handlers(stop: threading.Event) -> Callable[[], None]:
     """Let SIGINT and SIGTERM set ``stop``; returns a function restoring the old handlers.
 
     A handler that only sets a flag while the main thread blocks in Zenoh hangs the
-    process (docs/architecture.md, "Zenoh, as measured"): loops wait on the Event instead.  Handlers can only
-    be installed from the main thread; elsewhere (tests) nothing is installed.
+    process (docs/architecture.md, "Zenoh, as measured"): loops wait on the Event
+    instead.  Handlers can only be installed from the main thread; elsewhere (tests)
+    nothing is installed.
     """
     import signal
 

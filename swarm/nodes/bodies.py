@@ -4,8 +4,8 @@ enough, with the hub up long enough, to be sure (pure, no Zenoh).
 A robot that is killed, or frozen past its lease, loses its token; its body stays
 where it stopped, an obstacle for the others.  But when the hub dies, every process
 sees every token disappear at once, and the tokens come back 0.2 to 1 s after the
-hub listens again (docs/architecture.md, "Zenoh, as measured").  So a robot counts as a body only once its
-token has been gone for ``grace_s`` while the hub has been connected for
+hub listens again (docs/architecture.md, "Zenoh, as measured").  So a robot counts as a
+body only once its token has been gone for ``grace_s`` while the hub has been connected for
 ``grace_s``.  The observer and the agents both use this (observer/observer.py,
 agents/agent.py).
 """
