@@ -1,6 +1,7 @@
 """Emulator benchmarks: latency, achieved rates, tick punctuality, RSS and CPU per agent.
 
     python bench/bench_emulator.py                 # the default set below
+    python bench/bench_emulator.py --only cpu      # CPU per tick of a robot, N = 20, 20 Hz
     python bench/bench_emulator.py --only scale    # just the N scan at 10 Hz
     python bench/bench_emulator.py --only twin     # twin vs emulator, time to converge
                                                    # (--repeat K launches each, default 3)
@@ -79,16 +80,24 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
     if rate:
         args += ["--rate", f"{rate}:{rate}"]
     samples: dict = {"cpu0": None, "cpu1": None, "t0": 0.0, "t1": 0.0, "rss": [],
-                     "stat0": None, "stat1": None}
+                     "stat0": None, "stat1": None, "seq0": {}, "seq1": {}}
+
+    def seqs(launcher) -> dict[int, int]:
+        """Each agent's latest tick (its state's seq), by PID."""
+        mon = launcher.monitor
+        with mon.lock:
+            return {m["pid"]: m["seq"] for m in mon.robots.values() if "pid" in m}
 
     def sampler(launcher, elapsed: float) -> None:
         pids = launcher.agent_pids()
         if samples["cpu0"] is None and elapsed >= 3.0:  # after start-up transients
             samples["cpu0"] = {p: _cpu_s(p) for p in pids}
+            samples["seq0"] = seqs(launcher)
             samples["t0"] = time.monotonic()
             samples["stat0"] = _cpu_times()
         elif samples["cpu0"] is not None and elapsed <= window_s + 3.0:
             samples["cpu1"] = {p: _cpu_s(p) for p in pids}
+            samples["seq1"] = seqs(launcher)
             samples["t1"] = time.monotonic()
             samples["rss"] = [_rss_mb(p) for p in pids]
             samples["stat1"] = _cpu_times()
@@ -103,6 +112,12 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
     c0, c1 = samples["cpu0"] or {}, samples["cpu1"] or {}  # empty if the run ended early
     cpu = [(c1[p] - c0[p]) / span for p in c0 if p in c1]
     s["cpu_per_agent"] = float(np.median(cpu)) if cpu else float("nan")
+    # CPU per tick: all of a robot process's threads (utime + stime of the process) over
+    # the window, divided by the ticks it made in that window
+    q0, q1 = samples["seq0"], samples["seq1"]
+    per_tick = [(c1[p] - c0[p]) / (q1[p] - q0[p]) * 1e3 for p in c0
+                if p in c1 and p in q0 and p in q1 and q1[p] > q0[p]]
+    s["cpu_ms_per_tick"] = float(np.median(per_tick)) if per_tick else float("nan")
     s["cpu_agents_total"] = float(np.sum(cpu)) if cpu else float("nan")
     s["rss_mb"] = samples["rss"]
     # the machine's whole load over the window, and the time the hypervisor gave our
@@ -134,7 +149,8 @@ def row(label: str, s: dict) -> str:
             f"{r.get('max', 0):>6.1f} {100 * (s.get('ticks_on_time') or 0):>6.1f} "
             f"{up:>6.2f} {down:>6.2f} {up + down:>6.2f} {up99 + down99:>7.2f} "
             f"{rss_med:>6.1f} {rss_max:>6.1f} "
-            f"{100 * s['cpu_per_agent']:>6.1f} {s['cpu_agents_total']:>6.2f} "
+            f"{100 * s['cpu_per_agent']:>6.1f} {s['cpu_ms_per_tick']:>6.2f} "
+            f"{s['cpu_agents_total']:>6.2f} "
             f"{s.get('missed_ticks', 0):>6} {100 * s['machine_busy']:>5.0f} "
             f"{100 * s['steal']:>5.1f}"
             + ("" if s.get("stopped_because") == "duration" else
@@ -143,13 +159,13 @@ def row(label: str, s: dict) -> str:
 
 HEAD = (f"{'run':22} {'procs':>5} {'r_min':>6} {'r_med':>6} {'r_max':>6} {'ontime%':>6} "
         f"{'r->o':>6} {'o->r':>6} {'r-o-r':>6} {'p99sum':>7} {'rssMB':>6} {'rssMx':>6} "
-        f"{'cpu%':>6} {'cores':>6} {'missed':>6} {'busy%':>5} {'steal':>5}")
+        f"{'cpu%':>6} {'ms/tk':>6} {'cores':>6} {'missed':>6} {'busy%':>5} {'steal':>5}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=("latency", "scale", "twin"))
+    ap.add_argument("--only", choices=("latency", "cpu", "scale", "twin"))
     ap.add_argument("--window", type=float, default=20.0, help="seconds measured per run")
     ap.add_argument("--scan", type=int, nargs="+", default=[20, 50, 75, 100])
     ap.add_argument("--repeat", type=int, default=3, metavar="K",
@@ -164,11 +180,19 @@ def main() -> None:
     if args.io_nice is not None:
         IO_NICE[:] = ["--io-nice", str(args.io_nice)]
     if args.only in (None, "latency"):
-        print("latency and rates (ms; cpu% of one core per agent; cores: all agents)")
+        print("latency and rates (ms; cpu% of one core per agent; ms/tk: an agent's CPU per "
+              "tick, all its threads, median over agents; cores: all agents)")
         print(HEAD)
         print(row("N=20 20Hz all", emulate(20, 20.0, args.window, "all")), flush=True)
         print(row("N=20 20Hz cells", emulate(20, 20.0, args.window, "cells")), flush=True)
         print(row("N=50 10Hz cells", emulate(50, 10.0, args.window, "cells")), flush=True)
+        print()
+    if args.only == "cpu":
+        print("CPU per tick of a robot process, N = 20 at 20 Hz, cells (target <= 0.6 ms)")
+        print(HEAD)
+        for k in range(args.repeat):
+            print(row(f"N=20 20Hz cells #{k + 1}", emulate(20, 20.0, args.window, "cells")),
+                  flush=True)
         print()
     if args.only in (None, "scale"):
         print("largest N at 10 Hz with >= 95 % of ticks within 10 % of the period")

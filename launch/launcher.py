@@ -70,6 +70,7 @@ class Launcher:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.children: list[Child] = []
         self._stopping = False
+        self.monitor: _Monitor | None = None  # what run_launch learns from the bus
 
     # -- processes ------------------------------------------------------------------
     def _cmd(self, *args: str) -> list[str]:
@@ -326,7 +327,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     stop = threading.Event()
     restore_signals = install_stop_handlers(stop)
     launcher = Launcher(opts)
-    mon = _Monitor(sc)
+    mon = launcher.monitor = _Monitor(sc)  # (a sampler reads it: the robots' latest states)
     reason = "duration"
     wall0 = time.monotonic()
     try:

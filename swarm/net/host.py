@@ -39,6 +39,7 @@ LINK_EVERY_S = 0.5
 #: How often Zenoh's threads are put below the loop again (threads come and go).
 RENICE_EVERY_S = 2.0
 _IDLE_WAIT_S = 1.0
+_SLEEP_MAX_S = 0.25  # a plain sleep is not cut short by a stop: at most this long
 
 
 class WallClock:
@@ -196,14 +197,20 @@ def run_node(node: Node, bus: Bus, clock: WallClock, stop: threading.Event,
     end_mono = None if duration_s is None else start_mono + duration_s
     link_at = renice_at = start_mono
     steps = 0
+    pending = 0  # queries out, whose replies have not come back
     try:
         while not stop.is_set():
             due = node.next_step_ns()
             wait = _IDLE_WAIT_S if due == NEVER else min(_IDLE_WAIT_S, clock.seconds_until(due))
             if end_mono is not None:
                 wait = min(wait, end_mono - time.monotonic())
-            if wait > 0 and inp.wake.wait(wait):
-                inp.wake.clear()
+            if wait > 0:
+                if pending:  # a query's replies wake the loop at once
+                    if inp.wake.wait(wait):
+                        inp.wake.clear()
+                else:  # a plain sleep costs less than an Event's wait (a robot's every tick)
+                    time.sleep(min(wait, _SLEEP_MAX_S))
+                    continue
             if stop.is_set():
                 break
             mono = time.monotonic()
@@ -219,6 +226,7 @@ def run_node(node: Node, bus: Bus, clock: WallClock, stop: threading.Event,
                     link_at = mono + LINK_EVERY_S
                 while inp.replies:
                     qid, reps = inp.replies.popleft()
+                    pending -= 1
                     node.on_replies(qid, reps, now)
                 for sub, ring in list(rings.items()):
                     hand_over(sub, ring, now)
@@ -241,6 +249,7 @@ def run_node(node: Node, bus: Bus, clock: WallClock, stop: threading.Event,
                 if isinstance(o, Put):
                     outbox.send(o)
                 else:
+                    pending += 1
                     bus.query_async(o.selector, o.request, o.reply_kind, o.timeout_s,
                                     lambda reps, qid=o.qid: (inp.replies.append((qid, reps)),
                                                              inp.wake.set()))

@@ -114,13 +114,16 @@ class RobotNode(Node):
         self._subs: tuple[Subscription, ...] = ()
         self._subs_version = 0
         p = cfg.prefix
-        self._mission_subs = (
+        # goals, memberships and abstract states in one ring (each subscription costs a
+        # drain every tick); a latency probe stamps the abstract state on arrival instead
+        group_subs = (
             Subscription(keys.goals(p), "goal", capacity=64),
             Subscription(keys.all_members(p), "members", capacity=64),
+            Subscription(keys.abstracts(p), "abstract_brief", on_arrival=True, capacity=16),
+        ) if cfg.latency_probe else (Subscription(keys.groups(p), None, capacity=128),)
+        self._mission_subs = group_subs + (
             Subscription(keys.events(p), "event", capacity=256),
             Subscription(keys.bodies(p), "bodies", capacity=4),
-            Subscription(keys.abstracts(p), "abstract_brief", on_arrival=cfg.latency_probe,
-                         capacity=16),
         )
         self._queryables = {keys.robot_bid(p, cfg.rid): "bid_request",
                             keys.robot_bodies(p, cfg.rid): "bodies_request"}
@@ -183,7 +186,7 @@ class RobotNode(Node):
             self._lat_neighbour.append(max(0.0, (recv_ns - t_ns) * 1e-6))
 
     def on_message(self, kind: str, key: str, m: dict, recv_ns: int) -> None:
-        if kind == "abstract_brief":
+        if kind == "abstract_brief" or kind == "abstract":
             g = m["group"]
             old = self.abstract.get(g)
             if old is None or m["t_ns"] > old[2]:

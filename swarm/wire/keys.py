@@ -86,6 +86,11 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
     def all_members(prefix: str) -> str:
         return f"{prefix}/group/*/members"
 
+    @staticmethod
+    def groups(prefix: str) -> str:
+        """Every group's abstract state, goal and membership."""
+        return f"{prefix}/group/**"
+
     # -- the rest -----------------------------------------------------------------------
     @staticmethod
     def bodies(prefix: str) -> str:
