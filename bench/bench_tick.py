@@ -61,17 +61,20 @@ def make_problems(rng: np.random.Generator, k: int, count: int) -> list[tuple]:
         pos = p_own + dist[:, None] * np.column_stack((np.cos(ang), np.sin(ang)))
         vel = rng.normal(0.0, 0.1, (k, 2))
         ages = rng.uniform(0.0, 0.02, k)
-        nb = Neighbours(np.arange(1, k + 1), pos, vel, ages, np.zeros(k, dtype=bool))
+        # as a robot's table hands them: lists
+        nb = Neighbours(list(range(1, k + 1)), [tuple(r) for r in pos.tolist()],
+                        [tuple(r) for r in vel.tolist()], ages.tolist(), [False] * k)
         out.append((pose, x, nb))
     return out
 
 
 class _TimedPiqp:
-    """Stands in for SafetyQP._solver and times update() + solve() only."""
+    """Stands in for a SafetyQP solver's PIQP object and times update() + solve() only
+    (into ``samples``, shared by the solvers of every row count)."""
 
-    def __init__(self, inner: piqp.DenseSolver) -> None:
+    def __init__(self, inner: piqp.DenseSolver, samples: list[int]) -> None:
         self.inner = inner
-        self.samples: list[int] = []
+        self.samples = samples
         self._t = 0
 
     @property
@@ -134,14 +137,22 @@ def time_qp_solve(problems: list[tuple], ticks: int, warmup: int = 300) -> np.nd
 
 def time_piqp(problems: list[tuple], ticks: int, warmup: int = 300) -> tuple[np.ndarray, int]:
     qp = SafetyQP(CONTROL.max_neighbours)
-    timer = _TimedPiqp(qp._solver)
-    qp._solver = timer
+    samples: list[int] = []
+    pick = qp._for
+
+    def timed_for(m: int):  # every solver the QP picks is timed
+        d = pick(m)
+        if not isinstance(d.solver, _TimedPiqp):
+            d.solver = _TimedPiqp(d.solver, samples)
+        return d
+
+    qp._for = timed_for
     m = len(problems)
     not_solved = 0
     for i in range(warmup + ticks):
         res = _tick(qp, problems[i % m])
         not_solved += i >= warmup and res.report.status != "solved"
-    return np.array(timer.samples[warmup:]) / 1e3, not_solved
+    return np.array(samples[warmup:]) / 1e3, not_solved
 
 
 def breakdown(problems: list[tuple], reps: int = 2000) -> list[tuple[str, float]]:
