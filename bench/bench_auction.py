@@ -1,10 +1,11 @@
 """Benchmark of the split auction over Zenoh (docs/architecture.md, "Splits and merges").
 
-The supervisor's market auction (:func:`swarm.observer.supervisor.run_auction`) runs its
-rounds as one Zenoh ``get`` to every robot's bid queryable.  Here a hub subprocess
-(``swarm hub`` on a free loopback port) and, in this process, N bidder sessions (one
-Zenoh client session per robot, each with a queryable answering as agents/agent.py's
-``on_bid`` does, from a fixed position) and one supervisor session.
+The supervisor's market auction (:class:`swarm.mission.auction.AuctionRounds`, as the
+supervisor node runs it) sends its rounds as one Zenoh ``get`` to every robot's bid
+queryable.  Here a hub subprocess (``swarm hub`` on a free loopback port) and, in this
+process, N bidder sessions (one Zenoh client session per robot, each with a queryable
+answered by a robot node's own bid handler, :meth:`swarm.nodes.robot.RobotNode.bid`, from
+a fixed position) and one supervisor session.
 
 Two layouts of N robots packed about epsilon = 0.6 m apart in a 2:1 rectangle, split
 in two along the major axis (:func:`swarm.mission.auction.split_goals` of the group's abstract
@@ -39,22 +40,21 @@ except ModuleNotFoundError:  # run from a checkout without installing the packag
     sys.path.insert(0, str(ROOT))
 
 from _hub import running_hub  # noqa: E402 (bench/, beside this script)
-from swarm.observer.supervisor import MAX_ROUNDS, run_auction  # noqa: E402
 
 from swarm.core.abstraction import abstract_state  # noqa: E402
 from swarm.mission.auction import (  # noqa: E402
+    MAX_ROUNDS,
+    AuctionRounds,
     AuctionState,
     auction,
-    bid,
     half_capacities,
     run_rounds,
-    slot_values,
     split_benefit,
     split_goals,
 )
-from swarm.mission.groups import SplitRequest  # noqa: E402
 from swarm.net.zenoh_bus import Bus  # noqa: E402
-from swarm.wire import keys  # noqa: E402
+from swarm.nodes.robot import RobotConfig, RobotNode  # noqa: E402
+from swarm.wire import bid_request, keys  # noqa: E402
 
 PREFIX = "swarm"
 SPACING_M = 0.6
@@ -78,33 +78,32 @@ def layout(n: int, shift_m: float, seed: int = 1) -> tuple[np.ndarray, np.ndarra
 
 
 def make_handler(rid: int, position: np.ndarray):
-    """The robot's side of a round (as agents/agent.py's on_bid)."""
+    """The robot's side of a round: a robot node's own bid handler, at ``position``."""
+    node = RobotNode(RobotConfig(rid=rid, pose=(float(position[0]) - 0.1, float(position[1]),
+                                                0.0), period_s=0.1, phase=0.0, prefix=PREFIX))
+    return lambda _key, req: node.bid(req)
 
-    def on_bid(req: dict) -> dict | None:
-        members = req.get("members")
-        if not isinstance(members, list) or rid not in members:
-            return None
-        rep = {"schema": 1, "id": rid, "auction": req.get("auction"),
-               "round": req.get("round"), "slot": -1, "bid": 0.0}
-        if rid not in req.get("unassigned", []):
-            return rep
-        benefit = split_benefit(position[None, :], np.asarray(req["centres"], dtype=float))[0]
-        slot, price = bid(slot_values(benefit, np.asarray(req["slot_group"], dtype=np.int64)),
-                          np.asarray(req["prices"], dtype=float), float(req["eps"]))
-        rep["slot"], rep["bid"] = int(slot), float(price)
-        return rep
 
-    return on_bid
+def _probe(n: int) -> dict:
+    return bid_request(0, 0, 0, list(range(n)), [], [(0.0, 0.0)], [0], [0.0], 1.0)
 
 
 def wait_visible(sup: Bus, n: int, deadline_s: float = 30.0) -> bool:
-    probe = {"schema": 1, "auction": 0, "round": -1, "members": list(range(n)),
-             "unassigned": []}
     end = time.monotonic() + deadline_s
     while time.monotonic() < end:
-        if len(sup.query(f"{PREFIX}/robot/*/bid", probe, 1.0)) == n:
+        if len(sup.query(keys.robot_bids(PREFIX), _probe(n), "bid_reply", 1.0)) == n:
             return True
     return False
+
+
+def run_auction(sup: Bus, n: int, caps, centres, eps: float, timeout_s: float,
+                auction_id: int):
+    """The rounds of one auction, as the supervisor node sends them."""
+    a = AuctionRounds(auction_id, 0, range(n), caps, centres, eps)
+    while not a.finished:
+        a.replies(sup.query(keys.robot_bids(PREFIX), a.request(bid_request), "bid_reply",
+                            timeout_s))
+    return a.result()
 
 
 def bench_one(connect: list[str], n: int, shift_m: float, eps: float, reps: int,
@@ -129,17 +128,16 @@ def bench_one(connect: list[str], n: int, shift_m: float, eps: float, reps: int,
         t0 = time.perf_counter()
         for rid in range(n):
             b = Bus(PREFIX, connect=connect).open()
-            b.queryable(keys.robot_bid(PREFIX, rid), make_handler(rid, q[rid]))
+            b.queryable(keys.robot_bid(PREFIX, rid), "bid_request", make_handler(rid, q[rid]))
             buses.append(b)
         sup.open()
         if not wait_visible(sup, n):
             raise RuntimeError(f"not all {n} bid queryables became visible")
         row["sessions_s"] = time.perf_counter() - t0
-        req = SplitRequest(0, tuple(range(n)), caps, centres, "auction", eps)
         walls, stats = [], {}
         for k in range(reps):
             t0 = time.perf_counter()
-            parts, stats = run_auction(sup, PREFIX, req, timeout_s, k + 1)
+            parts, stats = run_auction(sup, n, caps, centres, eps, timeout_s, k + 1)
             walls.append(time.perf_counter() - t0)
             row["complete"] = sorted(r for p in parts for r in p) == list(range(n))
             row["out"] = len(stats["out"])

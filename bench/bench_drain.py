@@ -25,9 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from swarm.agents.agent import NeighbourTable  # noqa: E402
-
 from swarm.net.zenoh_bus import Bus  # noqa: E402
+from swarm.nodes.table import NeighbourTable  # noqa: E402
 from swarm.wire import encode, encode_brief, keys  # noqa: E402
 
 
@@ -38,7 +37,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=300, help="drains per reader")
     args = ap.parse_args()
     k = args.neighbours
-    payload = encode({"schema": 1, "pad": list(range(60))})  # about a state's size
+    payload = encode({"pad": list(range(60))})  # about a state's size
     table = NeighbourTable(own_id=10 ** 6)
     times: dict[str, list[float]] = {"drain": [], "drain_briefs": []}
     with Bus("bench", mode="peer") as bus:

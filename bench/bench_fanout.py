@@ -43,7 +43,7 @@ except ModuleNotFoundError:  # run from a checkout without installing the packag
 from _hub import running_hub  # noqa: E402 (bench/, beside this script)
 
 from swarm.net.zenoh_bus import Bus  # noqa: E402
-from swarm.wire import SCHEMA_VERSION, keys  # noqa: E402
+from swarm.wire import abstract_msg, keys  # noqa: E402
 
 PREFIX = "fanout"
 
@@ -87,9 +87,8 @@ def _steal() -> tuple[int, int]:
 def _message(seq: int, n: int) -> dict:
     """An abstract state of n robots, as the observer publishes it (n >= 3: fewer is
     not a valid abstract state)."""
-    return {"schema": SCHEMA_VERSION, "group": 0, "seq": seq, "t_ns": time.time_ns(),
-            "x": [1.0, 2.0, 0.3, 0.5, 0.2], "n": n, "members": list(range(n)),
-            "lat_in_ms": 0.5}
+    return abstract_msg(0, seq, time.time_ns(), [1.0, 2.0, 0.3, 0.5, 0.2], range(n),
+                        lat_in_ms=0.5)
 
 
 def run(port: int, k: int, rate_hz: float, window_s: float, probe_every: int) -> dict:

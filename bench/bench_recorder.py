@@ -21,34 +21,38 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from swarm.observer.recorder import publish_time_of  # noqa: E402
 
+from swarm.core.qp import QPReport  # noqa: E402
+from swarm.core.tick import TickResult  # noqa: E402
 from swarm.log.mcaplog import McapRecorder, read_raw  # noqa: E402
 from swarm.net.zenoh_bus import Bus, free_port, wait_for_port  # noqa: E402
-from swarm.wire import SCHEMA_VERSION, encode  # noqa: E402
+from swarm.wire import encode, keys, robot_state_msg  # noqa: E402
 
 
 def state_payload(rid: int, seq: int) -> bytes:
-    """A robot state as the agents send it (about 480 bytes of msgpack)."""
+    """A robot state as the robots send it (about 480 bytes of msgpack)."""
     a = 0.001 * seq
-    return encode({
-        "schema": SCHEMA_VERSION, "id": rid, "seq": seq, "t_ns": time.time_ns(), "group": 0,
-        "pose": [1.234567 + a, -2.345678 - a, 0.456789], "p": [1.3345 + a, -2.2456 + a],
-        "u": [0.123456789, -0.0456789], "u_star": [0.98765, 1.23456], "nu": [0.1111, 0.0222],
-        "nu_star": [0.3333, 0.4444], "v_mps": 0.2891, "omega_radps": -0.4123, "mode": "run",
-        "period_s": 0.0833, "dt_s": 0.0834, "age_abstract_s": 0.0213, "age_neighbour_s": 0.0456,
-        "neighbours": 3, "nu_star_violates": False, "lat_abstract_ms": 0.81,
-        "lat_neighbour_ms": 0.93, "missed": 0, "invalid": 0, "pid": 12345, "lost": 0,
-        "qp": {"status": "solved", "conv_active": True, "conv_relaxed": False,
-               "safety_active": 2, "safety_relaxed": False, "slack_c": 0.0, "slack_s": 0.0},
-    })
+    tick = TickResult(0.2891, -0.4123, np.array([0.123456789, -0.0456789]),
+                      np.array([0.98765, 1.23456]), np.array([0.1111, 0.0222]),
+                      np.array([0.3333, 0.4444]),
+                      QPReport("solved", True, True, False, 2, False, 0.0, 0.0, 12), 3, 0.0456,
+                      0.01, False, "run")
+    return encode(robot_state_msg(
+        rid, seq, time.time_ns(), 0, [1.234567 + a, -2.345678 - a, 0.456789],
+        [1.3345 + a, -2.2456 + a], tick, 0.0833, 0.0834, 0.0213, 0.0456,
+        extra={"lat_abstract_ms": 0.81, "lat_neighbour_ms": 0.93, "tick_ms": 0.6, "missed": 0,
+               "invalid": 0, "pid": 12345, "lost": 0}))
 
 
 def bench_write(n: int, tmp: Path) -> None:
-    payloads = [(f"swarm/robot/{i % 20}/state", state_payload(i % 20, i)) for i in range(2000)]
+    payloads = [(keys.robot_state("swarm", i % 20), state_payload(i % 20, i))
+                for i in range(2000)]
     size = len(payloads[0][1])
     for label, with_t in (("write_raw", False), ("write_raw + t_ns lookup", True)):
         path = tmp / "write.mcap"
@@ -75,7 +79,7 @@ def _publish_at(bus: Bus, prefix: str, rate: float, seconds: float) -> tuple[int
     """Publish robot states of 20 robots at ``rate`` msg/s; returns (sent, achieved rate)."""
     total = int(rate * seconds)
     payloads = [state_payload(i % 20, i) for i in range(400)]
-    keys_ = [f"{prefix}/robot/{i}/state" for i in range(20)]
+    keys_ = [keys.robot_state(prefix, i) for i in range(20)]
     sent = 0
     t0 = time.perf_counter()
     while sent < total:
