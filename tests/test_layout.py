@@ -207,3 +207,12 @@ def test_every_command_of_an_installed_swarm_answers(regular_install, command):
 def test_an_installed_swarm_finds_its_example_scenarios(regular_install):
     r = _swarm(regular_install, "plan", "plan-corridor-7", "--json", "plan.json")
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_swarm_auction_is_the_function_however_it_is_imported():
+    import swarm
+    from swarm import auction
+    from swarm.mission.auction import auction as the_function
+
+    assert auction is swarm.auction is the_function and callable(auction)
+    assert swarm.__version__ and swarm.__version__ != "0.1.0+unknown"
