@@ -206,6 +206,8 @@ class _Monitor:
         self.started = threading.Event()
         self.t0_ns = 0
         self.alive: set[str] = set()
+        self.stalled: set[int] = set()  # groups whose L has stopped falling (stall events)
+        self.gone: dict[int, str] = {}  # robots dropped or frozen: "dead", "frozen"
         self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
         self.monitor_last_error = ""
 
@@ -230,6 +232,14 @@ class _Monitor:
                 self.groups[m["group"]] = m
             elif kind == "goal":
                 self.goals[m["group"]] = m["x"]
+            elif kind == "event":
+                k = m["kind"]
+                if k == "stall":
+                    self.stalled.add(m.get("group", -1))
+                elif k == "stall-end":
+                    self.stalled.discard(m.get("group", -1))
+                elif k in ("drop", "freeze") and m.get("robot") is not None:
+                    self.gone[m["robot"]] = "dead" if k == "drop" else "frozen"
             if self.builder is None:
                 if kind in ("goal", "event", "members"):
                     self.pending.append((kind, m))
@@ -245,26 +255,32 @@ def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
     from rich.console import Group
     from rich.table import Table
 
-    gt = Table(title=f"{sc.name}: t = {elapsed:5.1f} s", title_justify="left")
-    for col in ("group", "n", "mu1", "mu2", "theta", "s1", "s2", "|err|"):
+    gt = Table(title=f"{sc.name}: t = {elapsed:5.1f} s    groups: error x_des - x",
+               title_justify="left")
+    for col in ("group", "n", "err mu1 m", "err mu2 m", "err theta", "err s1 m2", "err s2 m2",
+                "|err|", "state"):
         gt.add_column(col, justify="right")
     with mon.lock:
         groups = dict(mon.groups)
         goals = dict(mon.goals)
         robots = dict(mon.robots)
+        stalled = set(mon.stalled)
+        gone = dict(mon.gone)
     for g, m in sorted(groups.items()):
         if g in goals:
             e = abstract_error(np.asarray(goals[g]), np.asarray(m["x"]))
             gt.add_row(str(g), str(m["n"]), *(f"{v:+.3f}" for v in e),
-                       f"{float(np.linalg.norm(e)):.3f}")
+                       f"{float(np.linalg.norm(e)):.3f}", "stalled" if g in stalled else "")
     rt = Table(title="robots", title_justify="left")
-    for col in ("id", "rate Hz", "mode", "qp", "nbrs", "abs age ms"):
+    for col in ("id", "rate Hz", "mode", "stuck s", "qp", "nbrs", "abs age ms"):
         rt.add_column(col, justify="right")
     now = time.time_ns()
     for rid, m in sorted(robots.items())[:40]:
         rate = 1.0 / m["dt_s"] if m["dt_s"] > 0 else 0.0
         stale = (now - m["t_ns"]) * 1e-9 > 1.0
-        rt.add_row(str(rid), f"{rate:5.1f}", "silent" if stale else m["mode"],
+        mode = gone.get(rid) or ("silent" if stale else m["mode"])
+        stuck = m.get("stuck_s", 0.0)
+        rt.add_row(str(rid), f"{rate:5.1f}", mode, f"{stuck:4.1f}" if stuck else "",
                    m["qp"]["status"], str(m["neighbours"]),
                    f"{m['age_abstract_s'] * 1e3:5.0f}" if m["age_abstract_s"] >= 0 else "-")
     if len(robots) > 40:
@@ -443,7 +459,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
         restore_signals()
     summary["agents_started"] = len(set(launcher.agent_pids()))
     summary.update(exit_report(launcher.children))
-    summary["stopped_because"] = reason
+    summary["stopped_because"] = "stalled" if reason == "duration" and summary.get("stalled") \
+        else reason
     if opts.record:
         summary["record"] = opts.record
     summary["wall_time_s"] = round(time.monotonic() - wall0, 3)

@@ -61,6 +61,15 @@ class ControlParams:
     max_neighbours: int = 16
     recovery_gain: float = 1.0
     max_extrapolation_s: float = 1.0
+    # deadlock (docs/math.md section 5, "Deadlock"): a robot that wants to move
+    # (|u*| >= stuck_min_speed) but moves at less than stuck_ratio |u*| with rows active
+    # for stuck_after_s is stuck; it then detours (unless detour is off) for at most
+    # detour_max_s, or until nothing blocks u* any more
+    detour: bool = True
+    stuck_after_s: float = 1.0
+    stuck_ratio: float = 0.2
+    stuck_min_speed: float = 0.03
+    detour_max_s: float = 4.0
 
     def gain_matrix(self) -> np.ndarray:
         """K as a (5, 5) array."""

@@ -23,7 +23,8 @@ from swarm.core.drive import saturate, speed_set, velocity_to_drive
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import QPReport, SafetyQP
 
-__all__ = ["Neighbours", "TickResult", "control_tick", "stop_tick", "safety_rows", "NO_NEIGHBOURS"]
+__all__ = ["Neighbours", "TickResult", "control_tick", "stop_tick", "safety_rows", "NO_NEIGHBOURS",
+           "blocking_direction", "detour_velocity", "detour_side"]
 
 
 @dataclass(slots=True)
@@ -69,7 +70,9 @@ class TickResult:
     neighbour_age_s: float  # median age of the neighbour states in range, -1 if none
     convergence_value: float  # a_i . u (>= 0 when the row held)
     nu_star_violates: bool  # a_i . nu* < 0: Proposition 1 fails here (docs/math.md 5)
-    mode: str  # "run" or the reason for stopping
+    mode: str  # "run", "detour", or the reason for stopping
+    # the direction the safety rows block u* from (unit, inertial; None: nothing blocks it)
+    blocked_from: tuple[float, float] | None = None
 
 
 def safety_rows(
@@ -200,6 +203,7 @@ def control_tick(
     qp: SafetyQP,
     dt: float,
     walls: np.ndarray | None = None,
+    detour: int = 0,
 ) -> TickResult:
     """Compute one robot's command for one tick.
 
@@ -214,6 +218,10 @@ def control_tick(
         qp: this robot's solver (reused every tick).
         dt: own control period (s).
         walls: (E, 4) obstacle edges (:func:`obstacle_edges`), rows of their own.
+        detour: 0, or the side (+1 left, -1 right) of a detour around what blocks the
+            robot (docs/math.md section 5, "Deadlock"): the convergence row is left out
+            and the QP steers toward the tangent of the blocking rows on that side,
+            instead of toward u*.  The safety rows and the speed set stay hard.
 
     Returns:
         The TickResult; ``v``/``omega`` are within the speed limits.
@@ -245,7 +253,14 @@ def control_tick(
         if wn:  # walls first: they are never dropped for lack of rows
             normals, bounds = wn + normals, wb + bounds
     box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, l_off)
-    u_qp, report = qp.solve((usx, usy), (aix, aiy), normals, bounds, box_rows, box_half)
+    blocked = blocking_direction((usx, usy), normals, bounds)
+    mode = "run"
+    if detour and blocked is not None:
+        mode = "detour"
+        target = detour_velocity((usx, usy), blocked, detour, robot.v_max_mps)
+        u_qp, report = qp.solve(target, None, normals, bounds, box_rows, box_half)
+    else:
+        u_qp, report = qp.solve((usx, usy), (aix, aiy), normals, bounds, box_rows, box_half)
     v, omega = velocity_to_drive(u_qp, psi, l_off)
     v, omega = saturate(float(v), float(omega), robot.v_max_mps, robot.omega_max_radps)
     ux, uy = cpsi * v - l_off * spsi * omega, spsi * v + l_off * cpsi * omega
@@ -254,8 +269,56 @@ def control_tick(
         np.array([c * ux + s * uy, -s * ux + c * uy]), np.array([nsx, nsy]), report, n_rows,
         _live_age(neighbours, sel),
         aix * ux + aiy * uy, bool(aix * usx + aiy * usy < 0.0),
-        "run" if report.status != "fallback" else "fallback",
+        mode if report.status != "fallback" else "fallback", blocked,
     )
+
+
+def blocking_direction(u_star, normals, bounds) -> tuple[float, float] | None:
+    """Where the safety rows block u* from (docs/math.md section 5, "Deadlock").
+
+    The rows n_j . u >= b_j that u* breaks or would break as it pushes on (n_j . u* < 0,
+    and the row is binding: b_j >= 0) push back along n_j; their sum, normalised, is the
+    direction the blocking bodies are seen from.  None when no row opposes u*.
+
+    Args:
+        u_star: (2,) the unconstrained optimum.
+        normals, bounds: the safety rows (:func:`safety_rows`, :func:`wall_rows`).
+
+    Returns:
+        (2,) unit vector pointing from the blockers toward the robot, or None.
+    """
+    ux, uy = float(u_star[0]), float(u_star[1])
+    sx = sy = 0.0
+    for (nx, ny), b in zip(normals, bounds, strict=True):
+        if b >= 0.0 and nx * ux + ny * uy < 0.0:
+            sx += nx
+            sy += ny
+    r = math.hypot(sx, sy)
+    if r < 1e-9:
+        return None
+    return sx / r, sy / r
+
+
+def detour_velocity(u_star, blocked: tuple[float, float], side: int,
+                    v_max: float) -> tuple[float, float]:
+    """The nominal velocity of a detour (docs/math.md section 5, "Deadlock"): along the
+    tangent of the blockers on one side, at the speed of u* (at most v_max).
+
+    ``side`` +1 turns the blocking direction n by +90 degrees, -1 by -90 degrees; a robot
+    keeps its side for the whole detour, so that it goes round, not back and forth.
+    """
+    nx, ny = blocked
+    tx, ty = (-ny, nx) if side > 0 else (ny, -nx)
+    speed = min(math.hypot(float(u_star[0]), float(u_star[1])), v_max)
+    return speed * tx, speed * ty
+
+
+def detour_side(u_star, blocked: tuple[float, float]) -> int:
+    """The side of a detour that turns least away from u*: +1 if u* points left of the
+    blocking direction's inward normal, -1 if right, +1 (left, a fixed rule) if dead on."""
+    nx, ny = blocked
+    cross = nx * float(u_star[1]) - ny * float(u_star[0])
+    return -1 if cross < -1e-6 * math.hypot(float(u_star[0]), float(u_star[1])) else 1
 
 
 def _live_age(neighbours: Neighbours, sel: list[int]) -> float:

@@ -141,6 +141,13 @@ class SummaryBuilder:
         self._drop_pending: dict[int, int] = {}  # robot -> t_ns of its drop or freeze
         self.drop_detected_s: dict[int, float] = {}
         self._retired: set[int] = set()
+        # deadlock (docs/math.md section 5): robots' stuck spells, groups' stalls
+        self._stuck_open: dict[int, int] = {}  # robot -> when its spell began (ns)
+        self.stuck_spells: list[tuple[int, int, int | None]] = []  # (robot, start, end)
+        self._stall_open: dict[int, int] = {}  # group -> when its stall was told (ns)
+        self.group_stalls: list[tuple[int, int, int | None]] = []  # (group, start, end)
+        self.detour_ticks = 0
+        self.detours: dict[int, int] = {}
 
     # -- feeding --------------------------------------------------------------------
     def feed(self, kind: str | None, m: dict) -> bool:
@@ -203,6 +210,9 @@ class SummaryBuilder:
             self.timed_ticks += 1
             self.on_time += abs(dt_s - m["period_s"]) <= 0.1 * m["period_s"]
         self.counters[rid] = (m.get("missed", 0), m.get("invalid", 0), m.get("lost", 0))
+        d = m.get("detours")
+        if d:
+            self.detours[rid] = d
         pid = m.get("pid")
         if pid:
             self.pids.add(pid)
@@ -218,7 +228,9 @@ class SummaryBuilder:
         if mode == "watchdog":
             self.qp["watchdog_stops"] += 1
             return True
-        if mode != "run" and mode != "fallback" and mode != "detour":
+        if mode == "detour":
+            self.detour_ticks += 1
+        elif mode != "run" and mode != "fallback":
             return True
         qp = m["qp"]
         c = self.qp
@@ -326,6 +338,14 @@ class SummaryBuilder:
                                 if k in m})
         elif kind == "merge":
             self.merges += 1
+        elif kind == "stuck" and m.get("robot") is not None:
+            self._stuck_open.setdefault(m["robot"], m["t_ns"] - round(m.get("stuck_s", 0) * 1e9))
+        elif kind == "free" and m.get("robot") in self._stuck_open:
+            self.stuck_spells.append((m["robot"], self._stuck_open.pop(m["robot"]), m["t_ns"]))
+        elif kind == "stall" and m.get("group") is not None:
+            self._stall_open.setdefault(m["group"], m["t_ns"])
+        elif kind == "stall-end" and m.get("group") in self._stall_open:
+            self.group_stalls.append((m["group"], self._stall_open.pop(m["group"]), m["t_ns"]))
         elif kind in FAULT_KINDS:
             self.faults.append(m["text"])
             rid = m.get("robot")
@@ -405,4 +425,33 @@ class SummaryBuilder:
             "dropped": sorted(self.dropped),
             "frozen": sorted(self.frozen),
             "drop_detected_s": {str(k): v for k, v in sorted(self.drop_detected_s.items())},
+            **self._stall_summary(),
+        }
+
+    def _stall_summary(self) -> dict:
+        """Stuck robots and stalled groups (docs/math.md section 5, "Deadlock"): ``stalls``
+        (groups whose L stopped falling short of the goal, and whether each ended; the
+        robots that were stuck and their robot-seconds stuck), ``stalled`` (a stall still
+        on at the end), ``detours`` (how many, and the ticks they ran without the
+        convergence row: the guarantee of a falling L given up)."""
+        t0, end = self.t0_ns, self.t_last_ns
+        spells = self.stuck_spells + [(r, a, None) for r, a in self._stuck_open.items()]
+        stalls = self.group_stalls + [(g, a, None) for g, a in self._stall_open.items()]
+        stuck_s = sum(((b if b is not None else end) - a) for _, a, b in spells) * 1e-9
+
+        def s(t: int | None) -> float | None:
+            return None if t is None else round((t - t0) * 1e-9, 3)
+
+        return {
+            "stalls": {
+                "count": len(stalls),
+                "groups": [{"group": g, "start_s": s(a), "end_s": s(b), "ended": b is not None}
+                           for g, a, b in sorted(stalls, key=lambda x: x[1])],
+                "robots": sorted({r for r, _, _ in spells}),
+                "robot_spells": len(spells),
+                "stuck_s": round(max(0.0, stuck_s), 3),
+                "ended": all(b is not None for _, _, b in stalls),
+            },
+            "stalled": bool(self._stall_open),
+            "detours": {"count": int(sum(self.detours.values())), "ticks": self.detour_ticks},
         }

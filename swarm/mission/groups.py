@@ -17,7 +17,7 @@ from swarm.core.abstraction import abstract_error, error_within
 from swarm.mission.scenario import Goal, Scenario
 
 __all__ = ["GoalSequencer", "Mission", "GroupState", "SplitRequest", "split_potential",
-           "planned_goals"]
+           "planned_goals", "StallWatch"]
 
 #: Constants of the potential (17) used for the split test V(s) > V_max.
 SPLIT_BETA = 1.0
@@ -264,3 +264,42 @@ class Mission:
         self.merge_done = True
         self.merges += 1
         return out
+
+
+class StallWatch:
+    """Tells when a group is stuck (docs/math.md section 5, "Deadlock"): its Lyapunov
+    function L = 1/2 x~^T K x~ has not fallen by more than ``fraction`` over the last
+    ``window_s``, and it is not at its goal.
+
+    Fed with (time, L, at the goal) as the abstract states come; :attr:`stalled` says
+    whether the group is stuck now, :meth:`update` whether that just changed.
+    """
+
+    def __init__(self, window_s: float = 10.0, fraction: float = 0.05) -> None:
+        self.window_s, self.fraction = window_s, fraction
+        self._hist: list[tuple[float, float]] = []
+        self.stalled = False
+        self.since_s: float | None = None
+
+    def reset(self) -> None:
+        """A new goal: what came before says nothing of the way to it."""
+        self._hist = []
+
+    def update(self, t_s: float, big_l: float, at_goal: bool) -> bool:
+        """Take one sample; True when :attr:`stalled` changed."""
+        hist = self._hist
+        hist.append((t_s, big_l))
+        while len(hist) > 1 and hist[1][0] <= t_s - self.window_s:
+            hist.pop(0)  # keep one sample at least the window old
+        old_t, old_l = hist[0]
+        if at_goal:
+            now = False
+        elif t_s - old_t < self.window_s:
+            now = self.stalled  # not enough history to change its mind
+        else:
+            now = big_l > (1.0 - self.fraction) * old_l
+        if now == self.stalled:
+            return False
+        self.stalled = now
+        self.since_s = (old_t if now else None)
+        return True

@@ -126,6 +126,8 @@ class Scenario:
     split: SplitSpec | None = None
     merge: MergeSpec | None = None
     waypoint_scale: float = 3.0
+    stall_window_s: float = 10.0  # a group is stuck when L has not fallen ...
+    stall_fraction: float = 0.05  # ... by this fraction over the window
 
     def group_specs(self) -> tuple[GroupSpec, ...]:
         """The initial groups: the [[groups]] of the file, or one group of every robot."""
@@ -192,12 +194,12 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     },
     "control": {
         "gains": list, "safety": str, "watchdog_s": _NUM, "max_neighbours": int,
-        "recovery_gain": _NUM,
+        "recovery_gain": _NUM, "detour": bool, "stuck_after_s": _NUM, "detour_max_s": _NUM,
     },
     "observer": {"rate_hz": _NUM, "mode": str, "noise_m": _NUM},
     "goals": {"x": list, "after_s": _NUM},
     "convergence": {"position_m": _NUM, "angle_rad": _NUM, "shape_m2": _NUM, "hold_s": _NUM,
-                    "waypoint_scale": _NUM},
+                    "waypoint_scale": _NUM, "stall_window_s": _NUM, "stall_fraction": _NUM},
     "obstacles": {"vertices": list},
     "groups": {"count": int, "start_region": list, "goals": list},
     "plan": {"goal": list, "start": list, "mu1": list, "mu2": list, "step": _NUM,
@@ -324,6 +326,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         watchdog_s=_positive(ct.get("watchdog_s", 0.5), "control.watchdog_s"),
         max_neighbours=max_nb,
         recovery_gain=_positive(ct.get("recovery_gain", 1.0), "control.recovery_gain", True),
+        detour=ct.get("detour", True),
+        stuck_after_s=_positive(ct.get("stuck_after_s", 1.0), "control.stuck_after_s"),
+        detour_max_s=_positive(ct.get("detour_max_s", 4.0), "control.detour_max_s"),
     )
     phase = rb.get("phase", "random")
     if phase not in ("random", "aligned"):
@@ -404,7 +409,16 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         split=split,
         merge=merge,
         waypoint_scale=_positive(cv.get("waypoint_scale", 3.0), "convergence.waypoint_scale"),
+        stall_window_s=_positive(cv.get("stall_window_s", 10.0), "convergence.stall_window_s"),
+        stall_fraction=_fraction(cv.get("stall_fraction", 0.05), "convergence.stall_fraction"),
     )
+
+
+def _fraction(value: float, what: str) -> float:
+    v = float(value)
+    if not 0.0 < v < 1.0:
+        raise ScenarioError(f"{what} must be in (0, 1) (got {value})")
+    return v
 
 
 def _seed(v: int) -> int:

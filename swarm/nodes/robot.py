@@ -23,12 +23,12 @@ import numpy as np
 from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
-from swarm.core.tick import TickResult, control_tick, stop_tick
+from swarm.core.tick import TickResult, control_tick, detour_side, stop_tick
 from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.nodes.base import Clock, Node, Put, Subscription
 from swarm.nodes.bodies import GoneTracker
 from swarm.nodes.table import NeighbourTable
-from swarm.wire import bid_reply, bodies_msg, keys, robot_state_msg
+from swarm.wire import bid_reply, bodies_msg, event_msg, keys, robot_state_msg
 
 __all__ = ["RobotConfig", "RobotNode", "cell_of", "block_of", "GOAL_WATCHDOG_S"]
 
@@ -106,6 +106,16 @@ class RobotNode(Node):
         self._last_seen_ns = start_ns  # the latest time this node was told
         self.own_p = reference_point_of(self.pose, cfg.robot.offset_m)
         self.last_tick: TickResult | None = None
+        # deadlock (docs/math.md section 5, "Deadlock"): how long this robot has been
+        # stuck, the side of its detour (0: none) and until when, and its detours so far
+        self.stuck_ns = 0
+        self.detour = 0
+        self._detour_until = 0
+        self._detour_sides: list[int] = []  # sides of the detours of this stuck spell
+        self.detours = 0
+        self._events: list[dict] = []  # this robot's own events, sent with its next state
+        self._stuck_told = False
+        self._stuck_since = 0  # when the stuck spell that was told began
         self._lat_abstract: list[float] = []
         self._lat_neighbour: list[float] = []
         self._drain_ns = start_ns
@@ -270,6 +280,57 @@ class RobotNode(Node):
             return self.pose
         return unicycle_step(*self.pose, self.cmd[0], self.cmd[1], (t_ns - self.last_ns) * 1e-9)
 
+    def _deadlock(self, res: TickResult, now_ns: int, dt_s: float) -> None:
+        """Tell a stuck robot, start and end its detours (docs/math.md section 5,
+        "Deadlock").
+
+        Stuck: the robot wants to move (|u*| >= stuck_min_speed) but moves at less than
+        stuck_ratio |u*|, with rows active, for stuck_after_s.  Then it detours, on the
+        side that turns least away from u* (the other side after a detour that did not
+        free it), until nothing blocks u* or detour_max_s has passed.
+        """
+        control = self.cfg.control
+        rid = self.cfg.rid
+        if self.detour:
+            if res.mode != "detour" or now_ns >= self._detour_until:
+                self.detour = 0  # free of what blocked it, or given up: normal again
+                self.stuck_ns = 0 if res.mode != "detour" else self.stuck_ns
+            return
+        us = math.hypot(float(res.u_star[0]), float(res.u_star[1]))
+        rep = res.report
+        stuck = (res.mode == "run" and us >= control.stuck_min_speed and
+                 math.hypot(float(res.u[0]), float(res.u[1])) < control.stuck_ratio * us and
+                 (rep.convergence_active or rep.safety_active > 0))
+        if not stuck:
+            if self._stuck_told:  # the end of a stuck spell
+                self._events.append(event_msg(
+                    now_ns, "free", f"robot {rid} free again after {len(self._detour_sides)} "
+                    f"detour(s)", robot=rid))
+            self.stuck_ns = 0
+            self._detour_sides = []
+            self._stuck_told = False
+            return
+        self.stuck_ns += round(dt_s * 1e9)
+        if self.stuck_ns < control.stuck_after_s * 1e9:
+            return
+        side = 0
+        if control.detour and res.blocked_from is not None:
+            side = detour_side(res.u_star, res.blocked_from)
+            if self._detour_sides:
+                side = -self._detour_sides[-1]  # that side did not free it: the other one
+        if not self._stuck_told:
+            self._stuck_told = True
+            self._stuck_since = now_ns - self.stuck_ns
+            how = f"detour to the {'left' if side > 0 else 'right'}" if side else "no detour"
+            self._events.append(event_msg(
+                now_ns, "stuck", f"robot {rid} stuck for {self.stuck_ns * 1e-9:.1f} s: {how}",
+                robot=rid, side=side, stuck_s=round(self.stuck_ns * 1e-9, 3)))
+        if side:
+            self._detour_sides.append(side)
+            self.detour = side
+            self.detours += 1
+            self._detour_until = now_ns + round(control.detour_max_s * 1e9)
+
     def step(self, now_ns: int, clock: Clock) -> list[Put]:
         cfg, control, robot = self.cfg, self.cfg.control, self.cfg.robot
         period = self.period_ns
@@ -303,7 +364,8 @@ class RobotNode(Node):
             # overloaded machine) drives its last command for longer than a period
             nb = self.table.snapshot(now_ns, cfg.stale_s)
             res = control_tick(self.pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
-                               self.qp, max(period * 1e-9, dt_actual), cfg.walls)
+                               self.qp, max(period * 1e-9, dt_actual), cfg.walls, self.detour)
+        self._deadlock(res, now_ns, dt_actual)
         self.last_tick = res
         self.cmd = (res.v, res.omega)
         self.seq += 1
@@ -317,6 +379,8 @@ class RobotNode(Node):
         la, ln = self._lat_abstract, self._lat_neighbour
         link = self.link
         extra = {"tick_ms": busy_s * 1e3,
+                 "stuck_s": (now_ns - self._stuck_since) * 1e-9 if self._stuck_told else 0.0,
+                 "detours": self.detours,
                  "lat_abstract_ms": float(statistics.median(la)) if la else -1.0,
                  "lat_neighbour_ms": float(statistics.median(ln)) if ln else -1.0,
                  "missed": self.missed, "invalid": link.invalid, "lost": link.lost}
@@ -337,4 +401,8 @@ class RobotNode(Node):
                 self._rescope(q)
                 self.state_key = keys.robot_state(cfg.prefix, cfg.rid, self._cell)
         out.append(Put(self.state_key, msg, "robot_state", brief=True))
+        if self._events:
+            key = keys.robot_event(cfg.prefix, cfg.rid)
+            out += [Put(key, e, "event") for e in self._events]
+            self._events = []
         return out

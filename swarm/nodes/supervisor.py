@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from swarm.core.control import lyapunov
 from swarm.mission.auction import AuctionRounds, stochastic_choice
-from swarm.mission.groups import Mission, SplitRequest
+from swarm.mission.groups import Mission, SplitRequest, StallWatch
 from swarm.mission.scenario import Goal, Scenario
 from swarm.nodes.base import Clock, Node, Put, Query, Subscription
 from swarm.wire import bid_request, event_msg, goal_msg, keys, members_msg
@@ -58,6 +59,8 @@ class SupervisorNode(Node):
         self._round_qid = 0
         self._waiting_qid: int | None = None
         self._subs = (Subscription(keys.abstracts(prefix), "abstract", capacity=256),)
+        self._watch: dict[int, StallWatch] = {}  # group -> is it stuck? (deadlock)
+        self._gains = sc.control.gain_matrix()
 
     @property
     def started(self) -> bool:
@@ -133,8 +136,9 @@ class SupervisorNode(Node):
         if self.next_ns <= now_ns:
             self.next_ns = now_ns + round(GOAL_PERIOD_S * 1e9)
         out = []
-        _changed, mchanges, request = self.mission.update(
-            (now_ns - self.t0_ns) * 1e-9, dict(self.latest_x))
+        t_s = (now_ns - self.t0_ns) * 1e-9
+        changed, mchanges, request = self.mission.update(t_s, dict(self.latest_x))
+        out += self._stalls(now_ns, t_s, set(changed) | {gid for gid, _ in mchanges})
         if mchanges:
             out.append(self._event(now_ns, "merge", "groups merged", groups=len(mchanges) - 1))
             out += self._members(now_ns, mchanges)
@@ -149,6 +153,38 @@ class SupervisorNode(Node):
                 return out + self._auction_step(now_ns, clock)
             out += self._stochastic_split(now_ns, request)
         return out + self._goals(now_ns, [g.gid for g in self.mission.active])
+
+    def _stalls(self, now_ns: int, t_s: float, changed: set[int]) -> list[Put]:
+        """A "stall" event when a group's L stops falling short of its goal, "stall-end"
+        when it falls again (docs/math.md section 5, "Deadlock")."""
+        sc = self.sc
+        out = []
+        for g in self.mission.active:
+            x = self.latest_x.get(g.gid)
+            w = self._watch.get(g.gid)
+            if w is None:
+                w = self._watch[g.gid] = StallWatch(sc.stall_window_s, sc.stall_fraction)
+            if g.gid in changed:
+                w.reset()
+            if x is None:
+                continue
+            big_l = lyapunov(x, g.seq.current, self._gains)
+            if w.update(t_s, big_l, g.seq.reached(x)):
+                if w.stalled:
+                    out.append(self._event(
+                        now_ns, "stall", f"group {g.gid} stalled: L = {big_l:.3g} has not "
+                        f"fallen {sc.stall_fraction:.0%} in {sc.stall_window_s:g} s",
+                        group=g.gid, L=round(big_l, 6)))
+                else:
+                    out.append(self._event(now_ns, "stall-end", f"group {g.gid} moves "
+                                           f"again: L = {big_l:.3g}", group=g.gid,
+                                           L=round(big_l, 6)))
+        for gid in [gid for gid in self._watch if self.mission.groups[gid].retired]:
+            w = self._watch.pop(gid)
+            if w.stalled:
+                out.append(self._event(now_ns, "stall-end", f"group {gid} retired",
+                                       group=gid))
+        return out
 
     def _stochastic_split(self, now_ns: int, request: SplitRequest) -> list[Put]:
         """Each robot draws its subgroup (the event tells them the odds); the supervisor

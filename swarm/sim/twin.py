@@ -265,6 +265,7 @@ def run_twin(
     tr_x: list[np.ndarray] = []
     next_progress = t0_ns + 1_000_000_000
     sup, t = world.supervisor, t0_ns
+    stopped = "duration"
     while True:
         cands = [end_ns + 1, check_next, sup.next_step_ns()]
         if world.heap:
@@ -313,6 +314,7 @@ def run_twin(
             progress((t - t0_ns) * 1e-9, {"error": None if g is None or not g.error_trace
                                           else g.error_trace[-1][1]})
         if stop_when_converged and builder.converged():
+            stopped = "converged"
             break
 
     summary = builder.summary()
@@ -323,6 +325,8 @@ def run_twin(
     summary["seed"] = sc.seed
     summary["scenario"] = sc.name
     summary["scope"] = scope
+    summary["stopped_because"] = "stalled" if stopped == "duration" and summary["stalled"] \
+        else stopped
     t_last = min(t, end_ns)
     result = TwinResult(summary, final_poses=np.array([r.pose_at(max(t_last, r.last_ns or 0))
                                                        for r in world.robots]))

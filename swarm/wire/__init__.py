@@ -89,6 +89,10 @@ def check_key(m: dict, kind: str, key: str) -> None:
             raise WireError(f"id {m['id']} does not match key {key}")
     elif kind in _GROUP_KEYED and id_of_key(key) != str(m["group"]):
         raise WireError(f"group {m['group']} does not match key {key}")
+    elif kind == "event":
+        parts = key.split("/")
+        if len(parts) >= 4 and parts[-3] == "robot" and str(m.get("robot")) != parts[-2]:
+            raise WireError(f"a robot's event of robot {m.get('robot')} on key {key}")
 
 
 def decode_brief(data: bytes, key: str | None = None) -> dict:

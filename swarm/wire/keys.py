@@ -57,6 +57,11 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{prefix}/robot/*/bodies"
 
     @staticmethod
+    def robot_event(prefix: str, rid: int | str) -> str:
+        """A robot's own events (stuck, free again): under its own keys."""
+        return f"{prefix}/robot/{rid}/event"
+
+    @staticmethod
     def robot_any(prefix: str, rid: int | str) -> str:
         """Everything under one robot's keys (what that robot alone may publish)."""
         return f"{prefix}/robot/{rid}/**"
@@ -145,6 +150,8 @@ def kind_of_key(key: str) -> str | None:
         return parts[-1]
     if n >= 3 and parts[-2] == "event":
         return "event"
+    if n >= 4 and parts[-3] == "robot" and parts[-1] == "event":
+        return "event"
     if n >= 3 and parts[-2] == "control":
         return "control"
     if n >= 2 and parts[-1] == "bodies" and not (n >= 4 and parts[-3] == "robot"):
@@ -160,7 +167,10 @@ def prefix_of_key(key: str) -> str | None:
     kind = kind_of_key(key)
     if kind is None:
         return None
-    return "/".join(_key_parts(key)[:-_LEVELS.get(kind, 2)])
+    parts = _key_parts(key)
+    if kind == "event" and len(parts) >= 4 and parts[-3] == "robot":
+        return "/".join(parts[:-3])  # a robot's own event
+    return "/".join(parts[:-_LEVELS.get(kind, 2)])
 
 
 def id_of_key(key: str) -> str:

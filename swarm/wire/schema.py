@@ -382,8 +382,9 @@ MEMBERS = Kind("members", "a group's members (empty: the group is retired)", {
 
 EVENT = Kind("event", "something that happened in the run", {
     "t_ns": _T_NS,
-    "kind": Str(desc="start, stop, drop, freeze, kill-observer, restart-observer, kill-hub, "
-                     "restart-hub, split, split-rule, merge, stall, stall-end"),
+    "kind": Str(desc="start, stop, net-fault, drop, freeze, kill-observer, restart-observer, "
+                     "kill-hub, restart-hub, split, split-rule, merge, stall, stall-end (a "
+                     "group), stuck, free (a robot)"),
     "text": Str(maxlen=1000, desc="what happened, in words"),
 }, {
     "robot": Int(0, MAX_ID, "the robot concerned (a fault, a stall)"),
@@ -399,6 +400,9 @@ EVENT = Kind("event", "something that happened in the run", {
     "members": Ids(desc="the robots of a stochastic split"),
     "probs": NumList(lim=1.0, desc="odds of each subgroup (stochastic split)"),
     "new_groups": Ids(desc="ids of the subgroups (stochastic split)"),
+    "side": Int(-1, 1, "the side of a stuck robot's detour: 1 left, -1 right"),
+    "stuck_s": Num(0.0, 1e9, "how long the robot had been stuck"),
+    "L": Num(0.0, 1e12, "the group's Lyapunov function 1/2 x~^T K x~ (a stall)"),
 })
 
 CONTROL = Kind("control", "a command to a process", {
