@@ -21,7 +21,7 @@ from swarm.sim.twin import run_twin
 EXAMPLES = sorted(p.stem for p in EXAMPLES_DIR.glob("*.toml"))
 SAME = ("robots", "converged", "collisions", "min_separation_m", "splits", "merges",
         "groups", "faults", "dropped", "frozen", "drop_detected_s", "messages_lost",
-        "final_error", "qp")
+        "final_error", "qp", "stalls", "stalled", "detours")
 
 
 def _agree(ran: dict, logged: dict) -> None:

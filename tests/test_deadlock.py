@@ -1,0 +1,188 @@
+"""Deadlock: robots that cannot move say so and detour, groups that cannot converge say so,
+and runs that stood still with the detour off converge with it on (docs/math.md
+section 5, "Deadlock"; swarm/core/tick.py, swarm/nodes/robot.py, swarm/nodes/supervisor.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import SafetyQP
+from swarm.core.tick import (
+    Neighbours,
+    blocking_direction,
+    control_tick,
+    detour_side,
+    detour_velocity,
+)
+from swarm.mission.faults import parse_fault_args
+from swarm.mission.groups import StallWatch
+from swarm.mission.scenario import EXAMPLES_DIR, load_scenario, parse_scenario
+from swarm.nodes.robot import RobotConfig, RobotNode
+from swarm.sim.twin import run_twin
+from swarm.wire import abstract_msg, goal_msg, validate
+
+S = 1_000_000_000
+
+
+def _detour(sc, on: bool):
+    return dataclasses.replace(sc, control=dataclasses.replace(sc.control, detour=on))
+
+
+# ----------------------------------------------------------------------------- the math
+
+def test_the_blocking_direction_is_where_the_pressed_rows_push_back_from():
+    n = (1.0, 0.0)  # a body on the robot's -x side
+    assert blocking_direction((-0.3, 0.0), [n], [0.0]) == pytest.approx(n)
+    assert blocking_direction((0.3, 0.1), [n], [0.0]) is None  # u* leaves it
+    assert blocking_direction((-0.3, 0.0), [n], [-0.1]) is None  # a row that does not bind
+    two = blocking_direction((-0.3, -0.3), [(1.0, 0.0), (0.0, 1.0)], [0.0, 0.0])
+    assert two == pytest.approx((math.sqrt(0.5), math.sqrt(0.5)))
+
+
+def test_a_detour_runs_along_the_tangent_on_the_side_nearer_u_star():
+    n = (1.0, 0.0)
+    assert detour_side((-0.3, 0.05), n) == 1  # u* leans to +y: the left tangent
+    assert detour_side((-0.3, -0.05), n) == -1
+    assert detour_side((-0.3, 0.0), n) == 1  # dead on: the fixed rule, left
+    vx, vy = detour_velocity((-0.3, 0.05), n, 1, 0.3)
+    assert (vx, vy) == pytest.approx((0.0, 0.3))  # at the speed of u*, at most v_max
+    assert detour_velocity((-0.1, 0.0), n, -1, 0.3) == pytest.approx((0.0, -0.1))
+    # two robots meeting head on pass on the same side: opposite tangents of opposite n
+    a = detour_velocity((-0.2, 0.0), (1.0, 0.0), detour_side((-0.2, 0.0), (1.0, 0.0)), 0.3)
+    b = detour_velocity((0.2, 0.0), (-1.0, 0.0), detour_side((0.2, 0.0), (-1.0, 0.0)), 0.3)
+    assert a == pytest.approx((-b[0], -b[1]))
+
+
+def test_a_detouring_tick_slides_along_a_body_without_its_convergence_row():
+    robot, control = RobotParams(), ControlParams()
+    pose = np.array([0.0, 0.0, 0.0])  # P at (0.1, 0); a body 0.55 m straight ahead
+    body = Neighbours([7], [(0.65, 0.0)], [(0.0, 0.0)], [0.0], [True])
+    x = np.array([0.0, 0.0, 0.0, 1.0, 0.5])
+    goal = np.array([3.0, 0.0, 0.0, 1.0, 0.5])  # the group must move +x: into the body
+    k = np.diag([1.0, 1.0, 0.8, 0.8, 0.8])
+    held = control_tick(pose, x, 5, goal, k, body, robot, control, SafetyQP(), 0.1)
+    assert held.mode == "run" and np.hypot(*held.u) < 1e-6  # the deadlock
+    assert held.blocked_from == pytest.approx((-1.0, 0.0))
+    d = control_tick(pose, x, 5, goal, k, body, robot, control, SafetyQP(), 0.1, detour=1)
+    assert d.mode == "detour"
+    assert np.hypot(*d.u) > 0.05  # it moves ...
+    assert d.u[0] <= 1e-9  # ... never toward the body (the safety row holds) ...
+    assert abs(d.u[1]) > 0.9 * np.hypot(*d.u)  # ... along its tangent
+
+
+# ------------------------------------------------------------------------ the robot node
+
+def _blocked_robot(detour: bool) -> RobotNode:
+    cfg = RobotConfig(rid=0, pose=(0.0, 0.0, 0.0), period_s=0.1, phase=0.0,
+                      control=dataclasses.replace(ControlParams(), detour=detour))
+    return RobotNode(cfg, start_ns=0)
+
+
+def _run(node: RobotNode, seconds: float) -> list:
+    """Tick the node with a fresh abstract state and goal pulling it into a body."""
+    outs = []
+    t = 0
+    while t <= seconds * S:
+        node.on_message("abstract_brief", "k", abstract_msg(0, 1, t, [0, 0, 0, 1.0, 0.5],
+                                                             [0, 1, 2, 3]), t)
+        node.on_message("goal", "k", goal_msg(0, 1, t, [3, 0, 0, 1.0, 0.5], [1, 1, .8, .8, .8],
+                                              0, True), t)
+        node.on_brief((7, 0, t, 0.65, 0.0, 0.0, 0.0), t)  # the body keeps saying where
+        node.table.confirm_bodies([7])
+        outs += node.step(t, lambda t=t: t)
+        t = node.next_step_ns()
+    return outs
+
+
+def test_a_robot_behind_a_body_tells_it_is_stuck_and_with_the_detour_off_stays():
+    node = _blocked_robot(detour=False)
+    outs = _run(node, 3.0)
+    states = [o.msg for o in outs if o.kind == "robot_state"]
+    events = [validate(o.msg, "event") for o in outs if o.kind == "event"]
+    assert [e["kind"] for e in events] == ["stuck"]
+    assert events[0]["robot"] == 0 and events[0]["side"] == 0
+    assert 1.0 <= events[0]["stuck_s"] <= 1.1
+    assert all(np.hypot(*m["u"]) < 1e-6 for m in states)  # it never moved
+    assert states[-1]["stuck_s"] >= 2.9 and states[-1]["detours"] == 0
+
+
+def test_a_robot_behind_a_body_detours_round_it_with_the_detour_on():
+    node = _blocked_robot(detour=True)
+    outs = _run(node, 6.0)
+    states = [o.msg for o in outs if o.kind == "robot_state"]
+    events = [o.msg for o in outs if o.kind == "event"]
+    assert events[0]["kind"] == "stuck" and events[0]["side"] == 1
+    modes = [m["mode"] for m in states]
+    assert "detour" in modes and node.detours >= 1
+    # it went round: never into the body, and past it
+    d = [math.hypot(m["p"][0] - 0.65, m["p"][1]) for m in states]
+    assert min(d) >= 0.5 - 1e-6
+    assert states[-1]["p"][0] > 0.65
+
+
+# ---------------------------------------------------------------------------- the group
+
+def test_the_stall_watch_tells_a_flat_lyapunov_function_short_of_the_goal():
+    w = StallWatch(window_s=10.0, fraction=0.05)
+    changes = [(t, w.update(t, 2.0 * math.exp(-0.5 * t), False)) for t in range(0, 12)]
+    assert not any(c for _, c in changes) and not w.stalled  # falling fast: no stall
+    for t in range(12, 24):
+        changed = w.update(t, 0.005, False)  # flat from 12 s on, below what came before
+        if changed:
+            break
+    # the first time the window (10 s) holds only the flat stretch
+    assert w.stalled and t == 22 and w.since_s == 12
+    assert w.update(23, 0.005, True) and not w.stalled  # at the goal: not a stall
+    w.reset()
+    assert not w.update(24, 0.005, False)  # a new goal: no history, no verdict
+
+
+def _paper4_with_a_block(seed: int, at=(1.0, 1.0), half: float = 0.15):
+    data = tomllib.loads((EXAMPLES_DIR / "paper-4-robots.toml").read_text())
+    data["seed"] = seed
+    data["duration_s"] = 70.0
+    x, y = at
+    data["obstacles"] = [{"vertices": [[x - half, y - half], [x + half, y - half],
+                                       [x + half, y + half], [x - half, y + half]]}]
+    return parse_scenario(data, "paper-4-block")
+
+
+@pytest.mark.slow
+def test_a_block_of_a_robots_size_on_the_way_stalls_the_group_without_the_detour():
+    sc = _paper4_with_a_block(seed=2)
+    off = run_twin(_detour(sc, False)).summary
+    assert not off["converged"] and off["stopped_because"] == "stalled"
+    assert off["stalls"]["count"] >= 1 and not off["stalls"]["ended"]
+    assert off["stalls"]["robots"] and off["detours"]["count"] == 0
+    on = run_twin(_detour(sc, True)).summary
+    assert on["converged"] and on["stopped_because"] == "converged"
+    assert on["collisions_true"] == 0 and on["wall_contacts"] == 0
+    assert on["detours"]["count"] >= 1 and on["detours"]["ticks"] > 0
+
+
+@pytest.mark.slow
+def test_survivors_behind_dropped_robots_get_there_with_the_detour():
+    sc = load_scenario(EXAMPLES_DIR / "paper-20-robots.toml").with_overrides(seed=1,
+                                                                            duration_s=60.0)
+    plan = parse_fault_args(sc.robots, sc.seed, drops=["random:4@5"])
+    off = run_twin(_detour(sc, False), faults=plan).summary
+    assert not off["converged"] and off["stopped_because"] == "stalled"
+    events: list[dict] = []
+
+    def sink(key: str, m: dict, _t: int) -> None:
+        if key.endswith("/event") or "/event/" in key:
+            events.append(m)
+
+    on = run_twin(_detour(sc, True), faults=plan, sink=sink).summary
+    assert on["converged"], on["final_error"]
+    assert on["collisions"] == 0 and on["collisions_true"] == 0
+    stuck = {e["robot"] for e in events if e["kind"] == "stuck"}
+    assert stuck - set(on["dropped"])  # survivors were stuck, and got out
+    assert set(on["stalls"]["robots"]) == stuck and on["stalls"]["count"] == 0
