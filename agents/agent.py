@@ -6,6 +6,7 @@ twin runs), a Zenoh bus, the swarm's clock, and the loop of :func:`swarm.net.hos
 
 from __future__ import annotations
 
+import logging
 import threading
 
 import numpy as np
@@ -17,6 +18,8 @@ from swarm.net.zenoh_bus import Bus, stop_on_signals
 from swarm.nodes.robot import RobotConfig, RobotNode
 
 __all__ = ["run_agent"]
+
+_log = logging.getLogger("swarm.agent")
 
 
 def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
@@ -40,6 +43,11 @@ def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
     faults = LinkFaults(net.latency_ms / 1e3, net.jitter_ms / 1e3, net.loss,
                         np.random.default_rng([cfg.seed, cfg.rid, 7]))
     with Bus(cfg.prefix, connect=connect) as bus:
+        _log.info("robot %d: connected to %s (prefix %s), %.1f Hz, scope %s", cfg.rid,
+                  ", ".join(connect), cfg.prefix, 1.0 / cfg.period_s, cfg.scope)
         stats = run_node(node, bus, clock, stop, faults, io_nice, duration_s)
-    return {"ticks": node.seq, "missed": node.missed, "invalid": stats["invalid"],
-            "lost": stats["lost"], "pose": list(node.pose)}
+    out = {"ticks": node.seq, "missed": node.missed, "invalid": stats["invalid"],
+           "lost": stats["lost"], "detours": node.detours, "pose": list(node.pose)}
+    _log.info("robot %d: stopped after %d ticks (%d missed, %d detours, %d invalid messages "
+              "dropped)", cfg.rid, node.seq, node.missed, node.detours, stats["invalid"])
+    return out

@@ -11,7 +11,15 @@ import argparse
 import sys
 
 from swarm.launch import commands, logs_cli
-from swarm.launch.common import EXIT_USAGE, Parser, UsageError, scenario_options
+from swarm.launch.common import (
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    Parser,
+    UsageError,
+    logging_options,
+    scenario_options,
+    setup_logging,
+)
 
 from swarm import __version__
 from swarm.mission.faults import FaultError
@@ -28,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_subcommands(sub, common)
     logs_cli.add_log_subcommands(sub, common)
+    for p in sub.choices.values():  # -v and --log-level on every command
+        logging_options(p)
     return parser
 
 
@@ -38,10 +48,11 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return EXIT_USAGE
+        setup_logging(args)
         return int(args.func(args))
     except (UsageError, ScenarioError, FaultError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED

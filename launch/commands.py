@@ -10,12 +10,15 @@ them all on this one.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 from swarm.launch.common import (
     EXIT_FAIL,
+    EXIT_INTERRUPTED,
     EXIT_OK,
+    LOG_LEVEL_ENV,
     UsageError,
     check_prefix,
     connect_endpoints,
@@ -29,6 +32,8 @@ from swarm.launch.common import (
     run_ok,
     scenario_passthrough,
     scope_option,
+    setup_logging,
+    start_warnings,
     write_json,
 )
 
@@ -43,6 +48,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     sc = resolve_scenario(args)
     plan = fault_plan(args, sc)
+    start_warnings(sc, plan)
     sink = None
     recorder = None
     if getattr(args, "record", None):
@@ -92,7 +98,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     net = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss).default_net
     cfg = robot_config(sc, args.id, scope=args.scope, cell_m=args.cell, prefix=args.prefix)
     cfg = dataclasses.replace(cfg, latency_probe=args.latency_probe)
-    run_agent(cfg, connect, net, io_nice=args.io_nice)
+    stats = run_agent(cfg, connect, net, io_nice=args.io_nice, duration_s=args.duration)
+    write_json(args.json, stats)
     return EXIT_OK
 
 
@@ -100,8 +107,10 @@ def cmd_observer(args: argparse.Namespace) -> int:
     from swarm.observer.observer import run_observer
 
     sc = resolve_scenario(args)
-    run_observer(args.prefix, connect_endpoints(args), rate_hz=args.rate_hz or sc.observer_rate_hz,
-                 noise_m=sc.observer_noise_m, seed=sc.seed)
+    stats = run_observer(args.prefix, connect_endpoints(args),
+                         rate_hz=args.rate_hz or sc.observer_rate_hz,
+                         noise_m=sc.observer_noise_m, seed=sc.seed, duration_s=args.duration)
+    write_json(args.json, stats)
     return EXIT_OK
 
 
@@ -109,7 +118,9 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     from swarm.observer.supervisor import run_supervisor
 
     sc = resolve_scenario(args)
-    run_supervisor(sc, args.prefix, connect_endpoints(args), start_timeout_s=args.start_timeout)
+    stats = run_supervisor(sc, args.prefix, connect_endpoints(args),
+                           start_timeout_s=args.start_timeout, duration_s=args.duration)
+    write_json(args.json, stats)
     return EXIT_OK
 
 
@@ -123,6 +134,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
     scope = args.scope
     plan = fault_plan(args, sc)
+    start_warnings(sc, plan)
+    os.environ[LOG_LEVEL_ENV] = setup_logging(args)  # the children log as this one does
     from swarm.launch.recording import launch_record_path
 
     record = launch_record_path(args.record, args.no_record, sc.name)
@@ -134,6 +147,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     summary["scope"] = scope
     write_json(args.json, summary)
     print_summary(summary, title=f"swarm launch: {sc.name} ({sc.robots} robots, seed {sc.seed})")
+    if summary.get("stopped_because") == "interrupted":
+        return EXIT_INTERRUPTED
     return EXIT_OK if run_ok(summary) and not summary.get("crashed") else EXIT_FAIL
 
 

@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
+import os
+import sys
 from pathlib import Path
 
 from swarm.mission.scenario import (
@@ -19,7 +22,55 @@ from swarm.mission.scenario import (
 from swarm.net import DEFAULT_PORT
 
 DEFAULT_SCENARIO = "paper-20-robots"
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+#: Exit statuses (README, "Exit codes"): done; the run failed (not converged, a collision,
+#: a process that crashed); bad input or a known failure at start; interrupted (Ctrl-C).
+EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+#: The log level a launch hands its children (they log to their own output).
+LOG_LEVEL_ENV = "SWARM_LOG_LEVEL"
+_LEVELS = ("debug", "info", "warning", "error")
+
+
+class _Formatter(logging.Formatter):
+    """``warning: ...``, ``error: ...``; info lines as they are."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = record.getMessage()
+        if record.levelno >= logging.WARNING or record.levelno < logging.INFO:
+            return f"{record.levelname.lower()}: {msg}"
+        return msg
+
+
+def logging_options(p: argparse.ArgumentParser) -> None:
+    """``-v`` and ``--log-level``, on every command (Python's logging, to stderr)."""
+    g = p.add_argument_group("logging")
+    g.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more detail on stderr (-v: debug)")
+    g.add_argument("--log-level", choices=_LEVELS, type=str.lower,
+                   help=f"the level of what is logged (default info; ${LOG_LEVEL_ENV})")
+
+
+def setup_logging(args: argparse.Namespace) -> str:
+    """Configure the ``swarm`` loggers from the options (or the environment); returns the
+    level's name, for the children of a launch."""
+    level = getattr(args, "log_level", None) or os.environ.get(LOG_LEVEL_ENV, "").lower() \
+        or "info"
+    if getattr(args, "verbose", 0):
+        level = "debug"
+    if level not in _LEVELS:
+        level = "info"
+    log = logging.getLogger("swarm")
+    log.handlers.clear()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Formatter())
+    log.addHandler(handler)
+    log.setLevel(level.upper())
+    log.propagate = False
+    return level
+
+
+def warn(msg: str) -> None:
+    """One warning line on stderr."""
+    logging.getLogger("swarm").warning(msg)
 
 
 class UsageError(Exception):
@@ -162,15 +213,26 @@ def check_prefix(prefix: str) -> None:
 
 
 def scenario_passthrough(args: argparse.Namespace) -> list[str]:
-    """The scenario and its overrides, as arguments for a child process."""
+    """The scenario and its overrides, as arguments for a child process (not the
+    duration: the launcher ends its children)."""
     sc = resolve_scenario(args)
     out = [args.scenario, "-n", str(sc.robots), "--seed", str(sc.seed)]
     if args.goal:
         out += ["--goal", args.goal]
     if args.rate:
         out += ["--rate", args.rate]
-    if args.duration:
-        out += ["--duration", str(args.duration)]
     return out
+
+
+def start_warnings(sc: Scenario, plan=None) -> None:
+    """What a user should know before a run starts: goals tighter than their group can
+    hold (docs/math.md section 11), faults scheduled after the run's end."""
+    for w in sc.tight_goals():
+        warn(w)
+    if plan is not None:
+        late = [f.describe() for f in plan.timed if f.t_s > sc.duration_s]
+        if late:
+            warn(f"after the run's end ({sc.duration_s:g} s), so never injected: "
+                 f"{', '.join(late)}")
 
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 
 from swarm.net.host import WallClock, run_node
@@ -10,6 +11,8 @@ from swarm.net.zenoh_bus import Bus, stop_on_signals
 from swarm.nodes.observer import ObserverNode
 
 __all__ = ["run_observer"]
+
+_log = logging.getLogger("swarm.observer")
 
 
 def run_observer(prefix: str, connect: list[str], rate_hz: float = 20.0, noise_m: float = 0.0,
@@ -20,6 +23,10 @@ def run_observer(prefix: str, connect: list[str], rate_hz: float = 20.0, noise_m
     clock = WallClock()
     node = ObserverNode(prefix, rate_hz, noise_m, seed, stale_s, start_ns=clock())
     with Bus(prefix, connect=connect) as bus:
+        _log.info("observer: connected to %s (prefix %s), %.0f Hz", ", ".join(connect), prefix,
+                  rate_hz)
         stats = run_node(node, bus, clock, stop, duration_s=duration_s)
+    _log.info("observer: stopped after %d abstract states and %d lists of bodies (%d invalid "
+              "messages dropped)", node.published, node.bodies_seq, stats["invalid"])
     return {"published": node.published, "bodies_published": node.bodies_seq,
             "invalid": stats["invalid"]}

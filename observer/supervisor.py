@@ -3,6 +3,7 @@ A thin shell around :class:`swarm.nodes.supervisor.SupervisorNode`."""
 
 from __future__ import annotations
 
+import logging
 import threading
 
 from swarm.mission.scenario import Scenario
@@ -11,6 +12,8 @@ from swarm.net.zenoh_bus import Bus, stop_on_signals
 from swarm.nodes.from_scenario import supervisor_node
 
 __all__ = ["run_supervisor"]
+
+_log = logging.getLogger("swarm.supervisor")
 
 
 def run_supervisor(sc: Scenario, prefix: str, connect: list[str],
@@ -22,6 +25,12 @@ def run_supervisor(sc: Scenario, prefix: str, connect: list[str],
     clock = WallClock()
     node = supervisor_node(sc, prefix, clock(), expected_robots, start_timeout_s)
     with Bus(prefix, connect=connect) as bus:
+        _log.info("supervisor: connected to %s (prefix %s), waiting for %d robots",
+                  ", ".join(connect), prefix, node.expected)
         stats = run_node(node, bus, clock, stop, duration_s=duration_s)
-    return {"goals_published": node.seq, "splits": node.mission.splits,
-            "merges": node.mission.merges, "invalid": stats["invalid"]}
+    _log.info("supervisor: stopped after %d goals and memberships, %d splits, %d merges (%d "
+              "invalid messages dropped)", node.seq, node.mission.splits, node.mission.merges,
+              stats["invalid"])
+    return {"started": node.started, "goals_published": node.seq,
+            "splits": node.mission.splits, "merges": node.mission.merges,
+            "invalid": stats["invalid"]}

@@ -135,6 +135,32 @@ class Scenario:
             return self.groups
         return (GroupSpec(tuple(range(self.robots)), self.start_region, self.goals),)
 
+    def tight_goals(self) -> list[str]:
+        """A warning for each goal whose shape is tighter than its group can hold, the
+        robots standing the activation radius apart (docs/math.md section 11)."""
+        from swarm.core.packing import tightness
+        from swarm.mission.auction import half_capacities
+
+        d = self.robot.epsilon
+        checks: list[tuple[str, int, tuple[Goal, ...]]] = []
+        for k, spec in enumerate(self.group_specs()):
+            checks.append((f"group {k}", len(spec.robots), spec.goals))
+        if self.split is not None:
+            n = max(len(spec.robots) for spec in self.group_specs())
+            for k, (gl, m) in enumerate(zip(self.split.goals, half_capacities(n),
+                                            strict=False)):
+                checks.append((f"split subgroup {k}", int(m), gl))
+        if self.merge is not None and self.merge.goals:
+            checks.append(("merged group", self.robots, self.merge.goals))
+        out = []
+        for who, n, goals in checks:
+            for i, g in enumerate(goals):
+                why = tightness(g.x[3], g.x[4], n, d)
+                if why:
+                    out.append(f"goal {i + 1} of the {who} ({n} robots): {why} "
+                               f"(docs/math.md section 11)")
+        return out
+
     @property
     def final_goal(self) -> np.ndarray:
         """(5,) the last goal of the mission (the merge's, if there is one)."""
