@@ -37,7 +37,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from swarm.launch.launcher import LaunchOptions, run_launch  # noqa: E402
-
 from swarm.mission.scenario import load_scenario  # noqa: E402
 from swarm.sim.twin import run_twin  # noqa: E402
 

@@ -26,12 +26,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from swarm.observer.recorder import publish_time_of  # noqa: E402
-
 from swarm.core.qp import QPReport  # noqa: E402
 from swarm.core.tick import TickResult  # noqa: E402
 from swarm.log.mcaplog import McapRecorder, read_raw  # noqa: E402
 from swarm.net.zenoh_bus import Bus, free_port, wait_for_port  # noqa: E402
+from swarm.observer.recorder import publish_time_of  # noqa: E402
 from swarm.wire import encode, keys, robot_state_msg  # noqa: E402
 
 

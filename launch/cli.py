@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from swarm import __version__
 from swarm.launch import commands, logs_cli
 from swarm.launch.common import (
     EXIT_INTERRUPTED,
@@ -20,8 +21,6 @@ from swarm.launch.common import (
     scenario_options,
     setup_logging,
 )
-
-from swarm import __version__
 from swarm.mission.faults import FaultError
 from swarm.mission.scenario import ScenarioError
 
@@ -50,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_USAGE
         setup_logging(args)
         return int(args.func(args))
-    except (UsageError, ScenarioError, FaultError) as exc:
+    except (UsageError, ScenarioError, FaultError, ConnectionError) as exc:
+        # (ConnectionError: swarm.net.zenoh_bus.BusError, a session that could not open)
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -36,14 +36,12 @@ from swarm.launch.common import (
     start_warnings,
     write_json,
 )
-
 from swarm.mission.faults import parse_fault_args
 from swarm.net import DEFAULT_PORT
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from swarm.launch.report import print_summary, progress_printer
-
     from swarm.sim.twin import run_twin
 
     sc = resolve_scenario(args)
@@ -62,6 +60,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+        if progress is not None:
+            progress.done()
     summary = result.summary
     if recorder is not None:
         summary["record"] = str(args.record)
@@ -73,13 +73,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
 # --- roles -----------------------------------------------------------------------------
 
 def cmd_hub(args: argparse.Namespace) -> int:
-    from swarm.net.zenoh_bus import run_hub, stop_on_signals
+    from swarm.net.zenoh_bus import free_port, run_hub, stop_on_signals
 
     stop = stop_on_signals()
-    if not 0 < args.port < 65536:
-        raise UsageError(f"--port must be in 1..65535 (got {args.port})")
-    print(f"hub listening on tcp/{args.host}:{args.port}", file=sys.stderr, flush=True)
-    run_hub(args.port, args.host, stop, connect=args.connect)
+    if not 0 <= args.port < 65536:
+        raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
+    port = args.port or free_port(args.host)
+    run_hub(port, args.host, stop, connect=args.connect)
     return EXIT_OK
 
 
@@ -87,7 +87,6 @@ def cmd_agent(args: argparse.Namespace) -> int:
     import dataclasses
 
     from swarm.agents.agent import run_agent
-
     from swarm.nodes.from_scenario import robot_config
 
     sc = resolve_scenario(args)
@@ -130,8 +129,15 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     sc = resolve_scenario(args)
     check_prefix(args.prefix)
-    if args.port is not None and not 0 < args.port < 65536:
-        raise UsageError(f"--port must be in 1..65535 (got {args.port})")
+    if args.port is not None and not 0 <= args.port < 65536:
+        raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
+    if args.port:
+        from swarm.net.zenoh_bus import port_free
+
+        if not port_free(args.port):
+            raise UsageError(f"port {args.port} on 127.0.0.1 is in use (another program, or "
+                             f"another hub, listens there): choose another with --port, or "
+                             f"leave it out for a free one")
     scope = args.scope
     plan = fault_plan(args, sc)
     start_warnings(sc, plan)
@@ -249,7 +255,7 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
 
     p = sub.add_parser("hub", help="run the Zenoh router that every process connects to")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
-                   help=f"port to listen on (default {DEFAULT_PORT})")
+                   help=f"port to listen on (default {DEFAULT_PORT}; 0: a free one, printed)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1; 0.0.0.0 for other machines)")
     p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",

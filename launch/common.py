@@ -47,6 +47,9 @@ def logging_options(p: argparse.ArgumentParser) -> None:
                    help="more detail on stderr (-v: debug)")
     g.add_argument("--log-level", choices=_LEVELS, type=str.lower,
                    help=f"the level of what is logged (default info; ${LOG_LEVEL_ENV})")
+    if "-q" not in p._option_string_actions:  # (sim, record, analyze have their own -q)
+        g.add_argument("-q", "--quiet", action="store_true",
+                       help="log warnings and errors only")
 
 
 def setup_logging(args: argparse.Namespace) -> str:
@@ -54,6 +57,8 @@ def setup_logging(args: argparse.Namespace) -> str:
     level's name, for the children of a launch."""
     level = getattr(args, "log_level", None) or os.environ.get(LOG_LEVEL_ENV, "").lower() \
         or "info"
+    if getattr(args, "quiet", False) and not getattr(args, "log_level", None):
+        level = "warning"
     if getattr(args, "verbose", 0):
         level = "debug"
     if level not in _LEVELS:

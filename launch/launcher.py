@@ -8,6 +8,7 @@ SIGKILL after a grace period.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import signal
@@ -23,6 +24,7 @@ import numpy as np
 
 from swarm.core.abstraction import abstract_error
 from swarm.core.tick import obstacle_edges
+from swarm.launch.report import ProgressLine, error_text
 from swarm.log.summary import SummaryBuilder
 from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
@@ -98,7 +100,6 @@ class Launcher:
             raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
         if o.record:
             from swarm.launch.recording import recorder_args, wait_for_recorder
-
             rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common))
             wait_for_recorder(rec.proc, o.record, 15.0)
         self.spawn("observer", "0", ["observer", *o.scenario_args, *common])
@@ -302,7 +303,7 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -
         launcher.signal_child(f.action[5:], "0", signal.SIGKILL)
     elif f.action in ("restart-observer", "restart-hub"):
         launcher.respawn(f.action[8:], "0")
-    console.print(f"fault: {f.describe()}", highlight=False)
+    logging.getLogger("swarm.launch").info("fault: %s", f.describe())
 
 
 #: How much lower the launcher's bookkeeping runs than the processes it starts.
@@ -358,6 +359,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                           lambda _k, _m, _t: start_seen.set(), "event")
             bus.watch_alive("agent", mon.on_alive)
             halt = threading.Event()
+            line = ProgressLine()
             live = None
             render = None
             t_run_at: list[float] = []  # when the run began (the dashboard's clock)
@@ -392,13 +394,12 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                     if opts.headless:
                         with mon.lock:
                             n = len(mon.alive)
-                        console.print(f"starting: {n}/{sc.robots} agents alive", end="\r")
+                        line.show(f"starting: {n}/{sc.robots} robots alive")
                 t_run = time.monotonic()
                 t_run_at.append(t_run)
                 for text in opts.faults.net_descriptions():  # recorded with the run
                     bus.put(keys.event(opts.prefix, "fault"),
                             event_msg(time.time_ns(), "net-fault", text))
-                last_line = 0.0
                 schedule = list(opts.faults.timed)
                 while not failed:
                     if stop.wait(0.25):
@@ -417,19 +418,22 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                         break
                     while schedule and schedule[0].t_s <= elapsed:
                         _inject(schedule.pop(0), launcher, bus, opts.prefix, console)
-                    # (the monitor thread draws the dashboard; headless, a line a second)
-                    if live is None and time.monotonic() - last_line > 1.0:
-                        last_line = time.monotonic()
+                    # (the monitor thread draws the dashboard; headless, a progress line)
+                    if live is None:
                         with mon.lock:
-                            g = mon.groups.get(0)
-                            goal = mon.goals.get(0)
+                            gid = max(mon.groups, default=None)
+                            g = mon.groups.get(gid)
+                            goal = mon.goals.get(gid)
                             n = len(mon.alive)
+                            stalled = bool(mon.stalled)
                         txt = "waiting for the abstract state"
                         if g is not None and goal is not None:
-                            e = abstract_error(np.asarray(goal), np.asarray(g["x"]))
-                            txt = f"|err| {float(np.linalg.norm(e)):.3f}"
-                        console.print(f"t={elapsed:6.1f} s  {n} agents  {txt}", highlight=False)
+                            txt = error_text(abstract_error(np.asarray(goal),
+                                                            np.asarray(g["x"])))
+                        line.show(f"t={elapsed:6.1f} s  {n} robots  {txt}"
+                                  + ("  STALLED" if stalled else ""))
             finally:
+                line.done()
                 # the end of the run, recorded like any message: an analysis of the log
                 # stops here, before the processes are ended one by one
                 bus.put(keys.event(opts.prefix, "stop"),

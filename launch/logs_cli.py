@@ -27,7 +27,6 @@ from swarm.launch.common import (
     positive_float,
     write_json,
 )
-
 from swarm.net.zenoh_bus import install_stop_handlers
 
 __all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cmd_recover",
@@ -66,11 +65,16 @@ def default_recovered_path(path: str) -> str:
 
 @_one_line_errors
 def cmd_record(args: argparse.Namespace) -> int:
+    from swarm.log.mcaplog import run_metadata
     from swarm.observer.recorder import run_recorder
 
-    from swarm.log.mcaplog import run_metadata
-
     connect = connect_endpoints(args)
+    from swarm.net.zenoh_bus import reachable
+
+    if not reachable(connect):
+        raise UsageError(f"no hub answers at {', '.join(connect)}: start one there "
+                         f"(swarm hub --port PORT), or record a swarm launch (it records "
+                         f"by default)")
     md = run_metadata(None, sys.argv, "record", prefix=args.prefix)
     if args.metadata:
         try:
@@ -143,10 +147,9 @@ def _replay_dashboard(groups: dict, goals: dict, robots: dict, t_log: float, sen
 def cmd_replay(args: argparse.Namespace) -> int:
     from collections import Counter
 
-    from swarm.observer.recorder import open_bus
-
     from swarm.log.mcaplog import LogError, read_raw
     from swarm.net.zenoh_bus import free_port, wait_for_port
+    from swarm.observer.recorder import open_bus
     from swarm.wire import decode
 
     if args.port is not None and args.connect:
@@ -186,6 +189,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             connect = [f"tcp/127.0.0.1:{port}"]
         else:
             connect = connect_endpoints(args)
+            from swarm.net.zenoh_bus import reachable
+
+            if not reachable(connect):
+                raise UsageError(f"no hub answers at {', '.join(connect)}: start one there "
+                                 f"(swarm hub), or give --port 0 to replay into a hub of "
+                                 f"its own")
         print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
               f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
         try:
@@ -298,7 +307,6 @@ class _ProgressBar:
 @_one_line_errors
 def cmd_analyze(args: argparse.Namespace) -> int:
     from swarm.launch.report import print_summary
-
     from swarm.log.analysis import analyze, draw_figures
     from swarm.log.mcaplog import LogError
 

@@ -44,19 +44,57 @@ def print_summary(summary: dict, title: str, console: Console | None = None) -> 
     console.print(table)
 
 
-def progress_printer(sc: Scenario) -> Callable[[float, dict], None]:
-    """A one-line progress report on stderr, at most a few times a second."""
-    console = Console(file=sys.stderr)
-    last = [0.0]
+class ProgressLine:
+    """One progress line on stderr: on a terminal, one line updated in place (a few times
+    a second); written to a file or a pipe, plain lines (one a second) with no control
+    characters."""
+
+    def __init__(self, stream=None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every_s = 0.25 if self.tty else 1.0
+        self._last = -1e9
+        self._width = 0
+
+    def show(self, text: str, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < self.every_s:
+            return
+        self._last = now
+        if self.tty:
+            pad = max(0, self._width - len(text))
+            self.stream.write("\r" + text + " " * pad)
+            self._width = len(text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        """End the updated line (on a terminal), so that what follows starts afresh."""
+        if self.tty and self._width:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._width = 0
+
+
+_UNITS = ("m", "m", "rad", "m2", "m2")
+
+
+def error_text(err) -> str:
+    """An error x_des - x in words: ``error mu1 +0.123 m  mu2 ...``."""
+    return "error " + "  ".join(f"{n} {e:+.3f} {u}"
+                                for n, e, u in zip(_ERR_NAMES, err, _UNITS, strict=True))
+
+
+def progress_printer(sc: Scenario, line: ProgressLine | None = None
+                     ) -> Callable[[float, dict], None]:
+    """The twin's progress: simulated time and the main group's error x_des - x."""
+    line = line or ProgressLine()
 
     def show(t: float, status: dict) -> None:
-        now = time.monotonic()
-        if now - last[0] < 0.25:
-            return
-        last[0] = now
         err = status.get("error")
-        txt = "waiting for the abstract state" if err is None else \
-            "  ".join(f"{n}={e:+.3f}" for n, e in zip(_ERR_NAMES, err, strict=True))
-        console.print(f"[dim]t={t:6.1f}/{sc.duration_s:.0f} s[/]  {txt}", highlight=False)
+        txt = "waiting for the abstract state" if err is None else error_text(err)
+        line.show(f"t={t:6.1f}/{sc.duration_s:.0f} s  {txt}")
 
+    show.done = line.done  # type: ignore[attr-defined]
     return show

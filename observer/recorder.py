@@ -131,11 +131,6 @@ def run_recorder(
 
 
 def open_bus(prefix: str, connect: list[str]) -> Bus:
-    """An open client Bus, or ConnectionError (one line) if no hub answers in time."""
-    bus = Bus(prefix, connect=connect)
-    try:
-        bus.open()
-    except Exception as exc:  # zenoh's error type: this module does not import zenoh
-        text = " ".join(str(exc).split()).split(" at /")[0][:160]
-        raise ConnectionError(f"cannot connect to {', '.join(connect)}: {text}") from None
-    return bus
+    """An open client Bus, or :class:`swarm.net.zenoh_bus.BusError` (a ConnectionError, one
+    line) if no hub answers in time."""
+    return Bus(prefix, connect=connect).open()

@@ -8,8 +8,8 @@ import shutil
 
 import numpy as np
 import pytest
-from swarm.launch.cli import main
 
+from swarm.launch.cli import main
 from swarm.log.analysis import FIGURES, analyze, draw_figures, run_parameters
 from swarm.log.mcaplog import LogError, read_raw
 from swarm.mission.scenario import EXAMPLES_DIR

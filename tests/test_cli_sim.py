@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from swarm.launch.cli import main
 
+from swarm.launch.cli import main
 from swarm.mission.scenario import EXAMPLES_DIR
 
 PAPER4 = str(EXAMPLES_DIR / "paper-4-robots.toml")

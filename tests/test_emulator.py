@@ -211,8 +211,8 @@ def test_the_dashboard_is_drawn_while_the_robots_run():
     import io
 
     from rich.console import Console
-    from swarm.launch.launcher import LaunchOptions, run_launch
 
+    from swarm.launch.launcher import LaunchOptions, run_launch
     from swarm.mission.scenario import load_scenario
 
     path = str(EXAMPLES / "paper-4-robots.toml")

@@ -6,8 +6,8 @@ import subprocess
 import sys
 
 from helpers_proc import end_process
-from swarm.launch.launcher import Child, Launcher, LaunchOptions, exit_report
 
+from swarm.launch.launcher import Child, Launcher, LaunchOptions, exit_report
 from swarm.mission.scenario import load_scenario
 
 CODE = {

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from helpers_proc import ROOT, swarm_cmd
 from scipy.optimize import linear_sum_assignment
-from swarm.launch.cli import main
 
 from swarm.core.abstraction import abstract_state
 from swarm.core.drive import reference_point
+from swarm.launch.cli import main
 from swarm.mission.auction import half_capacities, slot_groups, split_benefit, stochastic_choice
 from swarm.mission.groups import (
     GoalSequencer,

@@ -8,8 +8,8 @@ import json
 
 import numpy as np
 import pytest
-from swarm.launch.cli import main
 
+from swarm.launch.cli import main
 from swarm.mission.faults import FaultError, parse_fault_args
 from swarm.mission.scenario import EXAMPLES_DIR, load_scenario
 from swarm.sim.twin import run_twin

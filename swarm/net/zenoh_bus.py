@@ -39,7 +39,12 @@ from swarm.wire import (
     validate,
 )
 
-__all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT"]
+__all__ = ["Bus", "BusError", "zenoh_config", "free_port", "wait_for_port", "port_free",
+           "reachable", "DEFAULT_PORT"]
+
+
+class BusError(ConnectionError):
+    """A session that could not open, in one line that says why and what to do."""
 
 # Zenoh's runtimes start two worker threads each for receiving and for application
 # tasks.  With dozens of robot processes on a few cores, one each costs less: about 20 %
@@ -54,11 +59,65 @@ _ENCODING = zenoh.Encoding("application/msgpack")
 _log = logging.getLogger("swarm.net.zenoh_bus")
 
 
+#: How long a client waits for its hub at start (it may be started first).
+CONNECT_TIMEOUT_MS = 10000
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that is free on ``host`` right now (tests and launches pick their own)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """True if nothing listens on ``host:port`` (this process can bind it now)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+        return True
+
+
+def reachable(endpoints: list[str], deadline_s: float = 2.0) -> bool:
+    """True if a TCP connection to one of ``endpoints`` (``tcp/HOST:PORT``, ``tls/...``)
+    succeeds within the deadline: something listens there (a command that needs a hub
+    now says so at once instead of waiting for Zenoh's connect timeout)."""
+    end = time.monotonic() + deadline_s
+    hosts = []
+    for e in endpoints:
+        _, _, addr = e.partition("/")
+        host, _, port = addr.rpartition(":")
+        if port.isdigit():
+            hosts.append((host.strip("[]"), int(port)))
+    if not hosts:
+        return True  # not a TCP address: let Zenoh tell
+    while True:
+        for host, port in hosts:
+            try:
+                with socket.create_connection((host, port), timeout=0.2):
+                    return True
+            except OSError:
+                pass
+        if time.monotonic() >= end:
+            return False
+        time.sleep(0.05)
+
+
+def _why(exc: Exception, listen: list[str] | None, connect: list[str] | None) -> str:
+    """zenoh's error as one line, with the fix where there is one."""
+    text = " ".join(str(exc).split())
+    short = text.split(" at /")[0][:200]
+    if "Address already in use" in text:
+        where = ", ".join(listen or [])
+        return (f"{where}: the port is in use (another program, or another hub, listens "
+                f"there): choose another port, or 0 for a free one")
+    if "Unable to connect" in text or "Timeout" in text:
+        where = ", ".join(connect or [])
+        return (f"no hub answered at {where}: start one there (swarm hub --port PORT), check "
+                f"the address, or give --port 0 where a command can start its own")
+    return short
 
 
 def wait_for_port(host: str, port: int, deadline_s: float) -> bool:
@@ -97,7 +156,7 @@ def zenoh_config(
         conf.insert_json5("listen/endpoints", "[]")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-        conf.insert_json5("connect/timeout_ms", "10000")
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
         conf.insert_json5("connect/retry", json.dumps(
             {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
@@ -134,6 +193,7 @@ class Bus:
         self.invalid = DecodeCounter()
         self.received = 0
         self._conf = zenoh_config(mode, listen, connect, lease_ms)
+        self._listen, self._connect, self._mode = listen, connect, mode
         self._session: zenoh.Session | None = None
         self._keep: list[Any] = []  # tokens and subscribers must stay referenced
         self._publishers: dict[str, Any] = {}
@@ -141,7 +201,14 @@ class Bus:
 
     # -- lifecycle ------------------------------------------------------------------
     def open(self) -> Bus:
-        self._session = zenoh.open(self._conf)
+        """Open the session; BusError (one line: why, and the fix) if it cannot."""
+        if self._connect and self._mode == "client" and not reachable(self._connect, 0.2):
+            _log.info("no hub at %s yet: waiting up to %d s for one", ", ".join(self._connect),
+                      CONNECT_TIMEOUT_MS // 1000)
+        try:
+            self._session = zenoh.open(self._conf)
+        except Exception as exc:  # zenoh.ZError: a port in use, no hub, a refused link
+            raise BusError(_why(exc, self._listen, self._connect)) from None
         return self
 
     def close(self) -> None:
@@ -525,9 +592,12 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
 
 def run_hub(port: int, host: str = "127.0.0.1", stop: threading.Event | None = None,
             extra_listen: list[str] | None = None, connect: list[str] | None = None) -> None:
-    """Run a Zenoh router on ``tcp/host:port`` until ``stop`` is set."""
+    """Run a Zenoh router on ``tcp/host:port`` until ``stop`` is set (BusError, one line,
+    if it cannot listen there)."""
     listen = [f"tcp/{host}:{port}"] + list(extra_listen or [])
     stop = stop or threading.Event()
     with Bus(listen=listen, connect=connect, mode="router"):
+        _log.info("hub listening on %s%s", ", ".join(listen),
+                  f", linked to {', '.join(connect)}" if connect else "")
         while not stop.wait(0.5):
             pass
