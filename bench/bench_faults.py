@@ -83,7 +83,8 @@ def drop_table(ks: list[int], ts: list[float], seeds: list[int], twin: bool) -> 
                 tc = s["time_to_converge_s"]
                 print(f"{spec:>14} {seed:>4} {'yes' if s['converged'] else 'NO':>5} "
                       f"{'-' if tc is None else f'{tc:.1f}':>7} {c:>4} "
-                      f"{len(s['stalls']['robots']):>5} {s['detours']['count']:>7} "
+                      f"{len(s.get('stalls', {}).get('robots', [])):>5} "
+                      f"{s.get('detours', {}).get('count', 0):>7} "
                       f"{s.get('stopped_because', '-'):>10}", flush=True)
     print(f"\nconverged {conv} of {cells} ({100 * conv / max(1, cells):.0f} %), "
           f"collisions {coll}")

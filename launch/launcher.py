@@ -445,10 +445,10 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             inbox.drain(mon.on_message, budget_s=2.0)  # what arrived since the last look
             with mon.lock:
                 builder = mon.builder
-                summary = builder.summary() if builder is not None else {
-                    "robots": 0, "converged": False, "time_to_converge_s": None,
-                    "final_error": None, "min_separation_m": None, "collisions": 0,
-                    "qp": {}, "duration_s": 0.0}
+                if builder is None:  # the run never started: the same keys, all empty
+                    builder = SummaryBuilder(sc.robot.rho, sc.tolerance, sc.hold_s,
+                                             time.time_ns())
+                summary = builder.summary()
                 if bus.invalid.total:  # what the launcher itself dropped, and why
                     by = summary.setdefault("messages_invalid_by", {})
                     by["launcher"] = bus.invalid.total
