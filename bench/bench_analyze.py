@@ -23,7 +23,8 @@ import msgpack
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from swarm.log.analysis import FEED_KINDS, analyze, draw_figures, run_parameters  # noqa: E402
+from swarm.log.analysis import FEED_KINDS, analyze, run_parameters  # noqa: E402
+from swarm.log.figures import draw_figures  # noqa: E402
 from swarm.log.mcaplog import LogMessages, McapRecorder, read_raw, run_metadata  # noqa: E402
 from swarm.log.summary import SummaryBuilder  # noqa: E402
 from swarm.mission.scenario import load_scenario  # noqa: E402

@@ -24,7 +24,7 @@ import numpy as np
 
 from swarm.core.abstraction import abstract_error
 from swarm.core.tick import obstacle_edges
-from swarm.launch.report import ProgressLine, error_text
+from swarm.launch.report import ProgressLine, error_text, fault_status, robot_status
 from swarm.log.summary import SummaryBuilder
 from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
@@ -208,7 +208,7 @@ class _Monitor:
         self.t0_ns = 0
         self.alive: set[str] = set()
         self.stalled: set[int] = set()  # groups whose L has stopped falling (stall events)
-        self.gone: dict[int, str] = {}  # robots dropped or frozen: "dead", "frozen"
+        self.gone: dict[int, str] = {}  # robots dropped or frozen: "dropped", "frozen"
         self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
         self.monitor_last_error = ""
 
@@ -240,7 +240,7 @@ class _Monitor:
                 elif k == "stall-end":
                     self.stalled.discard(m.get("group", -1))
                 elif k in ("drop", "freeze") and m.get("robot") is not None:
-                    self.gone[m["robot"]] = "dead" if k == "drop" else "frozen"
+                    self.gone[m["robot"]] = fault_status(k)
             if self.builder is None:
                 if kind in ("goal", "event", "members"):
                     self.pending.append((kind, m))
@@ -278,8 +278,7 @@ def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
     now = time.time_ns()
     for rid, m in sorted(robots.items())[:40]:
         rate = 1.0 / m["dt_s"] if m["dt_s"] > 0 else 0.0
-        stale = (now - m["t_ns"]) * 1e-9 > 1.0
-        mode = gone.get(rid) or ("silent" if stale else m["mode"])
+        mode = robot_status(m, now, gone.get(rid))
         stuck = m.get("stuck_s", 0.0)
         rt.add_row(str(rid), f"{rate:5.1f}", mode, f"{stuck:4.1f}" if stuck else "",
                    m["qp"]["status"], str(m["neighbours"]),

@@ -115,32 +115,67 @@ def _replay_prefix(raw, recorded: str | None) -> str | None:
     return None
 
 
-def _replay_dashboard(groups: dict, goals: dict, robots: dict, t_log: float, sent: int):
-    import numpy as np
-    from rich.console import Group
-    from rich.table import Table
+class ReplayView:
+    """What the replay's dashboard shows, fed with the messages replayed: each group's
+    abstract state x (the state, not the error: the error's norm is its own column), and
+    each robot as the launch dashboard shows it (swarm.launch.report.robot_status:
+    dropped or frozen from the log's fault events, silent, or its mode)."""
 
-    from swarm.core.abstraction import abstract_error
+    KINDS = ("abstract", "goal", "robot_state", "event")
 
-    gt = Table(title=f"replay: t = {t_log:6.1f} s, {sent} messages", title_justify="left")
-    for col in ("group", "n", "mu1", "mu2", "theta", "s1", "s2", "|err|"):
-        gt.add_column(col, justify="right")
-    for g, m in sorted(groups.items()):
-        x = m["x"]
-        err = "-"
-        if g in goals:
-            e = abstract_error(np.asarray(goals[g]), np.asarray(x))
-            err = f"{float(np.linalg.norm(e)):.3f}"
-        gt.add_row(str(g), str(m["n"]), *(f"{v:+.3f}" for v in x), err)
-    rt = Table(title="robots", title_justify="left")
-    for col in ("id", "x", "y", "v", "omega", "mode", "qp"):
-        rt.add_column(col, justify="right")
-    for rid, m in sorted(robots.items())[:30]:
-        rt.add_row(str(rid), f"{m['p'][0]:+.2f}", f"{m['p'][1]:+.2f}", f"{m['v_mps']:+.2f}",
-                   f"{m['omega_radps']:+.2f}", m["mode"], m["qp"]["status"])
-    if len(robots) > 30:
-        rt.caption = f"{len(robots) - 30} more robots not shown"
-    return Group(gt, rt)
+    def __init__(self) -> None:
+        self.groups: dict[int, dict] = {}
+        self.goals: dict[int, list[float]] = {}
+        self.robots: dict[int, dict] = {}
+        self.gone: dict[int, str] = {}  # robots a fault event stopped
+        self.now_ns = 0  # the newest t_ns seen: the senders' clock
+
+    def feed(self, kind: str | None, m: dict) -> None:
+        from swarm.launch.report import fault_status
+
+        self.now_ns = max(self.now_ns, m["t_ns"])
+        if kind == "abstract":
+            self.groups[m["group"]] = m
+        elif kind == "goal":
+            self.goals[m["group"]] = m["x"]
+        elif kind == "event":
+            if m["kind"] in ("drop", "freeze") and isinstance(m.get("robot"), int):
+                self.gone[m["robot"]] = fault_status(m["kind"])
+        elif kind == "robot_state":
+            self.robots[m["id"]] = m
+
+    def render(self, t_log: float, sent: int):
+        import numpy as np
+        from rich.console import Group
+        from rich.table import Table
+
+        from swarm.core.abstraction import abstract_error
+        from swarm.launch.report import robot_status
+
+        gt = Table(title=f"replay: t = {t_log:6.1f} s, {sent} messages    groups: state x",
+                   title_justify="left")
+        for col in ("group", "n", "mu1 m", "mu2 m", "theta rad", "s1 m2", "s2 m2", "|err|"):
+            gt.add_column(col, justify="right")
+        for g, m in sorted(self.groups.items()):
+            x = m["x"]
+            err = "-"
+            if g in self.goals:
+                e = abstract_error(np.asarray(self.goals[g]), np.asarray(x))
+                err = f"{float(np.linalg.norm(e)):.3f}"
+            gt.add_row(str(g), str(m["n"]), *(f"{v:+.3f}" for v in x), err)
+        rt = Table(title="robots", title_justify="left")
+        for col in ("id", "x m", "y m", "v m/s", "omega rad/s", "mode", "qp"):
+            rt.add_column(col, justify="right")
+        for rid, m in sorted(self.robots.items())[:30]:
+            status = robot_status(m, self.now_ns, self.gone.get(rid))
+            moving = status not in ("dropped", "frozen", "silent")
+            rt.add_row(str(rid), f"{m['p'][0]:+.2f}", f"{m['p'][1]:+.2f}",
+                       f"{m['v_mps']:+.2f}" if moving else "-",
+                       f"{m['omega_radps']:+.2f}" if moving else "-", status,
+                       m["qp"]["status"] if moving else "-")
+        if len(self.robots) > 30:
+            rt.caption = f"{len(self.robots) - 30} more robots not shown"
+        return Group(gt, rt)
 
 
 @_one_line_errors
@@ -209,9 +244,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
                 live = Live(console=Console(stderr=True), refresh_per_second=4)
                 live.start()
-            groups: dict = {}
-            goals: dict = {}
-            robots: dict = {}
+            view = ReplayView()
             t_first = int(raw.log_time[order[0]])
             lt = raw.log_time[order].tolist()
             ch = raw.channel[order].tolist()
@@ -230,26 +263,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 sent += 1
                 kind = kinds[c]
                 counts[kind or "unknown"] += 1
-                if live is not None and kind in ("abstract", "goal", "robot_state"):
+                if live is not None and kind in ReplayView.KINDS:
                     try:
                         m = decode(data[i], kind)
                     except Exception:
                         m = None
                     if m is not None:
-                        if kind == "abstract":
-                            groups[m["group"]] = m
-                        elif kind == "goal":
-                            goals[m["group"]] = m["x"]
-                        else:
-                            robots[m["id"]] = m
+                        view.feed(kind, m)
                     now = time.monotonic()
                     if now >= next_draw:
                         next_draw = now + 0.25
-                        live.update(_replay_dashboard(groups, goals, robots,
-                                                      (t - t_first) * 1e-9, sent))
+                        live.update(view.render((t - t_first) * 1e-9, sent))
             if live is not None:
-                live.update(_replay_dashboard(groups, goals, robots,
-                                              (lt[-1] - t_first) * 1e-9, sent))
+                live.update(view.render((lt[-1] - t_first) * 1e-9, sent))
             time.sleep(0.2)  # let the last messages leave before the session closes
     finally:
         if live is not None:
@@ -307,7 +333,8 @@ class _ProgressBar:
 @_one_line_errors
 def cmd_analyze(args: argparse.Namespace) -> int:
     from swarm.launch.report import print_summary
-    from swarm.log.analysis import analyze, draw_figures
+    from swarm.log.analysis import analyze
+    from swarm.log.figures import draw_figures
     from swarm.log.mcaplog import LogError
 
     bar = _ProgressBar()
@@ -320,7 +347,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         bar.stop()
     if args.plots:
         try:
-            files = draw_figures(traces, args.plots)
+            files = draw_figures(traces, args.plots, robot=args.robot, fmt=args.format)
         except OSError as exc:
             raise UsageError(f"cannot write figures to {args.plots}: {exc.strerror}") from None
         summary["figures"] = [str(f) for f in files]
@@ -396,7 +423,13 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
                                    "from FILE.mcap alone; --plots draws the paper's figures.")
     p.add_argument("file", metavar="FILE.mcap")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON to PATH")
-    p.add_argument("--plots", metavar="DIR", help="write the figures (PNG) into DIR")
+    p.add_argument("--plots", metavar="DIR", help="write the figures into DIR")
+    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                   help="the figures' file format (default png, 150 dpi; svg and pdf are "
+                        "vector)")
+    p.add_argument("--robot", type=int, metavar="ID",
+                   help="the robot of the u/u* and v/omega figures (default: the one whose "
+                        "QP departed most from u*)")
     p.add_argument("--truncated", action="store_true",
                    help="analyze the complete chunks of a truncated file")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -98,3 +98,25 @@ def progress_printer(sc: Scenario, line: ProgressLine | None = None
 
     show.done = line.done  # type: ignore[attr-defined]
     return show
+
+
+#: How long a robot may be quiet before a dashboard calls it silent.
+SILENT_S = 1.0
+
+
+def fault_status(kind: str) -> str:
+    """The dashboards' word for a robot a fault event stopped ("drop", "freeze")."""
+    return "dropped" if kind == "drop" else "frozen"
+
+
+def robot_status(m: dict, now_ns: int, fault: str | None = None) -> str:
+    """What a dashboard shows for a robot, from its last state ``m``: the fault that
+    stopped it ("dropped", "frozen"), "silent" if that state is older than SILENT_S at
+    ``now_ns`` (the same clock as its t_ns), else its mode (run, watchdog, detour, ...).
+    The launch and the replay dashboards both use it, so a robot reads the same in
+    each."""
+    if fault:
+        return fault
+    if (now_ns - m["t_ns"]) * 1e-9 > SILENT_S:
+        return "silent"
+    return str(m["mode"])

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from swarm.launch.cli import main
-from swarm.log.analysis import FIGURES, analyze, draw_figures, run_parameters
+from swarm.log.analysis import analyze, run_parameters
+from swarm.log.figures import FIGURES, draw_figures
 from swarm.log.mcaplog import LogError, read_raw
 from swarm.mission.scenario import EXAMPLES_DIR
 
@@ -65,7 +66,7 @@ def test_cli_analyze_json_and_plots(twin_log, tmp_path, capsys):
     got = json.loads(out.read_text())
     assert got["converged"] == sim["converged"] and got["qp"] == sim["qp"]
     written = sorted(p.name for p in plots.iterdir())
-    assert written == sorted(FIGURES)
+    assert written == sorted(f"{stem}.png" for stem in FIGURES)
     for name in written:
         head = (plots / name).read_bytes()[:8]
         assert head == b"\x89PNG\r\n\x1a\n"

@@ -1,13 +1,12 @@
-"""Analysis of a recorded run: the run summary and the paper's figures, from the log alone.
+"""Analysis of a recorded run: the run summary and the traces of the figures, from the
+log alone.
 
 The summary is :class:`swarm.log.summary.SummaryBuilder` fed with the log's robot
-state, abstract state, goal and event messages in log-time order, exactly as
+state, abstract state, goal, members and event messages in log-time order, exactly as
 the launcher and the twin feed it (so ``swarm analyze`` agrees with them by
-construction).  The figures follow Michael & Kumar (RSS 2008): error components
-against time (Fig. 3b, 6), u against u* for one robot (Fig. 4a-b, 5c), v and
-omega (Fig. 4c-d), trajectories of the reference points with their safety discs
-and the ensemble's 1-sigma ellipse (Fig. 3c-d, 5a-b), plus closest approach,
-QP relaxations, loop periods and latencies.
+construction).  :class:`Traces` holds what the figures need (swarm.log.figures draws
+them): each robot's states as arrays, the groups' abstract states, goals and errors,
+the obstacles, the robots that faults stopped and the groups that retired.
 """
 
 from __future__ import annotations
@@ -19,7 +18,6 @@ import os
 from collections import defaultdict
 from dataclasses import dataclass
 from functools import cached_property
-from pathlib import Path
 
 import numpy as np
 
@@ -27,15 +25,12 @@ from swarm.core.params import RobotParams
 from swarm.log.mcaplog import LogMessages, Progress, RawLog, read_raw
 from swarm.log.summary import SummaryBuilder
 
-__all__ = ["analyze", "draw_figures", "Traces", "RobotTrace", "run_parameters",
-           "FEED_KINDS", "DEFAULT_TOLERANCE", "FIGURES"]
+__all__ = ["analyze", "Traces", "RobotTrace", "run_parameters", "FEED_KINDS",
+           "DEFAULT_TOLERANCE"]
 
 FEED_KINDS = ("robot_state", "abstract", "goal", "event", "members")
 DEFAULT_TOLERANCE = (0.05, 0.05, 0.05)
 DEFAULT_HOLD_S = 1.0
-#: File names draw_figures writes (when the log has the data for them).
-FIGURES = ("error.png", "u_vs_ustar.png", "v_omega.png", "trajectories.png",
-           "closest_approach.png", "qp_relaxations.png", "loop_period.png", "latency.png")
 _GRID_S = 0.1  # resampling step of the closest-approach curve
 
 
@@ -64,6 +59,7 @@ class RobotTrace:
     safety_active: np.ndarray  # (n,) int rows
     safety_relaxed: np.ndarray
     seq: np.ndarray  # (n,) int
+    group: np.ndarray  # (n,) int: the robot's group at each tick (-1 before the first)
     lat_abstract_ms: np.ndarray  # (k,) present values only
     lat_neighbour_ms: np.ndarray
 
@@ -83,7 +79,8 @@ class Traces:
                  abstracts: dict[int, list[dict]] | None = None,
                  goals: dict[int, list[dict]] | None = None,
                  error_traces: dict[int, list] | None = None,
-                 recv_lat_ms: np.ndarray | None = None) -> None:
+                 recv_lat_ms: np.ndarray | None = None,
+                 members: dict[int, list[tuple[int, list[int]]]] | None = None) -> None:
         self.path = path
         self.t0_ns = t0_ns
         self.rho = rho
@@ -95,6 +92,7 @@ class Traces:
         self._abstracts = abstracts or {}
         self._goals = goals or {}
         self._errors = error_traces or {}
+        self._members = members or {}
 
     def _t(self, ms: list[dict]) -> np.ndarray:
         return (np.fromiter((m["t_ns"] for m in ms), np.int64, len(ms)) - self.t0_ns) * 1e-9
@@ -136,19 +134,92 @@ class Traces:
         return np.asarray([m["lat_in_ms"] for ms in self._abstracts.values() for m in ms
                            if m.get("lat_in_ms", -1) >= 0], dtype=float)
 
+    @cached_property
+    def obstacles(self) -> list[np.ndarray]:
+        """The scenario's obstacles, (k, 2) polygons, from the metadata record (none if
+        the log does not say: a stand-alone ``swarm record``)."""
+        try:
+            polys = json.loads(self.metadata.get("obstacles", "[]"))
+            out = [np.asarray(p, dtype=float) for p in polys]
+        except (ValueError, TypeError):
+            return []
+        return [p for p in out if p.ndim == 2 and p.shape[0] >= 3 and p.shape[1] == 2
+                and np.all(np.isfinite(p))]
+
+    @cached_property
+    def robot_faults(self) -> dict[int, tuple[str, float]]:
+        """Robots a fault stopped: id -> ("drop" | "freeze", time in s), from the log's
+        fault events (the first fault of each robot)."""
+        out: dict[int, tuple[str, float]] = {}
+        for m in self.events:
+            if m.get("kind") in ("drop", "freeze") and isinstance(m.get("robot"), int):
+                out.setdefault(m["robot"], (m["kind"], (m["t_ns"] - self.t0_ns) * 1e-9))
+        return out
+
+    @cached_property
+    def retired(self) -> dict[int, float]:
+        """Groups that retired (split or merged away: an empty membership) -> when, s."""
+        out: dict[int, float] = {}
+        for g, ms in self._members.items():
+            for t_ns, members in ms:
+                if not members:
+                    out.setdefault(g, (t_ns - self.t0_ns) * 1e-9)
+        return out
+
+    @property
+    def t_end(self) -> float:
+        """The last robot message's time, s (0 for a log without one)."""
+        ends = [tr.t[-1] for tr in self.robots.values() if tr.t.size]
+        return float(max(ends)) if ends else 0.0
+
+    def position_at(self, rid: int, at: float) -> np.ndarray | None:
+        """(2,) where robot ``rid``'s reference point was at ``at`` s: interpolated
+        between its messages and held after its last one (a robot does not vanish when
+        it falls silent: it stays where it stopped, a body); None before its first."""
+        tr = self.robots.get(rid)
+        if tr is None or tr.t.size == 0 or at < tr.t[0] - 1e-9:
+            return None
+        return np.array([np.interp(at, tr.t, tr.p[:, 0]), np.interp(at, tr.t, tr.p[:, 1])])
+
+    def status_at(self, rid: int, at: float, silent_s: float = 1.0) -> str:
+        """What robot ``rid`` was at ``at`` s: "dropped" or "frozen" (a fault stopped it
+        by then), "silent" (no message for ``silent_s``), "watchdog" (stopped by its
+        watchdog at its last tick) or "live"."""
+        f = self.robot_faults.get(rid)
+        if f is not None and f[1] <= at + 1e-9:
+            return "dropped" if f[0] == "drop" else "frozen"
+        tr = self.robots[rid]
+        k = int(np.searchsorted(tr.t, at + 1e-9)) - 1
+        if k < 0:
+            return "live"
+        if at - tr.t[k] > silent_s:
+            return "silent"
+        return "watchdog" if tr.mode[k] == "watchdog" else "live"
+
+    def group_alive(self, g: int, at: float) -> bool:
+        """True if group ``g`` had an abstract state by ``at`` and had not retired."""
+        a = self.abstract.get(g)
+        if a is None or a["t"].size == 0 or a["t"][0] > at + 1e-9:
+            return False
+        r = self.retired.get(g)
+        return r is None or at < r
+
     def closest_approach(self, step_s: float = _GRID_S) -> tuple[np.ndarray, np.ndarray]:
         """(t, d): smallest distance between the reference points of two robots, on a
-        grid of ``step_s`` (positions interpolated between each robot's messages)."""
+        grid of ``step_s`` from the first message to the last: positions interpolated
+        between each robot's messages and held after its last (see :meth:`position_at`:
+        a dropped robot is still there, and the log's end is no jump)."""
         ids = [r for r in sorted(self.robots) if self.robots[r].t.size]
         if len(ids) < 2:
             return np.zeros(0), np.zeros(0)
         lo = min(self.robots[r].t[0] for r in ids)
         hi = max(self.robots[r].t[-1] for r in ids)
         grid = np.arange(lo, hi + step_s / 2, step_s)
+        grid[-1] = min(grid[-1], hi)
         pos = np.full((grid.size, len(ids), 2), np.nan)
         for k, r in enumerate(ids):
             tr = self.robots[r]
-            inside = (grid >= tr.t[0]) & (grid <= tr.t[-1])
+            inside = grid >= tr.t[0]  # np.interp holds the last value after the end
             pos[inside, k, 0] = np.interp(grid[inside], tr.t, tr.p[:, 0])
             pos[inside, k, 1] = np.interp(grid[inside], tr.t, tr.p[:, 1])
         iu = np.triu_indices(len(ids), 1)
@@ -237,6 +308,7 @@ def _robot_trace(rid: int, ms: list[dict], t0_ns: int) -> RobotTrace:
         conv_active=rows[:, 19] > 0, conv_relaxed=rows[:, 20] > 0,
         safety_active=rows[:, 21].astype(np.int64), safety_relaxed=rows[:, 22] > 0,
         seq=np.fromiter((m["seq"] for m in ms), np.int64, n),
+        group=np.fromiter((m["group"] for m in ms), np.int64, n),
         lat_abstract_ms=np.asarray([m["lat_abstract_ms"] for m in ms
                                     if m.get("lat_abstract_ms", -1) >= 0], dtype=float),
         lat_neighbour_ms=np.asarray([m["lat_neighbour_ms"] for m in ms
@@ -270,6 +342,7 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
     by_robot: dict[int, list[dict]] = defaultdict(list)
     abstracts: dict[int, list[dict]] = defaultdict(list)
     goals: dict[int, list[dict]] = defaultdict(list)
+    members: dict[int, list[tuple[int, list[int]]]] = defaultdict(list)
     # Decoding keeps every message alive (for the traces): the cyclic collector would
     # walk the growing heap again and again (a quarter of the time); nothing here
     # makes reference cycles, so it is paused for the loop.
@@ -290,6 +363,8 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
                 abstracts[m["group"]].append(m)
             elif kind == "goal":
                 goals[m["group"]].append(m)
+            elif kind == "members":
+                members[m["group"]].append((t, list(m["members"])))
     finally:
         if gc_was_on:
             gc.enable()
@@ -311,269 +386,6 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
         events=builder.events, states=dict(by_robot), abstracts=dict(abstracts),
         goals=dict(goals),
         error_traces={g: grp.error_trace for g, grp in builder.groups.items()},
-        recv_lat_ms=recv if recv.size and np.any(recv != 0) else np.zeros(0))
+        recv_lat_ms=recv if recv.size and np.any(recv != 0) else np.zeros(0),
+        members=dict(members))
     return summary, traces
-
-
-# --- figures ---------------------------------------------------------------------------
-
-_ERR_LABELS = (r"$\mu_1$ (m)", r"$\mu_2$ (m)", r"$\theta$ (rad)", r"$s_1$ (m$^2$)",
-               r"$s_2$ (m$^2$)")
-
-
-def _busiest_robot(traces: Traces) -> int | None:
-    """The robot whose QP departed most from u* (the interesting one to plot)."""
-    best, score = None, -1.0
-    for rid, tr in sorted(traces.robots.items()):
-        if tr.t.size == 0:
-            continue
-        s = float(np.nansum(np.hypot(*(tr.u - tr.u_star).T)))
-        if s > score:
-            best, score = rid, s
-    return best
-
-
-def _new_figure(w: float = 8.0, h: float = 5.0):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    # the Agg canvas on a bare Figure: no pyplot, no global backend switch
-    fig = Figure(figsize=(w, h), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _fig_error(traces: Traces, out: Path) -> Path | None:
-    if not traces.error:
-        return None
-    fig = _new_figure(8, 7)
-    axes = fig.subplots(5, 1, sharex=True)
-    tol = traces.tolerance
-    bands = (tol[0], tol[0], tol[1], tol[2], tol[2])
-    for g, e in sorted(traces.error.items()):
-        for k, ax in enumerate(axes):
-            ax.plot(e["t"], e["e"][:, k], lw=1.2, label=f"group {g}")
-    for k, ax in enumerate(axes):
-        ax.axhspan(-bands[k], bands[k], color="0.9", zorder=0)
-        ax.axhline(0.0, color="0.5", lw=0.6)
-        ax.set_ylabel(_ERR_LABELS[k])
-    if len(traces.error) > 1:
-        axes[0].legend(loc="upper right", fontsize="small")
-    axes[-1].set_xlabel("time (s)")
-    axes[0].set_title(r"error $x_{des} - x$ against time (paper Fig. 3b, 6)")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def _fig_u(traces: Traces, rid: int, out: Path) -> Path:
-    tr = traces.robots[rid]
-    fig = _new_figure(8, 6)
-    axes = fig.subplots(2, 2, sharex=True)
-    for k, name in enumerate(("x", "y")):
-        ax = axes[0, k]
-        ax.plot(tr.t, tr.u_star[:, k], lw=1.0, ls="--", label=r"$u^*$ (unconstrained)")
-        ax.plot(tr.t, tr.u[:, k], lw=1.2, label="u (after the QP)")
-        ax.set_ylabel(f"$u_{name}$ (m/s)")
-        ax = axes[1, k]
-        ax.plot(tr.t, tr.nu_star[:, k], lw=1.0, ls="--", label=r"$\nu^*$")
-        ax.plot(tr.t, tr.nu[:, k], lw=1.2, label=r"$\nu$")
-        ax.set_ylabel(rf"$\nu_{k + 1}$ (m/s)")
-        ax.set_xlabel("time (s)")
-    axes[0, 0].legend(fontsize="small")
-    axes[1, 0].legend(fontsize="small")
-    fig.suptitle(f"robot {rid}: u against u* (inertial) and nu against nu* "
-                 "(paper Fig. 4a-b, 5c)")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def _fig_v_omega(traces: Traces, rid: int, out: Path) -> Path:
-    tr = traces.robots[rid]
-    fig = _new_figure(8, 5)
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    ax1.plot(tr.t, tr.v, lw=1.2)
-    ax1.set_ylabel("v (m/s)")
-    ax2.plot(tr.t, tr.omega, lw=1.2, color="C1")
-    ax2.set_ylabel(r"$\omega$ (rad/s)")
-    ax2.set_xlabel("time (s)")
-    ax1.set_title(f"robot {rid}: linear and angular velocity (paper Fig. 4c-d)")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def _nearest(t: np.ndarray, at: float) -> int:
-    return int(np.clip(np.searchsorted(t, at), 0, t.size - 1))
-
-
-def _fig_trajectories(traces: Traces, out: Path, instants: int = 4) -> Path | None:
-    from matplotlib.patches import Circle, Ellipse
-
-    ids = [r for r in sorted(traces.robots) if traces.robots[r].t.size]
-    if not ids:
-        return None
-    fig = _new_figure(8, 8)
-    ax = fig.subplots()
-    lo = max(traces.robots[r].t[0] for r in ids)  # every robot has reported once
-    hi = max(traces.robots[r].t[-1] for r in ids)
-    times = np.linspace(lo, max(lo, hi), instants)
-    shades = np.linspace(0.25, 1.0, instants)
-    for r in ids:
-        tr = traces.robots[r]
-        ax.plot(tr.p[:, 0], tr.p[:, 1], lw=0.8, color="0.55", zorder=1)
-    for at, alpha in zip(times, shades, strict=True):
-        for r in ids:
-            tr = traces.robots[r]
-            if not tr.t[0] <= at <= tr.t[-1] + 1e-9:
-                continue
-            q = (np.interp(at, tr.t, tr.p[:, 0]), np.interp(at, tr.t, tr.p[:, 1]))
-            ax.add_patch(Circle(q, traces.rho, fill=False, lw=0.8, color="C0", alpha=alpha))
-            ax.plot(*q, ".", color="C0", alpha=alpha, ms=3)
-        for a in traces.abstract.values():
-            if a["t"].size == 0:
-                continue
-            x = a["x"][_nearest(a["t"], at)]
-            ax.add_patch(Ellipse((x[0], x[1]), 2 * math.sqrt(max(x[3], 0.0)),
-                                 2 * math.sqrt(max(x[4], 0.0)), angle=math.degrees(x[2]),
-                                 fill=False, lw=1.2, color="C3", alpha=alpha))
-            ax.annotate(f"{at:.0f} s", (x[0], x[1]), fontsize="x-small", color="C3",
-                        alpha=alpha)
-    for g, gl in traces.goals.items():
-        if gl["x"].size:
-            x = gl["x"][-1]
-            ax.add_patch(Ellipse((x[0], x[1]), 2 * math.sqrt(x[3]), 2 * math.sqrt(x[4]),
-                                 angle=math.degrees(x[2]), fill=False, lw=1.2, ls="--",
-                                 color="C2", label="goal (1-sigma)" if g == min(traces.goals)
-                                 else None))
-    ax.plot([], [], color="C3", label="ensemble 1-sigma ellipse")
-    ax.plot([], [], color="C0", label=rf"robots, discs of radius $\rho$ = {traces.rho:g} m")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(loc="best", fontsize="small")
-    ax.set_title("reference points, safety discs and ellipses (paper Fig. 3c-d, 5a-b)")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def _fig_closest(traces: Traces, out: Path) -> Path | None:
-    t, d = traces.closest_approach()
-    if t.size == 0:
-        return None
-    fig = _new_figure(8, 4)
-    ax = fig.subplots()
-    ax.plot(t, d, lw=1.2, label="closest pair of reference points")
-    ax.axhline(2 * traces.rho, color="C3", ls="--", lw=1.0,
-               label=rf"collision: 2$\rho$ = {2 * traces.rho:g} m")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("distance (m)")
-    ax.set_ylim(bottom=0)
-    ax.legend(fontsize="small")
-    ax.set_title("closest approach against time")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def _fig_qp(traces: Traces, out: Path) -> Path | None:
-    trs = [tr for tr in traces.robots.values() if tr.t.size]
-    if not trs:
-        return None
-    t = np.concatenate([tr.t for tr in trs])
-    run = np.concatenate([np.isin(tr.mode, ("run", "fallback")) for tr in trs])
-    series = {
-        "convergence row active": np.concatenate([tr.conv_active for tr in trs]),
-        "convergence row relaxed": np.concatenate([tr.conv_relaxed for tr in trs]),
-        "safety rows active": np.concatenate([tr.safety_active > 0 for tr in trs]),
-        "safety rows relaxed": np.concatenate([tr.safety_relaxed for tr in trs]),
-        "fallback": np.concatenate([tr.status == "fallback" for tr in trs]),
-    }
-    span = max(float(t.max() - t.min()), 1e-3)
-    width = max(0.5, span / 120)
-    edges = np.arange(t.min(), t.max() + width, width)
-    ticks, _ = np.histogram(t[run], edges)
-    fig = _new_figure(8, 4.5)
-    ax = fig.subplots()
-    mid = 0.5 * (edges[1:] + edges[:-1])
-    for name, flag in series.items():
-        n, _ = np.histogram(t[run & flag], edges)
-        with np.errstate(all="ignore"):
-            ax.plot(mid, np.where(ticks > 0, n / ticks, np.nan), lw=1.2, label=name)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel(f"fraction of robot ticks (bins of {width:.2g} s)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.legend(fontsize="small")
-    ax.set_title("QP: active and relaxed rows over time")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def _fig_periods(traces: Traces, out: Path) -> Path | None:
-    dt = np.concatenate([tr.dt[tr.dt > 0] for tr in traces.robots.values()] or [np.zeros(0)])
-    if dt.size == 0:
-        return None
-    fig = _new_figure(7, 4)
-    ax = fig.subplots()
-    ax.hist(dt * 1e3, bins=60, color="C0")
-    ax.set_xlabel("loop period dt (ms)")
-    ax.set_ylabel("ticks")
-    ax.set_title(f"control loop periods ({dt.size} ticks, median {np.median(dt) * 1e3:.1f} ms)")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def _fig_latency(traces: Traces, out: Path) -> Path | None:
-    trs = list(traces.robots.values())
-    series = {
-        "age of abstract state at tick": np.concatenate(
-            [tr.age_abstract[tr.age_abstract >= 0] for tr in trs] or [np.zeros(0)]) * 1e3,
-        "age of neighbour states at tick": np.concatenate(
-            [tr.age_neighbour[(tr.age_neighbour >= 0) & (tr.neighbours > 0)] for tr in trs]
-            or [np.zeros(0)]) * 1e3,
-        "observer -> robot (lat_abstract_ms)": np.concatenate(
-            [tr.lat_abstract_ms for tr in trs] or [np.zeros(0)]),
-        "robot -> robot (lat_neighbour_ms)": np.concatenate(
-            [tr.lat_neighbour_ms for tr in trs] or [np.zeros(0)]),
-        "robot -> observer (lat_in_ms)": traces.lat_in_ms,
-        "robot -> recorder (log - publish time)": traces.recv_lat_ms,
-    }
-    series = {k: v for k, v in series.items() if v.size}
-    if not series:
-        return None
-    fig = _new_figure(8, 5.5)
-    ax = fig.subplots()
-    for name, v in series.items():
-        s = np.sort(v)
-        ax.plot(s, np.arange(1, s.size + 1) / s.size, lw=1.2,
-                label=f"{name}: median {np.median(v):.3g} ms")
-    ax.set_xscale("symlog", linthresh=1.0)
-    ax.set_xlabel("ms")
-    ax.set_ylabel("fraction of samples")
-    ax.set_ylim(0, 1.01)
-    ax.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)
-    ax.set_title("latency and data age distributions (CDF)")
-    fig.savefig(out, dpi=100)
-    return out
-
-
-def draw_figures(traces: Traces, outdir: str | os.PathLike, robot: int | None = None) -> list[Path]:
-    """Draw the figures as PNG files in ``outdir`` (created); returns the files written.
-
-    Args:
-        traces: from :func:`analyze`.
-        robot: the robot of the u/u* and v/omega figures (default: the one whose QP
-            departed most from u*).
-    """
-    out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
-    rid = robot if robot is not None and robot in traces.robots else _busiest_robot(traces)
-    files = [
-        _fig_error(traces, out / "error.png"),
-        None if rid is None else _fig_u(traces, rid, out / "u_vs_ustar.png"),
-        None if rid is None else _fig_v_omega(traces, rid, out / "v_omega.png"),
-        _fig_trajectories(traces, out / "trajectories.png"),
-        _fig_closest(traces, out / "closest_approach.png"),
-        _fig_qp(traces, out / "qp_relaxations.png"),
-        _fig_periods(traces, out / "loop_period.png"),
-        _fig_latency(traces, out / "latency.png"),
-    ]
-    return [f for f in files if f is not None]

@@ -638,6 +638,8 @@ class PlanResult:
         nodes_admissible: lattice nodes whose ellipse is clear.
         lattice_path: (L,) flat lattice indices of the path.
         start, goal: (5,) normalised start and goal.
+        r0: the zero-energy radius the cost used (m; N eps / 2 unless given).
+        potential_kind: "reference" or "shifted" (module docstring).
     """
 
     waypoints: np.ndarray
@@ -651,6 +653,8 @@ class PlanResult:
     lattice_path: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     start: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
     goal: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
+    r0: float = math.nan
+    potential_kind: str = "reference"
 
 
 def _rate_floor(lattice: Lattice, beta: float, gamma: float, a0: float, kind: str) -> float:
@@ -742,6 +746,8 @@ def plan(
 
     def failure(reason: str, admissible: int = 0, setup: float = 0.0) -> PlanResult:
         return PlanResult(
+            r0=r,
+            potential_kind=potential_kind,
             waypoints=np.zeros((0, 5)),
             cost=math.inf,
             nodes_expanded=0,
@@ -842,6 +848,8 @@ def plan(
 
     if not reached:
         return PlanResult(
+            r0=r,
+            potential_kind=potential_kind,
             waypoints=np.zeros((0, 5)),
             cost=math.inf,
             nodes_expanded=expanded,
@@ -868,6 +876,8 @@ def plan(
     total = float(dist[gi])
     total += exact_cost(x0, nodes[0]) + exact_cost(nodes[-1], xg)
     return PlanResult(
+        r0=r,
+        potential_kind=potential_kind,
         waypoints=waypoints,
         cost=total,
         nodes_expanded=expanded,
@@ -891,17 +901,18 @@ def plot_plan(
     k_sigma: float = 1.0,
     rho: float = 0.25,
     bounds: Bounds | None = None,
+    dpi: int = 150,
 ) -> None:
-    """Draw a plan like the paper's Fig. 2 and save it (PNG by the file's suffix).
+    """Draw a plan like the paper's Fig. 2 and save it (PNG, SVG or PDF by the file's
+    suffix; PNG at ``dpi``).
 
     Obstacles filled (magenta), the admissibility ellipse (k_sigma sqrt(s_i) + rho
     semi-axes) at every waypoint, the centroid path, the start in red and the goal in
-    blue.  Without a path, only the obstacles, the start and the goal are drawn.
+    blue, each in the legend; the title gives the cost and the zero-energy radius r0.
+    Without a path, only the obstacles, the start and the goal are drawn.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     from matplotlib.patches import Ellipse, Polygon, Rectangle
 
     def ellipse(x: np.ndarray, **kw) -> Ellipse:
@@ -913,30 +924,39 @@ def plot_plan(
             **kw,
         )
 
-    fig, ax = plt.subplots(figsize=(7, 6))
-    try:
-        for poly in _as_polygons(obstacles):
-            ax.add_patch(Polygon(poly, closed=True, facecolor="magenta", edgecolor="purple"))
-        if bounds is not None:
-            xmin, xmax, ymin, ymax = _check_bounds(bounds)
-            ax.add_patch(
-                Rectangle((xmin, ymin), xmax - xmin, ymax - ymin, fill=False, edgecolor="k")
-            )
-        w = result.waypoints
-        if w.shape[0] > 0:
-            for x in w[1:-1]:
-                ax.add_patch(ellipse(x, fill=False, edgecolor="0.4", linewidth=0.8))
-            ax.plot(w[:, 0], w[:, 1], "-", color="k", linewidth=1.0)
-        if np.all(np.isfinite(result.start)):
-            ax.add_patch(ellipse(result.start, fill=False, edgecolor="red", linewidth=2.0))
-        if np.all(np.isfinite(result.goal)):
-            ax.add_patch(ellipse(result.goal, fill=False, edgecolor="blue", linewidth=2.0))
-        ax.set_aspect("equal")
-        ax.autoscale_view()
-        title = f"cost {result.cost:.3g}" if result.found else f"no path: {result.reason}"
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        fig.savefig(Path(path), dpi=100)
-    finally:
-        plt.close(fig)
+    # a bare Figure on the Agg canvas: no pyplot, no global backend switch
+    fig = Figure(figsize=(7, 6), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for k, poly in enumerate(_as_polygons(obstacles)):
+        ax.add_patch(Polygon(poly, closed=True, facecolor="magenta", edgecolor="purple",
+                             label="obstacle" if k == 0 else None))
+    if bounds is not None:
+        xmin, xmax, ymin, ymax = _check_bounds(bounds)
+        ax.add_patch(Rectangle((xmin, ymin), xmax - xmin, ymax - ymin, fill=False,
+                               edgecolor="k", label="workspace"))
+    w = result.waypoints
+    if w.shape[0] > 0:
+        for k, x in enumerate(w[1:-1]):
+            ax.add_patch(ellipse(x, fill=False, edgecolor="0.4", linewidth=0.8,
+                                 label="waypoint (admissibility ellipse)" if k == 0 else None))
+        ax.plot(w[:, 0], w[:, 1], "-", color="k", linewidth=1.0, label="centroid path")
+    size = rf"$k_\sigma\sqrt{{s_i}} + \rho$, $k_\sigma$ = {k_sigma:g}, $\rho$ = {rho:g} m"
+    if np.all(np.isfinite(result.start)):
+        ax.add_patch(ellipse(result.start, fill=False, edgecolor="red", linewidth=2.0,
+                             label="start"))
+    if np.all(np.isfinite(result.goal)):
+        ax.add_patch(ellipse(result.goal, fill=False, edgecolor="blue", linewidth=2.0,
+                             label="goal"))
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    r0 = "" if not math.isfinite(result.r0) else (
+        f", r0 = {result.r0:g} m" if result.potential_kind == "reference"
+        else ", shifted potential")
+    title = (f"plan: cost {result.cost:.3g}{r0}" if result.found
+             else f"no path: {result.reason}{r0}")
+    ax.set_title(f"{title}\nellipse semi-axes {size}", fontsize=9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="best", fontsize="x-small")
+    fig.savefig(Path(path), dpi=dpi)
