@@ -1,0 +1,206 @@
+"""Each robot's own estimate of its group's abstract state, by dynamic average consensus
+(docs/consensus.md).
+
+A group's abstract state is a function of the mean of five moments of its robots'
+reference points, ``m = (1/N) sum_i phi(q_i)`` with ``phi(q) = (x, y, x^2, x y, y^2)``,
+and of N.  Every robot keeps an estimate ``z_i`` of m and an integrator state ``eta_i``,
+and updates them at each of its ticks from its own position and the last estimates its
+neighbours published (the PI estimator of Freeman, Yang and Lynch 2006 with the input fed
+forward and the neighbours' values extrapolated by their age: docs/consensus.md section
+2).  N comes from a flood of heartbeat counters (:class:`MembershipFlood`, section 3).
+:func:`abstract_of_moments` turns ``(z_i, N_i)`` into the robot's abstract state with
+the conventions of docs/math.md section 1.
+
+Pure functions on floats and small numpy arrays, and one small class; nothing here
+knows of messages or clocks other than the times it is given.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["EstimatorParams", "phi", "extrapolated", "metropolis", "pi_ff_update",
+           "abstract_of_moments", "stable_gains", "MembershipFlood", "MOMENTS"]
+
+#: The number of averaged moments: x, y, x^2, x y, y^2.
+MOMENTS = 5
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """The estimator's constants (docs/consensus.md section 2).
+
+    Attributes:
+        k_p, k_i, gamma: proportional and integral consensus gains and the forgetting
+            rate, 1/s; (11, 6.5, 0.2) are stable for every Metropolis-Laplacian
+            eigenvalue up to 2 at ``dt_max`` = 1/8 s (:func:`stable_gains`).
+        dt_max: the longest step an update takes, s (a late tick is clipped to it:
+            beyond it the gains are unstable).
+        t_stale: a neighbour's estimate older than this is not used, s.
+        t_dead: a robot not heard of (directly or relayed) for this long has left the
+            group count, s.
+        warmup_s: after the start of a group's goals, robots hold still this long while
+            their estimates settle, s.
+        s_min: an estimated s2 below this (m^2), or fewer than 3 robots, is unusable: the
+            robot holds still for that tick.
+    """
+
+    k_p: float = 11.0
+    k_i: float = 6.5
+    gamma: float = 0.2
+    dt_max: float = 0.125
+    t_stale: float = 0.3
+    t_dead: float = 1.5
+    warmup_s: float = 5.0
+    s_min: float = 0.01
+
+
+def phi(x: float, y: float) -> list[float]:
+    """The moments of one point, ``(x, y, x^2, x y, y^2)`` (docs/consensus.md section 1)."""
+    return [x, y, x * x, x * y, y * y]
+
+
+def extrapolated(z, q, u, age_s: float) -> list[float]:
+    """A neighbour's estimate moved on by its age (docs/consensus.md section 2, step 3):
+    ``z_j + phi(q_j + u_j age) - phi(q_j)``, exact for a constant velocity since it was
+    sent.
+
+    Args:
+        z: (5,) the neighbour's estimate as sent.
+        q, u: (2,) its reference point and velocity as sent.
+        age_s: now minus its send time, s (>= 0).
+    """
+    x, y = float(q[0]), float(q[1])
+    dx, dy = float(u[0]) * age_s, float(u[1]) * age_s
+    nx, ny = x + dx, y + dy
+    return [z[0] + dx, z[1] + dy, z[2] + nx * nx - x * x, z[3] + nx * ny - x * y,
+            z[4] + ny * ny - y * y]
+
+
+def metropolis(d_i: int, d_j: int) -> float:
+    """The weight of link i-j: ``1 / (1 + max(d_i, d_j))`` (symmetric once both ends know
+    their current degrees; the Laplacian's eigenvalues then lie in [0, 2))."""
+    return 1.0 / (1.0 + max(d_i, d_j))
+
+
+def pi_ff_update(z, eta, phi_now, phi_prev, dt: float, neighbours, params: EstimatorParams
+                 ) -> tuple[list[float], list[float]]:
+    """One estimator step of robot i (docs/consensus.md section 2, steps 2, 4 and 5).
+
+    Args:
+        z, eta: (5,) the robot's estimate of the group's mean moments and its integrator.
+        phi_now, phi_prev: (5,) its own moments now and at its previous step.
+        dt: time since its previous step, s (clipped to ``params.dt_max`` here).
+        neighbours: ``(w_ij, zhat_j, eta_j)`` for each neighbour in use: the Metropolis
+            weight, the extrapolated estimate and the integrator, each (5,).
+        params: the gains.
+
+    Returns:
+        ``(z, eta)`` after the step, lists of 5 floats.
+    """
+    dt = min(max(dt, 0.0), params.dt_max)
+    zf = [z[k] + phi_now[k] - phi_prev[k] for k in range(MOMENTS)]  # feed-forward
+    e = [0.0] * MOMENTS
+    g = [0.0] * MOMENTS
+    for w, zh, ej in neighbours:
+        for k in range(MOMENTS):
+            e[k] += w * (zh[k] - zf[k])
+            g[k] += w * (eta[k] - ej[k])
+    kp, ki, gam = params.k_p, params.k_i, params.gamma
+    z_new = [zf[k] + dt * (gam * (phi_now[k] - zf[k]) + kp * e[k] + ki * g[k])
+             for k in range(MOMENTS)]
+    eta_new = [eta[k] + dt * ki * e[k] for k in range(MOMENTS)]
+    return z_new, eta_new
+
+
+def abstract_of_moments(z, n: float, s_min: float = 0.0) -> np.ndarray | None:
+    """The abstract state of a group of ``n`` robots whose mean moments are ``z``
+    (docs/consensus.md section 4, docs/math.md section 1): centroid, principal axes
+    with s1 >= s2 and theta in (-pi/2, pi/2], sample variances (divisor n - 1).
+
+    Args:
+        z: (5,) mean of (x, y, x^2, x y, y^2).
+        n: the group's size (>= 3 for a usable state).
+        s_min: the least usable s2, m^2.
+
+    Returns:
+        (5,) x, or None when it is unusable: n < 3, or s2 < s_min (the control law
+        divides by s2), or not finite.
+    """
+    if n < 3:
+        return None
+    m1, m2 = float(z[0]), float(z[1])
+    cxx, cxy, cyy = float(z[2]) - m1 * m1, float(z[3]) - m1 * m2, float(z[4]) - m2 * m2
+    k = n / (n - 1.0)
+    cxx, cxy, cyy = k * cxx, k * cxy, k * cyy
+    theta = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
+    if theta <= -math.pi / 2 + 1e-15:
+        theta = math.pi / 2
+    c = 0.5 * (cxx + cyy)
+    r = math.hypot(0.5 * (cxx - cyy), cxy)
+    s1, s2 = c + r, c - r
+    if not (math.isfinite(s1) and math.isfinite(m1) and math.isfinite(m2)) or s2 < s_min \
+            or s2 <= 0.0:
+        return None
+    return np.array([m1, m2, theta, s1, s2])
+
+
+def stable_gains(k_p: float, k_i: float, gamma: float, dt: float, lam_max: float = 2.0,
+                 samples: int = 400) -> bool:
+    """True if synchronous Euler steps of length ``dt`` are stable for every Laplacian
+    eigenvalue in (0, lam_max] (the Jury test of docs/consensus.md section 2)."""
+    for lam in np.linspace(lam_max / samples, lam_max, samples):
+        a = gamma + k_p * lam
+        b = dt * k_i * k_i * lam * lam
+        if not (b < a and dt * a < 2.0 + dt * b / 2.0):
+            return False
+    return True
+
+
+class MembershipFlood:
+    """How many robots are in the group, without a leader (docs/consensus.md section 3).
+
+    Each robot keeps, for every robot it has heard of (directly or relayed), the highest
+    heartbeat (its state's seq) and the local time that heartbeat last rose.  Merging a
+    neighbour's table keeps the higher heartbeat of each; a robot whose heartbeat has
+    not risen for ``t_dead`` has left the count.  A split graph counts its component.
+    """
+
+    def __init__(self, own_id: int) -> None:
+        self.own_id = own_id
+        self.seq: dict[int, int] = {}
+        self.seen_s: dict[int, float] = {}
+
+    def reset(self) -> None:
+        """Forget everyone (a new group)."""
+        self.seq.clear()
+        self.seen_s.clear()
+
+    def beat(self, seq: int, t_s: float) -> None:
+        """Our own heartbeat."""
+        self.seq[self.own_id] = seq
+        self.seen_s[self.own_id] = t_s
+
+    def merge(self, pairs, t_s: float) -> None:
+        """A neighbour's table: ``(id, seq)`` pairs."""
+        seq, seen = self.seq, self.seen_s
+        for rid, s in pairs:
+            if s > seq.get(rid, -1):
+                seq[rid] = s
+                seen[rid] = t_s
+
+    def count(self, t_s: float, t_dead: float) -> int:
+        """Robots heard of within ``t_dead`` (ourselves included); forgets the rest."""
+        seen = self.seen_s
+        dead = [rid for rid, t in seen.items() if t_s - t > t_dead]
+        for rid in dead:
+            del seen[rid]
+            del self.seq[rid]
+        return len(seen)
+
+    def pairs(self) -> list[tuple[int, int]]:
+        """The table to publish, ``(id, seq)`` sorted by id."""
+        return sorted(self.seq.items())

@@ -1,0 +1,220 @@
+"""The consensus estimator alone (swarm/core/consensus.py, docs/consensus.md): the map from
+moments to the abstract state, the gains' stability test, the membership flood, and the
+PI+FF estimator against the true moments of a moving swarm, with asynchronous ticks,
+delays and a limited radio range."""
+
+from __future__ import annotations
+
+import heapq
+import math
+
+import numpy as np
+import pytest
+
+from swarm.core.abstraction import abstract_error, abstract_state
+from swarm.core.consensus import (
+    EstimatorParams,
+    MembershipFlood,
+    abstract_of_moments,
+    extrapolated,
+    metropolis,
+    phi,
+    pi_ff_update,
+    stable_gains,
+)
+
+
+def _moments(q: np.ndarray) -> np.ndarray:
+    x, y = q[:, 0], q[:, 1]
+    return np.array([x.mean(), y.mean(), (x * x).mean(), (x * y).mean(), (y * y).mean()])
+
+
+def test_moments_give_the_abstract_state(spread_configuration):
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = int(rng.integers(3, 40))
+        q = spread_configuration(rng, n, 3.0) + rng.uniform(-8, 8, 2)
+        got = abstract_of_moments(_moments(q), n)
+        want = abstract_state(q)
+        assert got is not None
+        assert np.allclose(got[[0, 1, 3, 4]], want[[0, 1, 3, 4]], rtol=1e-9, atol=1e-9)
+        assert abs(abstract_error(want, got)[2]) < 1e-8
+
+
+def test_unusable_moments():
+    q = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])  # collinear: s2 = 0
+    assert abstract_of_moments(_moments(q), 3) is None
+    assert abstract_of_moments(_moments(q[:2]), 2) is None
+    z = _moments(np.array([[0.0, 0.0], [1.0, 0.2], [0.3, 1.0]]))
+    assert abstract_of_moments(z, 3) is not None
+    assert abstract_of_moments(z, 3, s_min=10.0) is None
+
+
+def test_extrapolation_is_exact_for_constant_velocity():
+    q, u, age = np.array([1.0, -2.0]), np.array([0.3, 0.1]), 0.25
+    z = np.array(phi(*q)) + 0.1  # any estimate: only the difference of phi is added
+    got = np.array(extrapolated(z, q, u, age))
+    want = z + np.array(phi(*(q + u * age))) - np.array(phi(*q))
+    assert np.allclose(got, want)
+
+
+def test_stability_test():
+    assert stable_gains(11.0, 6.5, 0.2, 1 / 8)
+    assert not stable_gains(8.0, 8.0, 0.5, 1 / 8)  # breaks the first condition above 1.06
+    assert not stable_gains(11.0, 6.5, 0.2, 0.15)  # why late steps are clipped to 1/8 s
+    # the test agrees with the spectral radius of the synchronous step
+    for lam in (0.1, 1.0, 1.9):
+        for dt in (0.05, 0.125):
+            a = np.array([[1 - dt * (0.2 + 11 * lam), dt * 6.5 * lam], [-dt * 6.5 * lam, 1]])
+            assert max(abs(np.linalg.eigvals(a))) < 1.0
+
+
+def test_membership_flood_counts_and_forgets():
+    floods = {i: MembershipFlood(i) for i in range(5)}
+    line = [(0, 1), (1, 2), (2, 3), (3, 4)]  # a path: 0 hears only 1, and so on
+    t = 0.0
+    for step in range(1, 30):
+        t = step * 0.1
+        alive = range(5) if t < 1.0 else range(4)  # robot 4 dies at 1 s
+        for i in alive:
+            floods[i].beat(step, t)
+        for a, b in line:
+            if a in alive and b in alive:
+                pa, pb = floods[a].pairs(), floods[b].pairs()
+                floods[a].merge(pb, t)
+                floods[b].merge(pa, t)
+        if step == 9:  # relayed along the path within a few steps
+            assert [floods[i].count(t, 1.5) for i in range(5)] == [5] * 5
+    assert [floods[i].count(t, 1.5) for i in range(4)] == [4] * 4
+
+
+def test_metropolis_weights_are_symmetric():
+    assert metropolis(3, 5) == metropolis(5, 3) == pytest.approx(1 / 6)
+
+
+# --- the estimator on a moving swarm ---------------------------------------------------
+
+def _simulate(params: EstimatorParams, radius: float, motion, t_end: float, seed: int = 1,
+              kill: tuple[set[int], float] | None = None):
+    """20 robots tick at 8-15 Hz with random phases; each tick updates the estimator
+    and sends (t, q, u, z, eta, d) to the robots within ``radius``, each copy delayed
+    U(0, 50 ms).  Returns (times, per-robot abstract estimates, true abstract states)."""
+    rng = np.random.default_rng(seed)
+    n = 20
+    q0 = []
+    while len(q0) < n:
+        c = rng.uniform(-2, 2, 2)
+        if all(np.hypot(*(c - o)) >= 0.6 for o in q0):
+            q0.append(c)
+    q0 = np.array(q0)
+    period = 1.0 / rng.uniform(8, 15, n)
+    z = [phi(*q0[i]) for i in range(n)]
+    eta = [[0.0] * 5 for _ in range(n)]
+    prev = [phi(*q0[i]) for i in range(n)]
+    t_prev = [0.0] * n
+    inbox: list[dict[int, tuple]] = [{} for _ in range(n)]
+    mail: list[tuple[float, int, int, tuple]] = []  # (arrival, to, from, message)
+    ticks = [(rng.uniform(0, period[i]), i) for i in range(n)]
+    heapq.heapify(ticks)
+    dead: set[int] = set()
+    out_t, out_est, out_true = [], [], []
+    degree = [0] * n
+    while ticks:
+        t, i = heapq.heappop(ticks)
+        if t > t_end:
+            break
+        if kill is not None and t >= kill[1]:
+            dead = kill[0]
+        while mail and mail[0][0] <= t:
+            _, to, frm, msg = heapq.heappop(mail)
+            inbox[to][frm] = msg
+        if i in dead:
+            continue
+        q, u = motion(q0, t)
+        qi = q[i]
+        nb = []
+        live = {j: m for j, m in inbox[i].items() if t - m[0] <= params.t_stale}
+        degree[i] = len(live)
+        for _j, (tj, qj, uj, zj, ej, dj) in live.items():
+            nb.append((metropolis(degree[i], dj), extrapolated(zj, qj, uj, t - tj), ej))
+        ph = phi(*qi)
+        z[i], eta[i] = pi_ff_update(z[i], eta[i], ph, prev[i], t - t_prev[i], nb, params)
+        prev[i], t_prev[i] = ph, t
+        msg = (t, qi.copy(), u[i].copy(), list(z[i]), list(eta[i]), degree[i])
+        for j in range(n):
+            if j != i and j not in dead and np.hypot(*(q[j] - qi)) <= radius:
+                heapq.heappush(mail, (t + rng.uniform(0, 0.05), j, i, msg))
+        heapq.heappush(ticks, (t + period[i], i))
+        alive = [k for k in range(n) if k not in dead]
+        out_t.append(t)
+        out_est.append((i, abstract_of_moments(z[i], len(alive))))
+        out_true.append(abstract_state(q[alive]))
+    return out_t, out_est, out_true
+
+
+def _errors(t, est, true, since: float, until: float = math.inf) -> np.ndarray:
+    rows = []
+    for tk, (_, x), xt in zip(t, est, true, strict=True):
+        if since <= tk <= until and x is not None:
+            rows.append(np.abs(abstract_error(xt, x)))
+    return np.array(rows)
+
+
+def _still(q0, t):
+    return q0, np.zeros_like(q0)
+
+
+def _moving(q0, t, v=(0.2, 0.2), w=0.05):
+    """Translation, rotation about the start centroid and a slow stretch along x."""
+    c = q0.mean(axis=0)
+    a = w * t
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    stretch = np.array([1.0 + 0.02 * t, 1.0])
+    q = (q0 - c) * stretch @ rot.T + c + np.array(v) * t
+    # velocity by a central difference (the robots broadcast their commanded u)
+    h = 1e-4
+    a2 = w * (t + h)
+    rot2 = np.array([[math.cos(a2), -math.sin(a2)], [math.sin(a2), math.cos(a2)]])
+    q2 = (q0 - c) * np.array([1.0 + 0.02 * (t + h), 1.0]) @ rot2.T + c + np.array(v) * (t + h)
+    return q, (q2 - q) / h
+
+
+def test_estimates_settle_on_a_still_swarm():
+    p = EstimatorParams()
+    t, est, true = _simulate(p, 2.1, _still, 8.0)
+    e5 = _errors(t, est, true, 4.9, 5.1)
+    assert np.median(e5[:, [0, 1]]) <= 0.05 and np.median(e5[:, 3:]) <= 0.05
+    e8 = _errors(t, est, true, 7.5)
+    assert e8.max() < 0.05
+
+
+def test_estimates_track_a_moving_swarm():
+    p = EstimatorParams()
+    t, est, true = _simulate(p, 2.1, _moving, 20.0)
+    e = _errors(t, est, true, 8.0)
+    # the centroid is exact in a rigid motion (the feed-forward and extrapolation)
+    assert np.median(e[:, :2]) < 0.02 and np.percentile(e[:, :2], 99) < 0.1
+    assert np.median(e[:, 3:]) < 0.1
+
+
+def test_without_extrapolation_the_common_motion_drags_the_estimate():
+    """The estimator without step 3 (neighbour values not moved on by their age) lags the
+    translation: what the test above would show if extrapolated() were wrong."""
+    import swarm.core.consensus as cons
+
+    p = EstimatorParams()
+    keep = cons.extrapolated
+    try:
+        globals()["extrapolated"] = lambda z, q, u, age: list(z)
+        t, est, true = _simulate(p, 2.1, _moving, 20.0)
+    finally:
+        globals()["extrapolated"] = keep
+    e = _errors(t, est, true, 8.0)
+    assert np.median(e[:, :2]) > 0.05
+
+
+def test_dead_robots_leave_the_average():
+    p = EstimatorParams()
+    t, est, true = _simulate(p, 2.1, _still, 25.0, kill=({3, 11}, 8.0))
+    e = _errors(t, est, true, 22.0)
+    assert np.median(e[:, :2]) < 0.03 and np.median(e[:, 3:]) < 0.05
