@@ -204,6 +204,7 @@ def control_tick(
     dt: float,
     walls: np.ndarray | None = None,
     detour: int = 0,
+    detour_hint: tuple[float, float] | None = None,
 ) -> TickResult:
     """Compute one robot's command for one tick.
 
@@ -218,6 +219,10 @@ def control_tick(
         qp: this robot's solver (reused every tick).
         dt: own control period (s).
         walls: (E, 4) obstacle edges (:func:`obstacle_edges`), rows of their own.
+        detour_hint: the blocking direction to keep detouring along when no row blocks
+            u* now (a detour's first moments, before the robot is clear of what
+            blocked it: docs/math.md section 5, "Deadlock"); None to end the detour
+            as soon as nothing blocks.
         detour: 0, or the side (+1 left, -1 right) of a detour around what blocks the
             robot (docs/math.md section 5, "Deadlock"): the convergence row is left out
             and the QP steers toward the tangent of the blocking rows on that side,
@@ -254,6 +259,8 @@ def control_tick(
             normals, bounds = wn + normals, wb + bounds
     box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, l_off)
     blocked = blocking_direction((usx, usy), normals, bounds)
+    if blocked is None and detour:
+        blocked = detour_hint
     mode = "run"
     if detour and blocked is not None:
         mode = "detour"

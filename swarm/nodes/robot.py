@@ -112,6 +112,10 @@ class RobotNode(Node):
         self.detour = 0
         self._detour_until = 0
         self._detour_sides: list[int] = []  # sides of the detours of this stuck spell
+        self._detour_hold = 0  # until then a detour goes on even where nothing blocks
+        self._detour_hint: tuple[float, float] | None = None  # the last blocking direction
+        self._detour_from: tuple[float, float] = (0.0, 0.0)  # where the detour began
+        self._detour_moved = False  # the last detour took the robot somewhere
         self.detours = 0
         self._events: list[dict] = []  # this robot's own events, sent with its next state
         self._stuck_told = False
@@ -286,14 +290,28 @@ class RobotNode(Node):
 
         Stuck: the robot wants to move (|u*| >= stuck_min_speed) but moves at less than
         stuck_ratio |u*|, with rows active, for stuck_after_s.  Then it detours, on the
-        side that turns least away from u* (the other side after a detour that did not
-        free it), until nothing blocks u* or detour_max_s has passed.
+        side that turns least away from u*, until nothing blocks u* or detour_max_s has
+        passed.  The k-th detour of one stuck spell goes on for at least k stuck_after_s
+        (at most detour_max_s) along the last blocking direction even where nothing
+        blocks any more, so that the robot clears what stopped it instead of turning
+        back into it the moment a row lets go (a pocket between two bodies).  A detour
+        that took the robot somewhere is followed, if it is stuck again, by one on the
+        same side (it goes on round, as a wall follower does); one that did not, by one
+        on the other side.
         """
         control = self.cfg.control
         rid = self.cfg.rid
         if self.detour:
+            if res.blocked_from is not None:
+                self._detour_hint = res.blocked_from
             if res.mode != "detour" or now_ns >= self._detour_until:
-                self.detour = 0  # free of what blocked it, or given up: normal again
+                # free of what blocked it, or given up: normal again
+                fx, fy = self._detour_from
+                q = self.own_p
+                self._detour_moved = q is not None and math.hypot(
+                    float(q[0]) - fx, float(q[1]) - fy) >= 2.0 * self.cfg.robot.rho
+                self.detour = 0
+                self._detour_hold = 0
                 self.stuck_ns = 0 if res.mode != "detour" else self.stuck_ns
             return
         us = math.hypot(float(res.u_star[0]), float(res.u_star[1]))
@@ -317,7 +335,9 @@ class RobotNode(Node):
         if control.detour and res.blocked_from is not None:
             side = detour_side(res.u_star, res.blocked_from)
             if self._detour_sides:
-                side = -self._detour_sides[-1]  # that side did not free it: the other one
+                last = self._detour_sides[-1]
+                # went somewhere and stuck again: on round that way; else the other side
+                side = last if self._detour_moved else -last
         if not self._stuck_told:
             self._stuck_told = True
             self._stuck_since = now_ns - self.stuck_ns
@@ -330,6 +350,11 @@ class RobotNode(Node):
             self.detour = side
             self.detours += 1
             self._detour_until = now_ns + round(control.detour_max_s * 1e9)
+            hold = min(control.detour_max_s, control.stuck_after_s * len(self._detour_sides))
+            self._detour_hold = now_ns + round(hold * 1e9)
+            self._detour_hint = res.blocked_from
+            q = self.own_p
+            self._detour_from = (0.0, 0.0) if q is None else (float(q[0]), float(q[1]))
 
     def step(self, now_ns: int, clock: Clock) -> list[Put]:
         cfg, control, robot = self.cfg, self.cfg.control, self.cfg.robot
@@ -363,8 +388,10 @@ class RobotNode(Node):
             # the rows must cover the time until the next tick: a loop that runs late (an
             # overloaded machine) drives its last command for longer than a period
             nb = self.table.snapshot(now_ns, cfg.stale_s)
+            hint = self._detour_hint if now_ns < self._detour_hold else None
             res = control_tick(self.pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
-                               self.qp, max(period * 1e-9, dt_actual), cfg.walls, self.detour)
+                               self.qp, max(period * 1e-9, dt_actual), cfg.walls, self.detour,
+                               hint)
         self._deadlock(res, now_ns, dt_actual)
         self.last_tick = res
         self.cmd = (res.v, res.omega)
