@@ -123,6 +123,10 @@ def scenario_options() -> argparse.ArgumentParser:
     p.add_argument("--rate", metavar="LO:HI",
                    help="each robot draws its control rate in Hz from [LO, HI]")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON to PATH")
+    p.add_argument("--estimator", choices=("observer", "consensus"),
+                   help="how robots learn their group's abstract state: from the observer, "
+                        "or each by consensus with its neighbours (docs/consensus.md; default: "
+                        "the scenario's [estimator] mode, else observer)")
     return p
 
 
@@ -135,6 +139,7 @@ def resolve_scenario(args: argparse.Namespace) -> Scenario:
         goal=parse_goal(args.goal) if args.goal else None,
         duration_s=args.duration,
         rate_hz=parse_rate(args.rate) if args.rate else None,
+        estimator=getattr(args, "estimator", None),
     )
 
 
@@ -226,6 +231,7 @@ def scenario_passthrough(args: argparse.Namespace) -> list[str]:
         out += ["--goal", args.goal]
     if args.rate:
         out += ["--rate", args.rate]
+    out += ["--estimator", sc.estimator]
     return out
 
 

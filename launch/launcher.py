@@ -25,7 +25,7 @@ import numpy as np
 from swarm.core.abstraction import abstract_error
 from swarm.core.tick import obstacle_edges
 from swarm.launch.report import ProgressLine, error_text, fault_status, robot_status
-from swarm.log.summary import SummaryBuilder
+from swarm.log.summary import SummaryBuilder, truth_of
 from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
 from swarm.net.sched import lower_priority
@@ -210,6 +210,8 @@ class _Monitor:
         self.stalled: set[int] = set()  # groups whose L has stopped falling (stall events)
         self.gone: dict[int, str] = {}  # robots dropped or frozen: "dropped", "frozen"
         self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
+        # the stop event's time: what was sent later is not the run's (as in swarm analyze)
+        self.t_stop_ns: int | None = None
         self.monitor_last_error = ""
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
@@ -221,7 +223,8 @@ class _Monitor:
                 self.t0_ns = m["t_ns"]
                 self.builder = SummaryBuilder(self.sc.robot.rho, self.sc.tolerance,
                                               self.sc.hold_s, self.t0_ns,
-                                              obstacle_edges(self.sc.obstacles))
+                                              obstacle_edges(self.sc.obstacles),
+                                              truth_of(self.sc.estimator))
                 for k, pm in self.pending:
                     if pm["t_ns"] >= self.t0_ns:
                         self.builder.feed(k, pm)
@@ -244,6 +247,8 @@ class _Monitor:
             if self.builder is None:
                 if kind in ("goal", "event", "members"):
                     self.pending.append((kind, m))
+            elif self.t_stop_ns is not None and m["t_ns"] > self.t_stop_ns:
+                pass  # after the end of the run
             elif m["t_ns"] >= self.t0_ns or kind == "event":
                 self.builder.feed(kind, m)
 
@@ -435,8 +440,11 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 line.done()
                 # the end of the run, recorded like any message: an analysis of the log
                 # stops here, before the processes are ended one by one
+                t_stop = time.time_ns()
+                with mon.lock:
+                    mon.t_stop_ns = t_stop
                 bus.put(keys.event(opts.prefix, "stop"),
-                        event_msg(time.time_ns(), "stop", f"launcher stopping: {reason}"))
+                        event_msg(t_stop, "stop", f"launcher stopping: {reason}"))
                 halt.set()
                 monitor.join(5.0)
                 if live is not None:

@@ -180,7 +180,7 @@ def _moving(q0, t, v=(0.2, 0.2), w=0.05):
 
 
 def test_estimates_settle_on_a_still_swarm():
-    p = EstimatorParams()
+    p = EstimatorParams.at_control_rate()
     t, est, true = _simulate(p, 2.1, _still, 8.0)
     e5 = _errors(t, est, true, 4.9, 5.1)
     assert np.median(e5[:, [0, 1]]) <= 0.05 and np.median(e5[:, 3:]) <= 0.05
@@ -189,7 +189,7 @@ def test_estimates_settle_on_a_still_swarm():
 
 
 def test_estimates_track_a_moving_swarm():
-    p = EstimatorParams()
+    p = EstimatorParams.at_control_rate()
     t, est, true = _simulate(p, 2.1, _moving, 20.0)
     e = _errors(t, est, true, 8.0)
     # the centroid is exact in a rigid motion (the feed-forward and extrapolation)
@@ -202,7 +202,7 @@ def test_without_extrapolation_the_common_motion_drags_the_estimate():
     translation: what the test above would show if extrapolated() were wrong."""
     import swarm.core.consensus as cons
 
-    p = EstimatorParams()
+    p = EstimatorParams.at_control_rate()
     keep = cons.extrapolated
     try:
         globals()["extrapolated"] = lambda z, q, u, age: list(z)
@@ -214,7 +214,7 @@ def test_without_extrapolation_the_common_motion_drags_the_estimate():
 
 
 def test_dead_robots_leave_the_average():
-    p = EstimatorParams()
+    p = EstimatorParams.at_control_rate()
     t, est, true = _simulate(p, 2.1, _still, 25.0, kill=({3, 11}, 8.0))
     e = _errors(t, est, true, 22.0)
     assert np.median(e[:, :2]) < 0.03 and np.median(e[:, 3:]) < 0.05

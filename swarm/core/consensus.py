@@ -33,10 +33,14 @@ MOMENTS = 5
 class EstimatorParams:
     """The estimator's constants (docs/consensus.md section 2).
 
+    The defaults are those of estimates published at 30 Hz, between the robots' states
+    (:meth:`at_control_rate` gives those of estimates sent with the states only).
+
     Attributes:
         k_p, k_i, gamma: proportional and integral consensus gains and the forgetting
-            rate, 1/s; (11, 6.5, 0.2) are stable for every Metropolis-Laplacian
-            eigenvalue up to 2 at ``dt_max`` = 1/8 s (:func:`stable_gains`).
+            rate, 1/s; (33, 19.5, 0.6) are stable for every Metropolis-Laplacian
+            eigenvalue up to 2 at ``dt_max`` = 1/30 s, (11, 6.5, 0.2) at 1/8 s
+            (:func:`stable_gains`).
         dt_max: the longest step an update takes, s (a late tick is clipped to it:
             beyond it the gains are unstable).
         t_stale: a neighbour's estimate older than this is not used, s.
@@ -46,16 +50,26 @@ class EstimatorParams:
             their estimates settle, s.
         s_min: an estimated s2 below this (m^2), or fewer than 3 robots, is unusable: the
             robot holds still for that tick.
+        rate_hz: how often a robot updates and publishes its estimate; 0: at its control
+            ticks only, with its state.  Above the control rate it publishes estimate
+            messages between its states (faster consensus, more messages).
     """
 
-    k_p: float = 11.0
-    k_i: float = 6.5
-    gamma: float = 0.2
-    dt_max: float = 0.125
+    k_p: float = 33.0
+    k_i: float = 19.5
+    gamma: float = 0.6
+    dt_max: float = 1.0 / 30.0
     t_stale: float = 0.3
     t_dead: float = 1.5
-    warmup_s: float = 5.0
+    warmup_s: float = 1.0
     s_min: float = 0.01
+    rate_hz: float = 30.0
+
+    @classmethod
+    def at_control_rate(cls) -> EstimatorParams:
+        """Estimates sent with the robots' states only (8-15 Hz): the gains of
+        docs/consensus.md section 2 for steps of up to 1/8 s, and a longer warm-up."""
+        return cls(k_p=11.0, k_i=6.5, gamma=0.2, dt_max=0.125, warmup_s=2.0, rate_hz=0.0)
 
 
 def phi(x: float, y: float) -> list[float]:

@@ -23,7 +23,7 @@ import numpy as np
 
 from swarm.core.params import RobotParams
 from swarm.log.mcaplog import LogMessages, Progress, RawLog, read_raw
-from swarm.log.summary import SummaryBuilder
+from swarm.log.summary import SummaryBuilder, truth_of
 
 __all__ = ["analyze", "Traces", "RobotTrace", "run_parameters", "FEED_KINDS",
            "DEFAULT_TOLERANCE"]
@@ -261,6 +261,18 @@ def run_parameters(info: dict[str, str]) -> tuple[float, tuple[float, float, flo
     return rho, tol, hold
 
 
+def _walls(info: dict[str, str]) -> np.ndarray | None:
+    """The obstacle edges of a run from its metadata record (the summary's wall
+    clearance, as the twin and the launcher compute it), None if it has none."""
+    from swarm.core.tick import obstacle_edges
+
+    try:
+        polys = [np.asarray(p, dtype=float) for p in json.loads(info.get("obstacles", "[]"))]
+        return obstacle_edges(tuple(p for p in polys if p.ndim == 2 and p.shape[1] == 2))
+    except (ValueError, TypeError):
+        return None
+
+
 def _start_and_stop(raw: RawLog) -> tuple[int, int | None]:
     """t0 (the "start" event, else the first goal, else the first message) and the
     time of a "stop" event if the log has one (sender clock, ns)."""
@@ -336,7 +348,8 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
     rho, tol, hold = run_parameters(info)
     t0, t_stop = _start_and_stop(raw)
     t_end = t_stop if t_stop is not None else 2**63 - 1
-    builder = SummaryBuilder(rho, tol, hold, t0)
+    builder = SummaryBuilder(rho, tol, hold, t0, _walls(info),
+                             truth_of(info.get("estimator", "observer")))
     msgs = LogMessages(raw, FEED_KINDS, progress, workers=workers)
     feed = builder.feed
     by_robot: dict[int, list[dict]] = defaultdict(list)

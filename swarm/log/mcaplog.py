@@ -144,6 +144,7 @@ def run_metadata(sc: Any | None, argv: Iterable[str], mode: str, prefix: str = "
             "tolerance": json.dumps([float(v) for v in sc.tolerance]),
             "hold_s": repr(float(sc.hold_s)),
             "goals": json.dumps([list(g.x) for g in sc.goals]),
+            "estimator": str(getattr(sc, "estimator", "observer")),
             "obstacles": json.dumps([np.asarray(o, dtype=float).tolist()
                                      for o in getattr(sc, "obstacles", ())]),
         })

@@ -7,6 +7,12 @@ so the three agree by construction.  Everything the summary says is read off the
 messages: convergence from the abstract states and goals, safety from the robots'
 states, faults from the fault events, latencies and counters from the fields the
 processes put in their messages.
+
+With ``truth="positions"`` (the consensus estimator, docs/consensus.md) the groups' true
+abstract states are computed here from the robots' published positions, every
+TRUTH_PERIOD_S of the senders' clock, instead of read off the observer's messages: a run
+whose observer died still gets a verdict, and the robots' own estimates are measured
+against it (``estimate_error``).
 """
 
 from __future__ import annotations
@@ -16,10 +22,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.core.abstraction import abstract_error, error_within
+from swarm.core.abstraction import abstract_error, abstract_state, error_within
 from swarm.core.tick import segment_distances
 
-__all__ = ["SummaryBuilder", "RecentSeqs", "error_within", "SUMMARY_KEYS", "FAULT_KINDS"]
+__all__ = ["SummaryBuilder", "RecentSeqs", "error_within", "SUMMARY_KEYS", "FAULT_KINDS",
+           "truth_of"]
 
 SUMMARY_KEYS = (
     "robots", "converged", "time_to_converge_s", "final_error", "min_separation_m",
@@ -31,6 +38,17 @@ FAULT_KINDS = ("net-fault", "drop", "freeze", "kill-observer", "restart-observer
                "kill-hub", "restart-hub", "clock-skew")
 
 _EXTRAPOLATE_CAP_S = 0.5
+_X_NAMES = ("mu1", "mu2", "theta", "s1", "s2")
+
+
+def truth_of(estimator: str) -> str:
+    """Where a run's true group states come from: the observer's abstract states, or,
+    with the consensus estimator (the observer only a monitor), the robots' positions."""
+    return "positions" if estimator == "consensus" else "observer"
+#: How often the true abstract states are computed from the positions (truth="positions").
+TRUTH_PERIOD_S = 0.05
+#: A robot silent this long no longer counts in its group's true state (as the observer).
+TRUTH_STALE_S = 1.0
 
 
 class RecentSeqs:
@@ -92,10 +110,20 @@ class SummaryBuilder:
         hold_s: how long the error must stay within tolerance.
         t0_ns: start of the run (sender clock).
         walls: (E, 4) obstacle edges, for the clearance of the robots' discs.
+        truth: "observer" (the groups' states are the observer's abstract states) or
+            "positions" (computed here from the robots' positions; see the module).
     """
 
     def __init__(self, rho: float, tolerance: tuple[float, float, float], hold_s: float,
-                 t0_ns: int, walls: np.ndarray | None = None) -> None:
+                 t0_ns: int, walls: np.ndarray | None = None, truth: str = "observer") -> None:
+        if truth not in ("observer", "positions"):
+            raise ValueError(f"truth must be 'observer' or 'positions' (got {truth!r})")
+        self.truth = truth
+        self._next_truth_ns = t0_ns
+        self._gid = np.full(64, -1, dtype=np.int64)  # each slot's group
+        # the robots' own estimates against the truth: (t since t0 s, |error| (5,))
+        self.est_t: list[float] = []
+        self.est_err: list[np.ndarray] = []
         self.rho = rho
         self.walls = walls if walls is not None and walls.shape[0] else None
         self.min_wall = math.inf
@@ -175,6 +203,7 @@ class SummaryBuilder:
                 self._p = np.vstack((self._p, np.zeros((grow, 2))))
                 self._u = np.vstack((self._u, np.zeros((grow, 2))))
                 self._t = np.concatenate((self._t, np.zeros(grow)))
+                self._gid = np.concatenate((self._gid, np.full(grow, -1, dtype=np.int64)))
             self._slot[rid] = s
             self._ids_by_slot.append(rid)
         return s
@@ -201,6 +230,15 @@ class SummaryBuilder:
         self._p[s] = p
         self._u[s] = (0.0, 0.0) if rid in self.dropped or rid in self.frozen else m["u"]
         self._t[s] = t_ns * 1e-9
+        self._gid[s] = m["group"]
+        est = m.get("est")
+        if est is not None and "x" in est and t_ns >= self.t0_ns:
+            xt = self._true_state(m["group"], t_ns * 1e-9)
+            if xt is not None:
+                self.est_t.append((t_ns - self.t0_ns) * 1e-9)
+                self.est_err.append(np.abs(abstract_error(xt, np.asarray(est["x"]))))
+        if self.truth == "positions" and t_ns >= self._next_truth_ns:
+            self._sample_truth(t_ns)
         self.ticks[rid] = self.ticks.get(rid, 0) + 1
         if rid not in self.first_t:
             self.first_t[rid] = t_ns
@@ -272,6 +310,31 @@ class SummaryBuilder:
                 a, b = sorted((rid, ids[j]))
                 self.collision_pairs.add((a, b))
 
+    def _true_state(self, group: int, t: float) -> np.ndarray | None:
+        """The true abstract state of ``group`` at ``t`` (s, senders' clock): its robots'
+        newest positions, each moved on by its velocity to ``t`` (capped), those silent
+        for TRUTH_STALE_S left out; None for fewer than 3."""
+        n = len(self._slot)
+        t_s = self._t[:n]
+        sel = (self._gid[:n] == group) & (t - t_s <= TRUTH_STALE_S)
+        if int(sel.sum()) < 3:
+            return None
+        age = np.clip(t - t_s[sel], 0.0, _EXTRAPOLATE_CAP_S)
+        return abstract_state(self._p[:n][sel] + self._u[:n][sel] * age[:, None])
+
+    def _sample_truth(self, t_ns: int) -> None:
+        """Every group's true state from the positions (truth="positions")."""
+        self._next_truth_ns = t_ns + round(TRUTH_PERIOD_S * 1e9)
+        n = len(self._slot)
+        t = t_ns * 1e-9
+        for gid, g in list(self.groups.items()):
+            x = self._true_state(gid, t)
+            if x is None:
+                continue
+            sel = (self._gid[:n] == gid) & (t - self._t[:n] <= TRUTH_STALE_S)
+            members = tuple(sorted(self._ids_by_slot[k] for k in np.flatnonzero(sel)))
+            self._group_state(g, x, len(members), members, t_ns)
+
     def goal(self, m: dict) -> None:
         if m["group"] in self._retired:
             return
@@ -300,17 +363,24 @@ class SummaryBuilder:
         inv = m.get("invalid")
         if inv is not None:
             self.component_invalid["observer"] = inv
-        if m["group"] in self._retired:
+        if m["group"] in self._retired or self.truth != "observer":
             return
         g = self.groups.get(m["group"])
         if g is None:
             g = self.groups[m["group"]] = _Group()
         if t_ns > self.t_last_ns:
             self.t_last_ns = t_ns
-        g.x = np.asarray(m["x"], dtype=float)
+        self._group_state(g, np.asarray(m["x"], dtype=float), m["n"], tuple(m["members"]),
+                          t_ns)
+
+    def _group_state(self, g: _Group, x: np.ndarray, n: int, members: tuple[int, ...],
+                     t_ns: int) -> None:
+        """A group's state at ``t_ns`` (the observer's, or the truth from positions): its
+        error against its goal and the convergence streak."""
+        g.x = x
         g.t_ns = t_ns
-        g.n = m["n"]
-        g.members = tuple(m["members"])
+        g.n = n
+        g.members = members
         if g.goal is None:
             return
         err = abstract_error(g.goal, g.x)
@@ -426,7 +496,30 @@ class SummaryBuilder:
             "frozen": sorted(self.frozen),
             "drop_detected_s": {str(k): v for k, v in sorted(self.drop_detected_s.items())},
             **self._stall_summary(),
+            "estimate_error": self._estimate_summary(),
         }
+
+    def _estimate_summary(self) -> dict | None:
+        """The robots' own estimates against the true state (consensus mode, None
+        otherwise): per component, the median and p99 over robots and time, and the
+        median over robots at 1 s and at 5 s after the start (within 0.25 s of it)."""
+        if not self.est_err:
+            return None
+        t = np.asarray(self.est_t)
+        e = np.asarray(self.est_err)
+
+        def named(v) -> dict | None:
+            if v is None:
+                return None
+            return {k: round(float(x), 4) for k, x in zip(_X_NAMES, v, strict=True)}
+
+        def at(ts: float):
+            sel = np.abs(t - ts) <= 0.25
+            return np.median(e[sel], axis=0) if sel.any() else None
+
+        return {"median": named(np.median(e, axis=0)),
+                "p99": named(np.percentile(e, 99, axis=0)),
+                "at_1s": named(at(1.0)), "at_5s": named(at(5.0)), "samples": int(t.size)}
 
     def _stall_summary(self) -> dict:
         """Stuck robots and stalled groups (docs/math.md section 5, "Deadlock"): ``stalls``

@@ -16,11 +16,16 @@ from typing import Any
 import numpy as np
 
 from swarm.core.abstraction import normalize_goal
+from swarm.core.consensus import EstimatorParams, stable_gains
 from swarm.core.params import PAPER_GAINS, ControlParams, RobotParams
 
 __all__ = ["ScenarioError", "Scenario", "Goal", "GroupSpec", "PlanSpec", "SplitSpec",
            "MergeSpec", "load_scenario", "parse_scenario", "initial_poses", "robot_rates",
            "parse_goal", "EXAMPLES_DIR"]
+
+#: How robots learn their group's abstract state: from the observer, or by consensus.
+ESTIMATOR_MODES = ("observer", "consensus")
+
 
 def _examples_dir() -> Path:
     """The folder of the built-in scenarios: the package ``swarm.examples`` (the repository's
@@ -128,6 +133,8 @@ class Scenario:
     waypoint_scale: float = 3.0
     stall_window_s: float = 10.0  # a group is stuck when L has not fallen ...
     stall_fraction: float = 0.05  # ... by this fraction over the window
+    estimator: str = "observer"  # "observer" or "consensus" (docs/consensus.md)
+    estimator_params: EstimatorParams = field(default_factory=EstimatorParams)
 
     def group_specs(self) -> tuple[GroupSpec, ...]:
         """The initial groups: the [[groups]] of the file, or one group of every robot."""
@@ -175,9 +182,12 @@ class Scenario:
         goal: tuple[float, ...] | None = None,
         duration_s: float | None = None,
         rate_hz: tuple[float, float] | None = None,
+        estimator: str | None = None,
     ) -> Scenario:
         """Apply CLI overrides, validating them like the file's values."""
         sc = self
+        if estimator is not None:
+            sc = replace(sc, estimator=_estimator_mode(estimator, "--estimator"))
         if robots is not None:
             if robots < 3:
                 raise ScenarioError(f"--robots must be >= 3 (got {robots})")
@@ -212,6 +222,7 @@ _SCHEMA: dict[str, dict[str, Any]] = {
         "name": str, "description": str, "seed": int, "duration_s": _NUM, "dt_s": _NUM,
         "robots": dict, "control": dict, "observer": dict, "goals": list, "convergence": dict,
         "obstacles": list, "groups": list, "plan": dict, "split": dict, "merge": dict,
+        "estimator": dict,
     },
     "robots": {
         "count": int, "radius_m": _NUM, "offset_m": _NUM, "safety_margin_m": _NUM,
@@ -223,6 +234,9 @@ _SCHEMA: dict[str, dict[str, Any]] = {
         "recovery_gain": _NUM, "detour": bool, "stuck_after_s": _NUM, "detour_max_s": _NUM,
     },
     "observer": {"rate_hz": _NUM, "mode": str, "noise_m": _NUM},
+    "estimator": {"mode": str, "k_p": _NUM, "k_i": _NUM, "gamma": _NUM, "dt_max_s": _NUM,
+                  "stale_s": _NUM, "dead_s": _NUM, "warmup_s": _NUM, "s_min_m2": _NUM,
+                  "rate_hz": _NUM},
     "goals": {"x": list, "after_s": _NUM},
     "convergence": {"position_m": _NUM, "angle_rad": _NUM, "shape_m2": _NUM, "hold_s": _NUM,
                     "waypoint_scale": _NUM, "stall_window_s": _NUM, "stall_fraction": _NUM},
@@ -320,7 +334,7 @@ def parse_rate(text: str) -> tuple[float, float]:
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     """Validate a parsed TOML document and build a Scenario."""
     _check_table(data, "")
-    for sec in ("robots", "control", "observer", "convergence"):
+    for sec in ("robots", "control", "observer", "convergence", "estimator"):
         _check_table(data.get(sec, {}), sec)
     rb = data.get("robots", {})
     ct = data.get("control", {})
@@ -437,7 +451,40 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         waypoint_scale=_positive(cv.get("waypoint_scale", 3.0), "convergence.waypoint_scale"),
         stall_window_s=_positive(cv.get("stall_window_s", 10.0), "convergence.stall_window_s"),
         stall_fraction=_fraction(cv.get("stall_fraction", 0.05), "convergence.stall_fraction"),
+        estimator=_estimator_mode(data.get("estimator", {}).get("mode", "observer"),
+                                  "estimator.mode"),
+        estimator_params=_estimator_params(data.get("estimator", {})),
     )
+
+
+def _estimator_mode(mode: str, what: str) -> str:
+    if mode not in ESTIMATOR_MODES:
+        raise ScenarioError(f"{what} must be 'observer' or 'consensus' (got {mode!r})")
+    return mode
+
+
+def _estimator_params(es: dict) -> EstimatorParams:
+    """[estimator]: the consensus estimator's constants (docs/consensus.md section 2),
+    refused if its steps would be unstable."""
+    rate = _positive(es.get("rate_hz", EstimatorParams().rate_hz), "estimator.rate_hz", True)
+    d = EstimatorParams() if rate > 0 else EstimatorParams.at_control_rate()
+    p = EstimatorParams(
+        k_p=_positive(es.get("k_p", d.k_p), "estimator.k_p"),
+        k_i=_positive(es.get("k_i", d.k_i), "estimator.k_i"),
+        gamma=_positive(es.get("gamma", d.gamma), "estimator.gamma"),
+        dt_max=_positive(es.get("dt_max_s", d.dt_max), "estimator.dt_max_s"),
+        t_stale=_positive(es.get("stale_s", d.t_stale), "estimator.stale_s"),
+        t_dead=_positive(es.get("dead_s", d.t_dead), "estimator.dead_s"),
+        warmup_s=_positive(es.get("warmup_s", d.warmup_s), "estimator.warmup_s", True),
+        s_min=_positive(es.get("s_min_m2", d.s_min), "estimator.s_min_m2"),
+        rate_hz=rate,
+    )
+    if not stable_gains(p.k_p, p.k_i, p.gamma, p.dt_max):
+        raise ScenarioError(
+            f"estimator: k_p = {p.k_p:g}, k_i = {p.k_i:g}, gamma = {p.gamma:g} are unstable "
+            f"for steps of dt_max_s = {p.dt_max:g} s (docs/consensus.md section 2: the test "
+            f"k_i^2 dt lambda^2 < gamma + k_p lambda for lambda up to 2)")
+    return p
 
 
 def _fraction(value: float, what: str) -> float:

@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LinkFaults"]
+#: What injected latency and loss act on: a robot's states and its estimates.
+FAULTED_KINDS = ("robot_state", "estimate")
+
+__all__ = ["FAULTED_KINDS", "LinkFaults"]
 
 
 class LinkFaults:

@@ -25,7 +25,7 @@ import time
 from collections import deque
 from typing import Any
 
-from swarm.net.faults import LinkFaults
+from swarm.net.faults import FAULTED_KINDS, LinkFaults
 from swarm.net.zenoh_bus import Bus, Drained
 from swarm.nodes.base import NEVER, Node, Put, Query, Subscription
 from swarm.wire import brief_of, encode, encode_brief
@@ -87,9 +87,9 @@ class Outbox:
         if put.brief:
             m = put.msg
             f = brief_of(m)
-            att = encode_brief(f[0], f[1], f[2], f[3:5], f[5:7])
+            att = encode_brief(f[0], f[1], f[2], f[3:5], f[5:7], f[7] if len(f) > 7 else None)
         data = encode(put.msg)
-        if self.faults is None or put.kind != "robot_state":
+        if self.faults is None or put.kind not in FAULTED_KINDS:
             self.bus.put_bytes(put.key, data, att)
             return
         delay = self.faults.delay()

@@ -18,7 +18,7 @@ import heapq
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from swarm.net.faults import LinkFaults
+from swarm.net.faults import FAULTED_KINDS, LinkFaults
 from swarm.nodes.base import Node, Put, Query, Subscription
 from swarm.wire import brief_of, validate
 
@@ -197,7 +197,7 @@ class MemoryBus:
         """Send ``put`` at ``now_ns``: it reaches every matching subscriber after the
         sender's injected delay for robot states (or is lost), at once otherwise."""
         deliver = now_ns
-        if sender is not None and sender.faults is not None and put.kind == "robot_state":
+        if sender is not None and sender.faults is not None and put.kind in FAULTED_KINDS:
             d = sender.faults.delay()
             sender.node.link.lost = sender.faults.lost
             if d is None:

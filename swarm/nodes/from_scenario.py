@@ -52,7 +52,8 @@ def robot_configs(sc: Scenario, scope: str = "cells", cell_m: float = 1.0,
             rid=i, pose=tuple(float(v) for v in poses[i]), period_s=period, phase=phase,
             robot=sc.robot, control=sc.control, group=group_of[i], prefix=prefix,
             walls=walls, scope=scope, cell_m=cell_m,
-            latency_probe=probe_every > 0 and i % probe_every == 0, seed=sc.seed))
+            latency_probe=probe_every > 0 and i % probe_every == 0, seed=sc.seed,
+            estimator=sc.estimator, estimator_params=sc.estimator_params))
     return out
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarm.core.consensus import EstimatorParams
 from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
@@ -27,8 +28,9 @@ from swarm.core.tick import TickResult, control_tick, detour_side, stop_tick
 from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.nodes.base import Clock, Node, Put, Subscription
 from swarm.nodes.bodies import GoneTracker
+from swarm.nodes.estimate import GroupEstimate
 from swarm.nodes.table import NeighbourTable
-from swarm.wire import bid_reply, bodies_msg, event_msg, keys, robot_state_msg
+from swarm.wire import bid_reply, bodies_msg, estimate_msg, event_msg, keys, robot_state_msg
 
 __all__ = ["RobotConfig", "RobotNode", "cell_of", "block_of", "GOAL_WATCHDOG_S"]
 
@@ -62,6 +64,10 @@ class RobotConfig:
     cell_m: float = 1.0  # cell size (>= the activation reach, about 0.85 m)
     latency_probe: bool = False  # stamp the abstract state on arrival, to time it
     seed: int = 0
+    #: "observer": steer by the observer's abstract state; "consensus": by the robot's
+    #: own estimate (docs/consensus.md), never reading the observer's
+    estimator: str = "observer"
+    estimator_params: EstimatorParams = field(default_factory=EstimatorParams)
 
 
 def cell_of(p, cell_m: float) -> tuple[int, int]:
@@ -106,6 +112,14 @@ class RobotNode(Node):
         self._last_seen_ns = start_ns  # the latest time this node was told
         self.own_p = reference_point_of(self.pose, cfg.robot.offset_m)
         self.last_tick: TickResult | None = None
+        self.consensus = cfg.estimator == "consensus"
+        self.est = GroupEstimate(cfg.rid, cfg.estimator_params, self.own_p, start_ns) \
+            if self.consensus else None
+        self._first_goal_ns: dict[int, int] = {}  # g -> t_ns of the first goal heard
+        # estimate messages between the control ticks ([estimator] rate_hz)
+        rate = cfg.estimator_params.rate_hz
+        self._est_period_ns = round(1e9 / rate) if self.consensus and rate > 0 else 0
+        self.next_est_ns = self.next_ns
         # deadlock (docs/math.md section 5, "Deadlock"): how long this robot has been
         # stuck, the side of its detour (0: none) and until when, and its detours so far
         self.stuck_ns = 0
@@ -130,11 +144,18 @@ class RobotNode(Node):
         p = cfg.prefix
         # goals, memberships and abstract states in one ring (each subscription costs a
         # drain every tick); a latency probe stamps the abstract state on arrival instead
-        group_subs = (
-            Subscription(keys.goals(p), "goal", capacity=64),
-            Subscription(keys.all_members(p), "members", capacity=64),
-            Subscription(keys.abstracts(p), "abstract_brief", on_arrival=True, capacity=16),
-        ) if cfg.latency_probe else (Subscription(keys.groups(p), None, capacity=128),)
+        if self.consensus:  # never the observer's abstract states
+            group_subs: tuple[Subscription, ...] = (
+                Subscription(keys.goals(p), "goal", capacity=64),
+                Subscription(keys.all_members(p), "members", capacity=64))
+        elif cfg.latency_probe:
+            group_subs = (
+                Subscription(keys.goals(p), "goal", capacity=64),
+                Subscription(keys.all_members(p), "members", capacity=64),
+                Subscription(keys.abstracts(p), "abstract_brief", on_arrival=True,
+                             capacity=16))
+        else:
+            group_subs = (Subscription(keys.groups(p), None, capacity=128),)
         self._mission_subs = group_subs + (
             Subscription(keys.events(p), "event", capacity=256),
             Subscription(keys.bodies(p), "bodies", capacity=4),
@@ -143,6 +164,9 @@ class RobotNode(Node):
                             keys.robot_bodies(p, cfg.rid): "bodies_request"}
         if cfg.scope == "cells":
             self._rescope(self.own_p)
+        elif self._est_period_ns:
+            self._set_subs((Subscription(keys.robot_states(p), "robot_state_brief"),
+                            Subscription(keys.robot_estimates(p), "robot_state_brief")))
         else:
             self._set_subs((Subscription(keys.robot_states(p), "robot_state_brief"),))
         self.state_key = keys.robot_state(p, cfg.rid, self._cell)
@@ -172,7 +196,9 @@ class RobotNode(Node):
         self._cell = c
         self._block = block_of(c)
         p = self.cfg.prefix
-        self._set_subs(tuple(Subscription(keys.cell_states(p, cc), "robot_state_brief")
+        # (with estimate messages: one subscription a cell for states and estimates)
+        cell_key = keys.cell_updates if self._est_period_ns else keys.cell_states
+        self._set_subs(tuple(Subscription(cell_key(p, cc), "robot_state_brief")
                              for cc in sorted(self._block)))
         self._prune(self._last_seen_ns)
         self._apply_bodies()
@@ -194,13 +220,19 @@ class RobotNode(Node):
         rid, t_ns = f[0], f[2]
         if self._block and cell_of(f[3:5], self.cfg.cell_m) not in self._block:
             self.table.remove(rid)  # it left our cells (its last message says where to)
+            if self.est is not None:
+                self.est.forget(rid)
             return
         self.table.update_fields(f)
+        if self.est is not None and len(f) > 7 and f[7] is not None:
+            self.est.hear(rid, f[1], t_ns, f[3], f[4], f[5], f[6], f[7])
         if rid != self.cfg.rid and len(self._lat_neighbour) < 10000:
             self._lat_neighbour.append(max(0.0, (recv_ns - t_ns) * 1e-6))
 
     def on_message(self, kind: str, key: str, m: dict, recv_ns: int) -> None:
         if kind == "abstract_brief" or kind == "abstract":
+            if self.consensus:
+                return  # (a ring of {prefix}/group/** would hold them: not read)
             g = m["group"]
             old = self.abstract.get(g)
             if old is None or m["t_ns"] > old[2]:
@@ -213,10 +245,10 @@ class RobotNode(Node):
             if old is None or m["t_ns"] >= old[2]:
                 self.goal[g] = (np.asarray(m["x"], dtype=float),
                                 np.diag(np.asarray(m["gains"], dtype=float)), m["t_ns"])
+            self._first_goal_ns.setdefault(g, m["t_ns"])
         elif kind == "members":
             if self.cfg.rid in m["members"] and m["t_ns"] >= self._member_t:
-                self.group = m["group"]
-                self._member_t = m["t_ns"]
+                self._join(m["group"], m["t_ns"])
         elif kind == "event":
             self._on_event(m)
         elif kind == "bodies":
@@ -231,9 +263,18 @@ class RobotNode(Node):
         if mem is None or self.cfg.rid not in mem or probs is None or new is None or \
                 len(probs) != len(new) or not probs:
             return
-        self.group = new[stochastic_choice(np.asarray(probs, dtype=float), self.cfg.seed,
-                                           self.cfg.rid)]
-        self._member_t = m["t_ns"]
+        self._join(new[stochastic_choice(np.asarray(probs, dtype=float), self.cfg.seed,
+                                         self.cfg.rid)], m["t_ns"])
+
+    def _join(self, group: int, t_ns: int) -> None:
+        """Follow a membership told at ``t_ns``.  With the consensus estimator, a new group
+        starts its estimate again from the robot's own moments (docs/consensus.md section
+        5), and the group's robots hold still for the warm-up from ``t_ns`` (a time all of
+        them share: the sender's)."""
+        if self.est is not None and group != self.group:
+            self.est.reset(self.own_p, self._last_seen_ns)
+        self.group = group
+        self._member_t = t_ns
 
     def on_alive(self, role: str, ident: str, up: bool, now_ns: int) -> None:
         if role != "agent" or not ident.isdigit():
@@ -267,7 +308,28 @@ class RobotNode(Node):
 
     # -- the tick ----------------------------------------------------------------------
     def next_step_ns(self) -> int:
+        if self._est_period_ns and self.next_est_ns < self.next_ns:
+            return self.next_est_ns
         return self.next_ns
+
+    def _estimate_only(self, now_ns: int) -> list[Put]:
+        """An estimator step between two control ticks, and its estimate message
+        (consensus mode at [estimator] rate_hz; docs/consensus.md section 2)."""
+        self.next_est_ns = max(self.next_est_ns + self._est_period_ns, now_ns + 1)
+        self._last_seen_ns = now_ns
+        x, y, psi = self.pose_at(now_ns)
+        off = self.cfg.robot.offset_m
+        c, s = math.cos(psi), math.sin(psi)
+        q = (x + off * c, y + off * s)
+        v, om = self.cmd
+        u = (c * v - off * s * om, s * v + off * c * om)
+        est = self.est
+        cfg = self.cfg
+        est.step(now_ns, q, self.group, cfg.cell_m if cfg.scope == "cells" else None)
+        key = keys.robot_estimate(cfg.prefix, cfg.rid,
+                                  cell_of(q, cfg.cell_m) if cfg.scope == "cells" else None)
+        return [Put(key, estimate_msg(cfg.rid, est.beats, now_ns, self.group, q, u,
+                                      est.wire()), "estimate", brief=True)]
 
     def position_at(self, t_ns: int) -> tuple[float, float]:
         """P at ``t_ns`` (>= the last tick) under the command being driven."""
@@ -357,6 +419,8 @@ class RobotNode(Node):
             self._detour_from = (0.0, 0.0) if q is None else (float(q[0]), float(q[1]))
 
     def step(self, now_ns: int, clock: Clock) -> list[Put]:
+        if self._est_period_ns and now_ns < self.next_ns:
+            return self._estimate_only(now_ns)
         cfg, control, robot = self.cfg, self.cfg.control, self.cfg.robot
         period = self.period_ns
         late = now_ns - self.next_ns
@@ -365,6 +429,8 @@ class RobotNode(Node):
             self.missed += skipped
             self.next_ns += skipped * period
         self.next_ns += period
+        if self._est_period_ns:  # the next estimate a step after this tick's
+            self.next_est_ns = now_ns + self._est_period_ns
         dt_actual = 0.0
         if self.last_ns is not None:
             dt_actual = (now_ns - self.last_ns) * 1e-9
@@ -376,10 +442,22 @@ class RobotNode(Node):
             if self._block:
                 self._prune(now_ns)
             self._bodies_at = now_ns + _RENEW_BODIES_NS
-        ab = self.abstract.get(self.group)
         gl = self.goal.get(self.group)
+        warm = False
+        if self.est is not None:
+            q_now = reference_point_of(self.pose, robot.offset_m)
+            x_est = self.est.step(now_ns, q_now, self.group,
+                                  cfg.cell_m if cfg.scope == "cells" else None)
+            ab = None if x_est is None else (x_est, self.est.n, now_ns)
+            since = self._member_t if self._member_t >= 0 else \
+                self._first_goal_ns.get(self.group, now_ns)
+            warm = now_ns < since + cfg.estimator_params.warmup_s * 1e9
+        else:
+            ab = self.abstract.get(self.group)
         age_abs = -1.0 if ab is None else (now_ns - ab[2]) * 1e-9
-        if ab is None or gl is None:
+        if gl is not None and (warm or ab is None) and self.est is not None:
+            res = stop_tick("warmup")  # its own estimate still settling, or unusable
+        elif ab is None or gl is None:
             res = stop_tick("no-group")
         elif age_abs > control.watchdog_s or (now_ns - gl[2]) * 1e-9 > max(
                 control.watchdog_s, GOAL_WATCHDOG_S):
@@ -413,6 +491,8 @@ class RobotNode(Node):
                  "missed": self.missed, "invalid": link.invalid, "lost": link.lost}
         if link.pid:
             extra["pid"] = link.pid
+        if self.est is not None:
+            extra["est"] = self.est.wire()
         self._lat_abstract = []
         self._lat_neighbour = []
         msg = robot_state_msg(cfg.rid, self.seq, sent_ns, self.group, pose_s, q, res,

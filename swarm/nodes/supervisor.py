@@ -1,7 +1,9 @@
 """The supervisor node: the mission (docs/architecture.md, "The supervisor").
 
 It waits until the expected robots are alive (or a start timeout), announces the start,
-then runs :class:`swarm.mission.groups.Mission` on the abstract states it hears: it
+then runs :class:`swarm.mission.groups.Mission` on the abstract states it hears (the
+observer's; with the consensus estimator, the robots' own estimates, from their neighbour
+briefs: :func:`group_of_estimates`): it
 publishes each group's goal (periodically, so that late joiners and restarted processes
 get it, and at once when it changes), announces memberships, splits a group by a market
 auction run as rounds of queries to the robots' bid queryables
@@ -11,8 +13,12 @@ groups.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from swarm.core.abstraction import wrap_angle
+from swarm.core.consensus import abstract_of_moments
 from swarm.core.control import lyapunov
 from swarm.mission.auction import AuctionRounds, stochastic_choice
 from swarm.mission.groups import Mission, SplitRequest, StallWatch
@@ -20,12 +26,34 @@ from swarm.mission.scenario import Goal, Scenario
 from swarm.nodes.base import Clock, Node, Put, Query, Subscription
 from swarm.wire import bid_request, event_msg, goal_msg, keys, members_msg
 
-__all__ = ["SupervisorNode", "GOAL_PERIOD_S", "WAIT_PERIOD_S"]
+__all__ = ["SupervisorNode", "GOAL_PERIOD_S", "WAIT_PERIOD_S", "group_of_estimates"]
 
 #: How often the goals are published once the mission runs.
 GOAL_PERIOD_S = 0.2
 #: How often the robots' tokens are counted before the start.
 WAIT_PERIOD_S = 0.05
+#: With the consensus estimator, a robot's estimate older than this is not counted.
+ESTIMATE_STALE_S = 1.0
+
+
+def group_of_estimates(xs: list[np.ndarray]) -> np.ndarray:
+    """What the supervisor takes for a group's abstract state from its robots' estimates
+    (consensus mode): the median of each component, theta's about the first estimate mod
+    pi (docs/math.md section 0: the ellipse's angle is defined mod pi).
+
+    Args:
+        xs: the robots' estimates, each (5,), at least one.
+
+    Returns:
+        (5,) abstract state, theta in (-pi/2, pi/2].
+    """
+    a = np.asarray(xs, dtype=float)
+    out = np.median(a, axis=0)
+    ref = float(a[0, 2])
+    th = ref + float(np.median(wrap_angle(a[:, 2] - ref)))
+    th = float(wrap_angle(th))
+    out[2] = math.pi / 2 if th <= -math.pi / 2 + 1e-15 else th
+    return out
 
 
 class SupervisorNode(Node):
@@ -58,7 +86,12 @@ class SupervisorNode(Node):
         self._auction_t0 = 0
         self._round_qid = 0
         self._waiting_qid: int | None = None
-        self._subs = (Subscription(keys.abstracts(prefix), "abstract", capacity=256),)
+        self.consensus = sc.estimator == "consensus"
+        # rid -> (group, t_ns, x): each robot's newest usable estimate (consensus mode)
+        self.estimates: dict[int, tuple[int, int, np.ndarray]] = {}
+        self._subs = (Subscription(keys.robot_states(prefix), "robot_state_brief",
+                                   capacity=1024),) if self.consensus else \
+            (Subscription(keys.abstracts(prefix), "abstract", capacity=256),)
         self._watch: dict[int, StallWatch] = {}  # group -> is it stuck? (deadlock)
         self._gains = sc.control.gain_matrix()
 
@@ -81,6 +114,30 @@ class SupervisorNode(Node):
         g = self.mission.groups.get(m["group"])
         if kind == "abstract" and g is not None and not g.retired:
             self.latest_x[m["group"]] = np.asarray(m["x"], dtype=float)
+
+    def on_brief(self, f: tuple, recv_ns: int) -> None:
+        """A robot's state as its brief: with an estimator tail, its own estimate of its
+        group, ``(z, n)`` turned into x as the robot does."""
+        if len(f) < 8 or f[7] is None:
+            return
+        z, _eta, _d, ids, _beats = f[7]
+        x = abstract_of_moments(z, len(ids), self.sc.estimator_params.s_min)
+        old = self.estimates.get(f[0])
+        if x is not None and (old is None or f[2] > old[1]):
+            self.estimates[f[0]] = (f[1], f[2], x)
+
+    def _from_estimates(self, now_ns: int) -> None:
+        """Each active group's state from its robots' estimates heard within
+        ESTIMATE_STALE_S (consensus mode)."""
+        by_group: dict[int, list[np.ndarray]] = {}
+        stale = now_ns - round(ESTIMATE_STALE_S * 1e9)
+        for g, t_ns, x in self.estimates.values():
+            if t_ns >= stale:
+                by_group.setdefault(g, []).append(x)
+        for g in self.mission.active:
+            xs = by_group.get(g.gid)
+            if xs:
+                self.latest_x[g.gid] = group_of_estimates(xs)
 
     def on_replies(self, qid: int, replies: list[dict], now_ns: int) -> None:
         if self._auction is None or qid != self._waiting_qid:
@@ -137,6 +194,8 @@ class SupervisorNode(Node):
             self.next_ns = now_ns + round(GOAL_PERIOD_S * 1e9)
         out = []
         t_s = (now_ns - self.t0_ns) * 1e-9
+        if self.consensus:
+            self._from_estimates(now_ns)
         changed, mchanges, request = self.mission.update(t_s, dict(self.latest_x))
         out += self._stalls(now_ns, t_s, set(changed) | {gid for gid, _ in mchanges})
         if mchanges:

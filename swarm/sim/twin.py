@@ -34,7 +34,7 @@ from swarm.core.control import lyapunov
 from swarm.core.drive import integrate_unicycle, reference_point
 from swarm.core.neighbors import candidate_pairs
 from swarm.core.tick import obstacle_edges
-from swarm.log.summary import SummaryBuilder
+from swarm.log.summary import SummaryBuilder, truth_of
 from swarm.mission.faults import FaultError, FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
 from swarm.net.faults import LinkFaults
@@ -230,7 +230,8 @@ def run_twin(
     world = _World(sc, prefix, t0_ns, scope, plan)
     robot = sc.robot
     walls = obstacle_edges(sc.obstacles)
-    builder = SummaryBuilder(robot.rho, sc.tolerance, sc.hold_s, t0_ns, walls)
+    builder = SummaryBuilder(robot.rho, sc.tolerance, sc.hold_s, t0_ns, walls,
+                             truth_of(sc.estimator))
     feed = builder.feed
 
     def tap(kind: str, key: str, msg: dict, recv_ns: int) -> None:

@@ -21,6 +21,7 @@ from swarm.wire.messages import (
     bodies_msg,
     bodies_request,
     control_msg,
+    estimate_msg,
     event_msg,
     goal_msg,
     members_msg,
@@ -45,13 +46,13 @@ __all__ = [
     "kind_of_key", "prefix_of_key", "id_of_key", "key_matches", "validate", "JSON_SCHEMAS",
     "DecodeCounter", "encode_brief", "decode_brief", "unpack_brief", "brief_of", "BRIEF",
     "Brief", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES", "QP_STATUSES",
-    "robot_state_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg", "control_msg",
-    "bodies_msg", "bodies_request", "bid_request", "bid_reply",
+    "robot_state_msg", "estimate_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg",
+    "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply",
 ]
 
 #: Kinds whose payload names a robot, and the kinds that name a group: the id in the key
 #: must be the payload's (a spoofed or misrouted message is dropped).
-_ROBOT_KEYED = ("robot_state", "robot_state_brief", "bid_reply")
+_ROBOT_KEYED = ("robot_state", "robot_state_brief", "estimate", "bid_reply")
 _GROUP_KEYED = ("abstract", "abstract_brief", "goal", "members")
 
 
@@ -97,6 +98,6 @@ def check_key(m: dict, kind: str, key: str) -> None:
 
 def decode_brief(data: bytes, key: str | None = None) -> dict:
     """A neighbour brief as a ``robot_state_brief`` message dict (id, group, t_ns, p, u)."""
-    rid, group, t_ns, px, py, ux, uy = unpack_brief(data, key)
+    rid, group, t_ns, px, py, ux, uy = unpack_brief(data, key)[:7]
     return {"schema": SCHEMA_VERSION, "id": rid, "group": group, "t_ns": t_ns,
             "p": [px, py], "u": [ux, uy]}

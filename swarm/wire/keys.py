@@ -39,6 +39,24 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{prefix}/robot/*/state/cell/{cell[0]}/{cell[1]}"
 
     @staticmethod
+    def robot_estimate(prefix: str, rid: int | str,
+                       cell: tuple[int, int] | None = None) -> str:
+        """``{prefix}/robot/{id}/estimate`` (with a cell ``.../estimate/cell/{cx}/{cy}``):
+        a robot's estimate between its states (consensus mode, docs/consensus.md)."""
+        base = f"{prefix}/robot/{rid}/estimate"
+        return base if cell is None else f"{base}/cell/{cell[0]}/{cell[1]}"
+
+    @staticmethod
+    def robot_estimates(prefix: str) -> str:
+        """Every robot's estimate messages, scoped by cell or not."""
+        return f"{prefix}/robot/*/estimate/**"
+
+    @staticmethod
+    def cell_updates(prefix: str, cell: tuple[int, int]) -> str:
+        """Every robot's states and estimates published in one cell."""
+        return f"{prefix}/robot/*/*/cell/{cell[0]}/{cell[1]}"
+
+    @staticmethod
     def robot_bid(prefix: str, rid: int | str) -> str:
         """A robot's queryable for the rounds of a split auction."""
         return f"{prefix}/robot/{rid}/bid"
@@ -135,7 +153,7 @@ def _key_parts(key: str) -> list[str]:
     """The levels of a key, without the cell suffix of a scoped robot state
     (``.../robot/{id}/state/cell/{cx}/{cy}`` reads as ``.../robot/{id}/state``)."""
     parts = key.split("/")
-    if len(parts) >= 7 and parts[-4] == "state" and parts[-3] == "cell":
+    if len(parts) >= 7 and parts[-4] in ("state", "estimate") and parts[-3] == "cell":
         return parts[:-3]
     return parts
 
@@ -146,6 +164,8 @@ def kind_of_key(key: str) -> str | None:
     n = len(parts)
     if n >= 4 and parts[-3] == "robot" and parts[-1] == "state":
         return "robot_state"
+    if n >= 4 and parts[-3] == "robot" and parts[-1] == "estimate":
+        return "estimate"
     if n >= 4 and parts[-3] == "group" and parts[-1] in ("abstract", "goal", "members"):
         return parts[-1]
     if n >= 3 and parts[-2] == "event":
@@ -159,7 +179,8 @@ def kind_of_key(key: str) -> str | None:
     return None
 
 
-_LEVELS = {"robot_state": 3, "abstract": 3, "goal": 3, "members": 3, "bodies": 1}
+_LEVELS = {"robot_state": 3, "estimate": 3, "abstract": 3, "goal": 3, "members": 3,
+           "bodies": 1}
 
 
 def prefix_of_key(key: str) -> str | None:

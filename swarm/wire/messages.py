@@ -12,8 +12,8 @@ from typing import Any
 
 from swarm.wire.schema import SCHEMA_VERSION
 
-__all__ = ["robot_state_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg",
-           "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply"]
+__all__ = ["robot_state_msg", "estimate_msg", "abstract_msg", "goal_msg", "members_msg",
+           "event_msg", "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply"]
 
 _V = SCHEMA_VERSION
 
@@ -71,6 +71,13 @@ def abstract_msg(group: int, seq: int, t_ns: int, x, members: Sequence[int],
     return {"schema": _V, "group": group, "seq": seq, "t_ns": t_ns,
             "x": [float(v) for v in x], "n": len(members), "members": [int(r) for r in members],
             **optional}
+
+
+def estimate_msg(rid: int, seq: int, t_ns: int, group: int, p, u, est: dict) -> dict:
+    """A robot's estimate between its states (consensus mode): who, which estimator step,
+    when, its group, P and u as of ``t_ns``, and ``est`` (GroupEstimate.wire())."""
+    return {"schema": _V, "id": rid, "seq": seq, "t_ns": t_ns, "group": group,
+            "p": _f2(p), "u": _f2(u), "est": est}
 
 
 def goal_msg(group: int, seq: int, t_ns: int, x, gains, index: int, final: bool,

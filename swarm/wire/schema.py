@@ -312,6 +312,21 @@ _QP = Obj(desc="what the tick's QP did", required={
     "slack_s": Num(0.0, desc="the safety rows' shared slack, m/s"),
 })
 
+_EST = Obj(desc="the robot's own estimate of its group (consensus mode, docs/consensus.md)",
+           required={
+               "z": Vec(5, MAX_ABS * MAX_ABS, "estimate of the group's mean moments "
+                                              "(x, y, x^2, x y, y^2), m and m^2"),
+               "eta": Vec(5, MAX_ABS * MAX_ABS, "the estimator's integral state"),
+               "degree": Int(0, MAX_ID, "neighbours the estimate used this tick"),
+               "n": Int(0, MAX_ID, "the group's size as this robot counts it (the flood)"),
+               "heard": Ids(desc="robots of its group heard of (directly or relayed)"),
+               "beats": Ids(0, 2**63 - 1, desc="their highest heartbeats (state seq), in "
+                                                "the order of heard"),
+           }, optional={
+               "x": Vec(5, desc="the abstract state it steers by [mu1 m, mu2 m, theta rad, "
+                                "s1 m^2, s2 m^2] (absent while unusable)"),
+           })
+
 ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
     "id": _ID,
     "seq": _SEQ,
@@ -346,6 +361,18 @@ ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
     "lost": Int(desc="outgoing states dropped so far by an injected loss"),
     "stuck_s": Num(0.0, 1e9, "how long the robot has been stuck (0: it is not)"),
     "detours": Int(desc="detours this robot started since it began"),
+    "est": _EST,
+})
+
+ESTIMATE = Kind("estimate", "a robot's estimate between its states (consensus mode, at "
+                           "[estimator] rate_hz)", {
+    "id": _ID,
+    "seq": _SEQ,
+    "t_ns": _T_NS,
+    "group": Int(-1, MAX_ID, "group id, -1 before the first membership"),
+    "p": Vec(2, desc="reference point P, m, as of t_ns"),
+    "u": Vec(2, desc="inertial velocity of P, m/s, as of t_ns"),
+    "est": _EST,
 })
 
 ABSTRACT = Kind("abstract", "a group's abstract state, computed by the observer", {
@@ -444,10 +471,11 @@ BID_REPLY = Kind("bid_reply", "a robot's answer to an auction round", {
     "bid": Num(desc="the price bid"),
 })
 
-_KINDS: tuple[Kind, ...] = (ROBOT_STATE, ABSTRACT, GOAL, MEMBERS, EVENT, CONTROL, BODIES,
+_KINDS: tuple[Kind, ...] = (ROBOT_STATE, ESTIMATE, ABSTRACT, GOAL, MEMBERS, EVENT, CONTROL, BODIES,
                             BODIES_REQUEST, BID_REQUEST, BID_REPLY)
 #: The kinds published (each has keys, :mod:`swarm.wire.keys`), and the query kinds.
-KINDS = ("robot_state", "abstract", "goal", "members", "event", "control", "bodies")
+KINDS = ("robot_state", "estimate", "abstract", "goal", "members", "event", "control",
+         "bodies")
 
 #: What a receiver that reads only a few fields checks (a robot reads a neighbour's id,
 #: time, group, P and u; the abstract state without its member list).
@@ -492,9 +520,16 @@ def _bid_shapes(m: dict) -> None:
         raise WireError("slot_group, prices: one of each per slot, groups among the centres")
 
 
+def _state_estimate(m: dict) -> None:
+    e = m.get("est")
+    if e is not None and len(e["heard"]) != len(e["beats"]):
+        raise WireError("est.heard, est.beats: one heartbeat per robot heard of")
+
+
 #: Checks across fields, after the fields themselves.
 _CROSS = {"abstract": _abstract_members, "abstract_brief": _abstract_ranges,
-          "goal": _goal_ranges, "bid_request": _bid_shapes}
+          "goal": _goal_ranges, "bid_request": _bid_shapes, "robot_state": _state_estimate,
+          "estimate": _state_estimate}
 
 
 def validate(m: Any, kind: str) -> dict:

@@ -1,0 +1,145 @@
+"""A robot's own estimate of its group's abstract state (consensus mode, docs/consensus.md).
+
+:class:`GroupEstimate` is the robot node's part of the estimator: it keeps the newest
+estimate each neighbour published (from the neighbour brief's estimator tail), runs one
+step of :func:`swarm.core.consensus.pi_ff_update` at each of the robot's ticks with the
+neighbours of its own group heard within ``t_stale``, counts the group by the membership
+flood, and turns the estimate into the abstract state the control law steers by.  No I/O,
+no clock: the robot node hands it the times.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from swarm.core.consensus import (
+    EstimatorParams,
+    MembershipFlood,
+    abstract_of_moments,
+    extrapolated,
+    metropolis,
+    phi,
+    pi_ff_update,
+)
+
+__all__ = ["GroupEstimate", "Estimated"]
+
+#: What a neighbour's estimator tail holds: (z, eta, degree, heard ids, their beats).
+Estimated = tuple[tuple[float, ...], tuple[float, ...], int, tuple[int, ...], tuple[int, ...]]
+
+
+class GroupEstimate:
+    """One robot's estimator state (see the module's docstring).
+
+    Args:
+        rid: the robot's id.
+        params: the estimator's constants.
+        q: (2,) the robot's reference point at the start (the estimate starts at its own
+            moments: docs/consensus.md section 2, "Initialisation").
+        t_ns: the time of that start.
+    """
+
+    def __init__(self, rid: int, params: EstimatorParams, q, t_ns: int) -> None:
+        self.rid = rid
+        self.params = params
+        self.flood = MembershipFlood(rid)
+        # id -> (t_ns, group, px, py, ux, uy, Estimated): the newest of each neighbour
+        self.inbox: dict[int, tuple] = {}
+        self.beats = 0  # this robot's estimator steps: its heartbeat in the flood
+        self.reset(q, t_ns)
+
+    def reset(self, q, t_ns: int) -> None:
+        """Start again from the robot's own moments (a new group: docs/consensus.md
+        section 5).  The sum of the members' estimates is then their true sum at once;
+        only the disagreement has to decay."""
+        self.z = phi(float(q[0]), float(q[1]))
+        self.eta = [0.0] * 5
+        self.phi_prev = list(self.z)
+        self.t_prev_ns = t_ns
+        self.flood.reset()
+        self.degree = 0
+        self.n = 1
+        self.x: np.ndarray | None = None
+
+    def hear(self, rid: int, group: int, t_ns: int, px: float, py: float, ux: float,
+             uy: float, est: Estimated) -> None:
+        """A neighbour's state with its estimator tail (older than the one kept: ignored)."""
+        if rid == self.rid:
+            return
+        old = self.inbox.get(rid)
+        if old is None or t_ns > old[0]:
+            self.inbox[rid] = (t_ns, group, px, py, ux, uy, est)
+
+    def forget(self, rid: int) -> None:
+        self.inbox.pop(rid, None)
+
+    def step(self, now_ns: int, q, group: int, cell_m: float | None = None
+             ) -> np.ndarray | None:
+        """One estimator step at the robot's tick: returns its abstract state, or None
+        while it is unusable (fewer than 3 robots counted, or s2 below s_min).
+
+        With ``cell_m`` (the robots hear the 3 x 3 cells around them), a neighbour is
+        used only while its cell, where its last state says it is now, and this robot's
+        are next to each other: a relation both ends see alike, so that each link is
+        used from both sides or from neither (a one-sided link moves the mean of the
+        estimates: docs/consensus.md section 2).
+        """
+        p = self.params
+        t_s = now_ns * 1e-9
+        stale_ns = p.t_stale * 1e9
+        used = []
+        drop = []
+        if cell_m is not None:
+            cx, cy = math.floor(float(q[0]) / cell_m), math.floor(float(q[1]) / cell_m)
+        for rid, row in self.inbox.items():
+            age_ns = now_ns - row[0]
+            if age_ns > stale_ns:
+                if age_ns > 10 * stale_ns:
+                    drop.append(rid)
+                continue
+            if row[1] != group:
+                continue
+            if cell_m is not None:
+                age = age_ns * 1e-9
+                jx = math.floor((row[2] + row[4] * age) / cell_m)
+                jy = math.floor((row[3] + row[5] * age) / cell_m)
+                if abs(jx - cx) > 1 or abs(jy - cy) > 1:
+                    continue
+            used.append(row)
+        for rid in drop:
+            del self.inbox[rid]
+        d_i = len(used)
+        nb = []
+        flood = self.flood
+        self.beats += 1
+        flood.beat(self.beats, t_s)
+        for t_j, _g, px, py, ux, uy, (zj, ej, dj, ids, beats) in used:
+            age = max(0.0, (now_ns - t_j) * 1e-9)
+            nb.append((metropolis(d_i, dj), extrapolated(zj, (px, py), (ux, uy), age), ej))
+            flood.merge(zip(ids, beats, strict=True), t_s)
+        ph = phi(float(q[0]), float(q[1]))
+        self.z, self.eta = pi_ff_update(self.z, self.eta, ph, self.phi_prev,
+                                        (now_ns - self.t_prev_ns) * 1e-9, nb, p)
+        self.phi_prev = ph
+        self.t_prev_ns = now_ns
+        self.degree = d_i
+        self.n = flood.count(t_s, p.t_dead)
+        self.x = abstract_of_moments(self.z, self.n, p.s_min)
+        return self.x
+
+    def tail(self) -> Estimated:
+        """What this robot publishes for its neighbours (the brief's estimator tail)."""
+        pairs = self.flood.pairs()
+        return (tuple(self.z), tuple(self.eta), self.degree, tuple(r for r, _ in pairs),
+                tuple(s for _, s in pairs))
+
+    def wire(self) -> dict:
+        """The ``est`` field of the robot's state message (swarm.wire.schema)."""
+        z, eta, degree, ids, beats = self.tail()
+        out = {"z": list(z), "eta": list(eta), "degree": degree, "n": self.n,
+               "heard": list(ids), "beats": list(beats)}
+        if self.x is not None:
+            out["x"] = [float(v) for v in self.x]
+        return out
