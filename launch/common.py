@@ -183,9 +183,9 @@ def fault_options(p: argparse.ArgumentParser, hub: bool = True) -> None:
     f.add_argument("--freeze", action="append", metavar="ID@T",
                    help="freeze robot ID at T: alive but silent (repeatable)")
     f.add_argument("--kill-observer", action="append", metavar="T[:DOWN]",
-                   help="kill the observer at T, restart it DOWN s later")
+                   help="kill the observer at T, restart it DOWN s later (no DOWN: for good)")
     f.add_argument("--kill-hub", action="append", metavar="T[:DOWN]",
-                   help="kill the hub at T, restart it DOWN s later" if hub
+                   help="kill the hub at T, restart it DOWN s later (no DOWN: for good)" if hub
                    else argparse.SUPPRESS)
 
 

@@ -70,22 +70,25 @@ def test_stability_test():
 
 
 def test_membership_flood_counts_and_forgets():
+    """A path 0-1-2-3-4 with relays; robot 4 dies at 1 s.  The others forget it at
+    different times, and keep relaying what they hold: it must not come back."""
     floods = {i: MembershipFlood(i) for i in range(5)}
     line = [(0, 1), (1, 2), (2, 3), (3, 4)]  # a path: 0 hears only 1, and so on
-    t = 0.0
-    for step in range(1, 30):
+    counts = []
+    for step in range(1, 100):
         t = step * 0.1
         alive = range(5) if t < 1.0 else range(4)  # robot 4 dies at 1 s
         for i in alive:
             floods[i].beat(step, t)
+        tables = {i: floods[i].pairs() for i in alive}  # what each published last
         for a, b in line:
             if a in alive and b in alive:
-                pa, pb = floods[a].pairs(), floods[b].pairs()
-                floods[a].merge(pb, t)
-                floods[b].merge(pa, t)
-        if step == 9:  # relayed along the path within a few steps
-            assert [floods[i].count(t, 1.5) for i in range(5)] == [5] * 5
-    assert [floods[i].count(t, 1.5) for i in range(4)] == [4] * 4
+                floods[a].merge(tables[b], t)
+                floods[b].merge(tables[a], t)
+        counts.append([floods[i].count(t, 1.5) for i in alive])
+    assert counts[8] == [5] * 5  # relayed along the path within a few steps
+    assert all(c == [4] * 4 for c in counts[40:])  # forgotten, and for good
+    assert all(4 not in dict(floods[i].pairs()) for i in range(4))
 
 
 def test_metropolis_weights_are_symmetric():

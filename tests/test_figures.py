@@ -150,3 +150,16 @@ def test_cli_format_option(paper4, tmp_path, capsys):
                  "--robot", "2", "-q"]) == 0
     assert (tmp_path / "trajectories.svg").exists()
     assert "robot 2:" in (tmp_path / "v_omega.svg").read_text()
+
+
+def test_the_estimate_error_figure_of_a_consensus_run(tmp_path_factory, paper4, tmp_path):
+    from swarm.log.figures import CONSENSUS_FIGURES, estimate_error_series
+
+    cons = _sim_log(tmp_path_factory, "paper-4-robots", "--estimator", "consensus")
+    s = estimate_error_series(cons)
+    assert s["t"].size > 5 and s["median"].shape == (s["t"].size, 5)
+    assert np.all(s["max"] >= s["median"])
+    assert np.median(s["median"][-5:]) < 0.05  # settled by the end
+    files = draw_figures(cons, tmp_path / "c")
+    assert {p.stem for p in files} == set(FIGURES) | set(CONSENSUS_FIGURES)
+    assert estimate_error_series(paper4)["t"].size == 0  # observer mode: no such figure

@@ -21,7 +21,8 @@ from swarm.sim.twin import run_twin
 EXAMPLES = sorted(p.stem for p in EXAMPLES_DIR.glob("*.toml"))
 SAME = ("robots", "converged", "collisions", "min_separation_m", "splits", "merges",
         "groups", "faults", "dropped", "frozen", "drop_detected_s", "messages_lost",
-        "final_error", "qp", "stalls", "stalled", "detours")
+        "final_error", "qp", "stalls", "stalled", "detours", "min_wall_clearance_m",
+        "wall_contacts", "estimate_error")
 
 
 def _agree(ran: dict, logged: dict) -> None:
@@ -45,6 +46,20 @@ def test_analyze_of_a_twin_log_agrees_with_sim(tmp_path, name):
         ran = run_twin(sc, sink=rec.write_message, faults=faults).summary
     logged, _ = analyze(log)
     _agree(ran, logged)
+
+
+@pytest.mark.parametrize("name", ["paper-4-robots", "paper-corridor-7"])
+def test_analyze_of_a_consensus_twin_log_agrees_with_sim(tmp_path, name):
+    """Consensus mode: the truth from the positions, and the robots' estimates against
+    it, computed alike from the log."""
+    sc = load_scenario(name).with_overrides(estimator="consensus")
+    log = tmp_path / f"{name}.mcap"
+    with McapRecorder(log, metadata=run_metadata(sc, ["test"], "sim")) as rec:
+        ran = run_twin(sc, sink=rec.write_message).summary
+    logged, traces = analyze(log)
+    _agree(ran, logged)
+    assert ran["estimate_error"] is not None and ran["converged"]
+    assert traces.estimate_errors[0].size == ran["estimate_error"]["samples"]
 
 
 @pytest.mark.slow

@@ -178,20 +178,25 @@ class MembershipFlood:
     """How many robots are in the group, without a leader (docs/consensus.md section 3).
 
     Each robot keeps, for every robot it has heard of (directly or relayed), the highest
-    heartbeat (its state's seq) and the local time that heartbeat last rose.  Merging a
-    neighbour's table keeps the higher heartbeat of each; a robot whose heartbeat has
-    not risen for ``t_dead`` has left the count.  A split graph counts its component.
+    heartbeat (its estimator steps) and the local time that heartbeat last rose.
+    Merging a neighbour's table keeps the higher heartbeat of each; a robot whose
+    heartbeat has not risen for ``t_dead`` has left the count.  A split graph counts its
+    component.  The heartbeat of a robot that left is kept (only the fresh entries are
+    published): a neighbour that forgets it later and still relays it cannot bring it
+    back, since a heartbeat counts only when it rises.
     """
 
     def __init__(self, own_id: int) -> None:
         self.own_id = own_id
         self.seq: dict[int, int] = {}
         self.seen_s: dict[int, float] = {}
+        self._fresh: list[tuple[int, int]] = []
 
     def reset(self) -> None:
         """Forget everyone (a new group)."""
         self.seq.clear()
         self.seen_s.clear()
+        self._fresh = []
 
     def beat(self, seq: int, t_s: float) -> None:
         """Our own heartbeat."""
@@ -207,14 +212,14 @@ class MembershipFlood:
                 seen[rid] = t_s
 
     def count(self, t_s: float, t_dead: float) -> int:
-        """Robots heard of within ``t_dead`` (ourselves included); forgets the rest."""
-        seen = self.seen_s
-        dead = [rid for rid, t in seen.items() if t_s - t > t_dead]
-        for rid in dead:
-            del seen[rid]
-            del self.seq[rid]
-        return len(seen)
+        """Robots whose heartbeat rose within ``t_dead`` (ourselves included); the table
+        to publish (:meth:`pairs`) is those."""
+        seq = self.seq
+        self._fresh = sorted((rid, seq[rid]) for rid, t in self.seen_s.items()
+                             if t_s - t <= t_dead)
+        return len(self._fresh)
 
     def pairs(self) -> list[tuple[int, int]]:
-        """The table to publish, ``(id, seq)`` sorted by id."""
-        return sorted(self.seq.items())
+        """The fresh part of the table as of the last :meth:`count`, ``(id, heartbeat)``
+        sorted by id."""
+        return list(self._fresh)

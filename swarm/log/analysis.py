@@ -80,7 +80,8 @@ class Traces:
                  goals: dict[int, list[dict]] | None = None,
                  error_traces: dict[int, list] | None = None,
                  recv_lat_ms: np.ndarray | None = None,
-                 members: dict[int, list[tuple[int, list[int]]]] | None = None) -> None:
+                 members: dict[int, list[tuple[int, list[int]]]] | None = None,
+                 estimate_errors: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.path = path
         self.t0_ns = t0_ns
         self.rho = rho
@@ -93,6 +94,10 @@ class Traces:
         self._goals = goals or {}
         self._errors = error_traces or {}
         self._members = members or {}
+        #: the robots' own estimates against the truth (consensus mode): (t (k,) s,
+        #: |x_est - x_true| (k, 5)), from the summary's builder
+        self.estimate_errors = estimate_errors if estimate_errors is not None else (
+            np.zeros(0), np.zeros((0, 5)))
 
     def _t(self, ms: list[dict]) -> np.ndarray:
         return (np.fromiter((m["t_ns"] for m in ms), np.int64, len(ms)) - self.t0_ns) * 1e-9
@@ -400,5 +405,7 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
         goals=dict(goals),
         error_traces={g: grp.error_trace for g, grp in builder.groups.items()},
         recv_lat_ms=recv if recv.size and np.any(recv != 0) else np.zeros(0),
-        members=dict(members))
+        members=dict(members),
+        estimate_errors=(np.asarray(builder.est_t, dtype=float),
+                         np.asarray(builder.est_err, dtype=float).reshape(-1, 5)))
     return summary, traces

@@ -24,11 +24,14 @@ import numpy as np
 from swarm.log.analysis import Traces
 
 __all__ = ["draw_figures", "trajectory_frames", "error_series", "fault_marks",
-           "latency_series", "Frame", "FIGURES", "FORMATS", "DPI"]
+           "latency_series", "estimate_error_series", "Frame", "FIGURES", "FORMATS", "DPI",
+           "CONSENSUS_FIGURES"]
 
 #: The stems of the files draw_figures writes (when the log has the data for them).
 FIGURES = ("error", "u_vs_ustar", "v_omega", "trajectories", "closest_approach",
            "qp_relaxations", "loop_period", "latency")
+#: ... and those of a run in consensus mode (the robots' own estimates).
+CONSENSUS_FIGURES = ("estimate_error",)
 FORMATS = ("png", "svg", "pdf")
 DPI = 150
 
@@ -153,6 +156,21 @@ def latency_series(traces: Traces) -> dict[str, np.ndarray]:
         "robot state, robot to recorder (log time - publish time)": traces.recv_lat_ms,
     }
     return {k: v for k, v in series.items() if v.size}
+
+
+def estimate_error_series(traces: Traces, bin_s: float = 0.5) -> dict[str, np.ndarray]:
+    """The robots' estimates against the true state (consensus mode), in bins of
+    ``bin_s``: ``t`` (bin centres, s), and ``median`` and ``max`` over the robots'
+    estimates in each bin, (bins, 5) per component of |x_est - x_true|.  Empty arrays
+    for a run without estimates."""
+    t, e = traces.estimate_errors
+    if t.size == 0:
+        return {"t": np.zeros(0), "median": np.zeros((0, 5)), "max": np.zeros((0, 5))}
+    k = np.floor((t - t.min()) / bin_s).astype(np.int64)
+    bins = np.unique(k)
+    med = np.array([np.median(e[k == b], axis=0) for b in bins])
+    mx = np.array([e[k == b].max(axis=0) for b in bins])
+    return {"t": t.min() + (bins + 0.5) * bin_s, "median": med, "max": mx}
 
 
 # --- drawing ---------------------------------------------------------------------------
@@ -398,6 +416,37 @@ def _fig_latency(traces: Traces, out: Path) -> Path | None:
     return _save(fig, out)
 
 
+def _fig_estimate_error(traces: Traces, out: Path) -> Path | None:
+    s = estimate_error_series(traces)
+    if s["t"].size == 0:
+        return None
+    fig = _new_figure(8, 7.5)
+    axes = fig.subplots(5, 1, sharex=True)
+    tol = traces.tolerance
+    bands = (tol[0], tol[0], tol[1], tol[2], tol[2])
+    labels = (r"$\mu_1$ (m)", r"$\mu_2$ (m)", r"$\theta$ (rad)", r"$s_1$ (m$^2$)",
+              r"$s_2$ (m$^2$)")
+    floor = 1e-4  # (a log scale: an error of exactly 0 is drawn at the floor)
+    for k, ax in enumerate(axes):
+        ax.plot(s["t"], np.maximum(s["median"][:, k], floor), lw=1.2,
+                label="median over robots")
+        ax.plot(s["t"], np.maximum(s["max"][:, k], floor), lw=0.8, color="C3",
+                label="worst robot")
+        ax.axhline(bands[k], color="0.5", lw=0.6, ls="--")
+        ax.set_yscale("log")
+        ax.set_ylabel(labels[k])
+    for t, label in fault_marks(traces):
+        for ax in axes:
+            ax.axvline(t, color="0.4", lw=0.8, ls=":")
+        axes[0].annotate(label, (t, 1.0), xycoords=("data", "axes fraction"), rotation=90,
+                         va="top", ha="right", fontsize="x-small", color="0.3")
+    axes[0].legend(loc="upper right", fontsize="small")
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title("the robots' own estimates: |x_est - x_true| (consensus mode; dashed: "
+                      "the tolerance)")
+    return _save(fig, out)
+
+
 def draw_figures(traces: Traces, outdir: str | os.PathLike, robot: int | None = None,
                  fmt: str = "png") -> list[Path]:
     """Draw the figures into ``outdir`` (created); returns the files written.
@@ -426,5 +475,6 @@ def draw_figures(traces: Traces, outdir: str | os.PathLike, robot: int | None = 
         _fig_qp(traces, f("qp_relaxations")),
         _fig_periods(traces, f("loop_period")),
         _fig_latency(traces, f("latency")),
+        _fig_estimate_error(traces, f("estimate_error")),
     ]
     return [p for p in files if p is not None]
