@@ -31,6 +31,7 @@ from swarm.launch.common import (
     scope_option,
     write_json,
 )
+from swarm.launch.viewing import foxglove_options
 
 from swarm.mission.faults import parse_fault_args
 from swarm.net import DEFAULT_PORT
@@ -44,21 +45,42 @@ def cmd_sim(args: argparse.Namespace) -> int:
     sc = resolve_scenario(args)
     plan = fault_plan(args, sc)
     sink = None
-    recorder = None
+    recorder = viewer = None
     if getattr(args, "record", None):
-        from swarm.log.mcaplog import McapRecorder, run_metadata
+        from swarm.launch.viewing import viewer_metadata
 
-        recorder = McapRecorder(args.record, metadata=run_metadata(sc, sys.argv, "sim"))
+        from swarm.log.mcaplog import McapRecorder, run_metadata
+        from swarm.log.viewer import SceneInfo, ViewerFeed, ViewerFile, viewer_path_for
+
+        md = run_metadata(sc, sys.argv, "sim", extra=viewer_metadata(sc))
+        try:
+            recorder = McapRecorder(args.record, metadata=md)
+            if not args.no_viewer:
+                viewer = ViewerFile(viewer_path_for(args.record),
+                                    metadata={**md, "raw_log": str(args.record)})
+        except OSError as exc:
+            if recorder is not None:
+                recorder.close()
+            raise UsageError(f"cannot write {args.record}: {exc.strerror or exc}") from None
         sink = recorder.write_message
+        if viewer is not None:
+            feed = ViewerFeed(SceneInfo.from_metadata(md), [viewer])
+
+            def sink(key: str, msg: dict, recv_ns: int) -> None:
+                recorder.write_message(key, msg, recv_ns)
+                feed.write_message(key, msg, recv_ns)
     progress = None if args.quiet else progress_printer(sc)
     try:
         result = run_twin(sc, sink=sink, progress=progress, faults=plan, scope=args.scope)
     finally:
-        if recorder is not None:
-            recorder.close()
+        for f in (recorder, viewer):
+            if f is not None:
+                f.close()
     summary = result.summary
     if recorder is not None:
         summary["record"] = str(args.record)
+    if viewer is not None:
+        summary["viewer"] = str(viewer.path)
     write_json(args.json, summary)
     print_summary(summary, title=f"swarm sim: {sc.name} ({sc.robots} robots, seed {sc.seed})")
     return EXIT_OK if run_ok(summary) else EXIT_FAIL
@@ -123,18 +145,38 @@ def cmd_launch(args: argparse.Namespace) -> int:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
     scope = args.scope
     plan = fault_plan(args, sc)
-    from swarm.launch.recording import launch_record_path
+    from swarm.launch.recording import launch_record_path, run_folder
+    from swarm.launch.viewing import check_view_port, live_address
 
+    live = live_address(args)
+    if live is not None:
+        if live[1] == 0:
+            from swarm.net.zenoh_bus import free_port
+
+            live = (live[0], free_port())
+        check_view_port(*live)
     record = launch_record_path(args.record, args.no_record, sc.name)
+    log_dir = Path(args.logs) if args.logs is not None else run_folder(record, sc.name)
     opts = LaunchOptions(scenario=sc, scenario_args=scenario_passthrough(args), port=args.port,
                          prefix=args.prefix, headless=args.headless, faults=plan,
-                         log_dir=None if args.logs is None else Path(args.logs), record=record,
+                         log_dir=log_dir, record=record, viewer=not args.no_viewer, live=live,
                          extra_agent_args=["--scope", scope], probe_every=args.probe_every)
     summary = run_launch(opts)
     summary["scope"] = scope
     write_json(args.json, summary)
-    print_summary(summary, title=f"swarm launch: {sc.name} ({sc.robots} robots, seed {sc.seed})")
+    shown = {k: v for k, v in summary.items() if k != "crash_output"}
+    print_summary(shown, title=f"swarm launch: {sc.name} ({sc.robots} robots, seed {sc.seed})")
+    _print_crash_output(summary.get("crash_output", {}))
     return EXIT_OK if run_ok(summary) and not summary.get("crashed") else EXIT_FAIL
+
+
+def _print_crash_output(tails: dict) -> None:
+    """Each crashed process's last lines and where its whole output is (stderr)."""
+    for name, t in tails.items():
+        print(f"{name} crashed; its last lines (all of its output: {t['output']}):",
+              file=sys.stderr)
+        for line in t["last_lines"] or ["(no output)"]:
+            print(f"  | {line}", file=sys.stderr)
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -194,7 +236,11 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
                                    "in one process on a simulated clock: the same objects as "
                                    "the processes of swarm launch, on an in-memory bus, "
                                    "deterministic for a seed, faults included.")
-    p.add_argument("--record", metavar="FILE.mcap", help="record every message to an MCAP file")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="record every message to FILE.mcap, and the viewer file (Foxglove, "
+                        "Lichtblick) to FILE.foxglove.mcap")
+    p.add_argument("--no-viewer", action="store_true",
+                   help="with --record: the raw log alone, without the viewer file")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     scope_option(p)
     fault_options(p, hub=False)
@@ -209,11 +255,16 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--port", type=int, help="hub port (default: a free port)")
     p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
     p.add_argument("--headless", action="store_true", help="no dashboard, a progress line")
-    p.add_argument("--logs", metavar="DIR", help="write each child's output to DIR")
+    p.add_argument("--logs", metavar="DIR",
+                   help="write each child's output to DIR (default: the run folder, the "
+                        "log's path without .mcap: runs/<scenario>-<YYYYmmdd-HHMMSS>/)")
     p.add_argument("--record", metavar="FILE.mcap",
-                   help="record every message to FILE.mcap "
-                        "(default: runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap)")
+                   help="record every message to FILE.mcap, and the viewer file to "
+                        "FILE.foxglove.mcap (default: runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap)")
     p.add_argument("--no-record", action="store_true", help="do not record")
+    p.add_argument("--no-viewer", action="store_true",
+                   help="record the raw log alone, without the viewer file")
+    foxglove_options(p)
     scope_option(p)
     p.add_argument("--probe-every", type=int_at_least(1), default=5, metavar="K",
                    help="robots 0, K, 2K, ... time the arrival of each abstract state, for "

@@ -47,6 +47,8 @@ class LaunchOptions:
     stop_when_converged: bool = True
     sampler: Callable[[Launcher, float], None] | None = None  # called ~4 Hz while running
     record: str | None = None  # MCAP file the recorder writes (None: no recorder)
+    viewer: bool = True  # the recorder writes the viewer file beside the raw log
+    live: tuple[str, int] | None = None  # (host, port) of the live Foxglove view
     probe_every: int = 5  # robots 0, K, 2K, ... are latency probes (swarm agent --latency-probe)
 
 
@@ -57,6 +59,7 @@ class Child:
     argv: list[str]
     proc: subprocess.Popen | None = None
     log: object | None = None
+    log_path: Path | None = None
     killed_on_purpose: bool = False
     killed_at_stop: bool = False  # it did not end within the grace time after SIGTERM
 
@@ -81,7 +84,9 @@ class Launcher:
         out = subprocess.DEVNULL
         if self.opts.log_dir is not None:
             self.opts.log_dir.mkdir(parents=True, exist_ok=True)
-            child.log = open(self.opts.log_dir / f"{role}-{ident}.log", "wb")  # noqa: SIM115
+            # appended: a restarted observer or hub keeps its predecessor's output
+            child.log_path = self.opts.log_dir / f"{role}-{ident}.log"
+            child.log = open(child.log_path, "ab")  # noqa: SIM115
             out = child.log
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
@@ -96,11 +101,12 @@ class Launcher:
         self.spawn("hub", "0", ["hub", "--port", str(self.port)])
         if not wait_for_port("127.0.0.1", self.port, 15.0):
             raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
-        if o.record:
+        if o.record or o.live:
             from swarm.launch.recording import recorder_args, wait_for_recorder
 
-            rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common))
-            wait_for_recorder(rec.proc, o.record, 15.0)
+            rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common,
+                                                            viewer=o.viewer, live=o.live))
+            wait_for_recorder(rec.proc, o.record, 15.0, live=o.live)
         self.spawn("observer", "0", ["observer", *o.scenario_args, *common])
         self.spawn("supervisor", "0", ["supervisor", *o.scenario_args, *common,
                                        "--start-timeout", str(o.start_timeout_s)])
@@ -186,9 +192,17 @@ def exit_report(children: list[Child]) -> dict:
     ended = [c for c in children if c.proc is not None and not c.killed_on_purpose]
     crashed = [c for c in ended if not c.killed_at_stop
                and c.proc.returncode not in (0, -signal.SIGTERM, None)]
-    return {"crashed": [f"{c.role}-{c.ident}" for c in crashed],
-            "exit_codes": {f"{c.role}-{c.ident}": c.proc.returncode for c in crashed},
-            "killed_at_stop": [f"{c.role}-{c.ident}" for c in ended if c.killed_at_stop]}
+    from swarm.launch.recording import tail_lines
+
+    out = {"crashed": [f"{c.role}-{c.ident}" for c in crashed],
+           "exit_codes": {f"{c.role}-{c.ident}": c.proc.returncode for c in crashed},
+           "killed_at_stop": [f"{c.role}-{c.ident}" for c in ended if c.killed_at_stop]}
+    tails = {f"{c.role}-{c.ident}": {"output": str(c.log_path), "last_lines":
+                                     tail_lines(c.log_path)}
+             for c in crashed if c.log_path is not None}
+    if tails:
+        out["crash_output"] = tails
+    return out
 
 
 class _Monitor:
@@ -332,6 +346,9 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     wall0 = time.monotonic()
     try:
         launcher.start_all()
+        if opts.live is not None:
+            console.print(f"live view: open ws://{opts.live[0]}:{opts.live[1]} in Foxglove or "
+                          "Lichtblick", highlight=False)
         with Bus(opts.prefix, connect=[launcher.endpoint]) as bus:
             # the monitor drains its queue a few times a second: no wake-up per message
             inbox = bus.subscribe_drained(keys.everything(opts.prefix), None, capacity=1 << 17)
@@ -446,6 +463,14 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     summary["stopped_because"] = reason
     if opts.record:
         summary["record"] = opts.record
+        if opts.viewer:
+            from swarm.log.viewer import viewer_path_for
+
+            summary["viewer"] = viewer_path_for(opts.record)
+    if opts.log_dir is not None:
+        summary["output"] = str(opts.log_dir)
+    if opts.live is not None:
+        summary["live_view"] = f"ws://{opts.live[0]}:{opts.live[1]}"
     summary["wall_time_s"] = round(time.monotonic() - wall0, 3)
     summary["port"] = launcher.port
     summary["seed"] = sc.seed

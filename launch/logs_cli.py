@@ -27,6 +27,7 @@ from swarm.launch.common import (
     positive_float,
     write_json,
 )
+from swarm.launch.viewing import foxglove_options
 
 from swarm.net.zenoh_bus import install_stop_handlers
 
@@ -66,11 +67,16 @@ def default_recovered_path(path: str) -> str:
 
 @_one_line_errors
 def cmd_record(args: argparse.Namespace) -> int:
+    from swarm.launch.viewing import check_view_port, live_address
     from swarm.observer.recorder import run_recorder
 
     from swarm.log.mcaplog import run_metadata
+    from swarm.log.viewer import viewer_path_for
 
     connect = connect_endpoints(args)
+    live = live_address(args)
+    if args.file is None and live is None:
+        raise UsageError("give FILE.mcap, --foxglove [PORT], or both")
     md = run_metadata(None, sys.argv, "record", prefix=args.prefix)
     if args.metadata:
         try:
@@ -80,19 +86,38 @@ def cmd_record(args: argparse.Namespace) -> int:
         if not isinstance(extra, dict):
             raise UsageError("--metadata must be a JSON object of strings")
         md.update({str(k): str(v) for k, v in extra.items()})
-    if Path(args.file).is_dir():
-        raise UsageError(f"cannot write {args.file}: is a directory")
+    viewer = None
+    if args.file is not None:
+        if Path(args.file).is_dir():
+            raise UsageError(f"cannot write {args.file}: is a directory")
+        if not args.no_viewer:
+            viewer = args.viewer or viewer_path_for(args.file)
+    elif args.viewer:
+        viewer = args.viewer
+    if live is not None:
+        check_view_port(*live)
     if not args.quiet:
-        print(f"recording {args.prefix}/** from {', '.join(connect)} to {args.file}",
-              file=sys.stderr, flush=True)
+        to = ", ".join(str(p) for p in (args.file, viewer) if p)
+        print(f"recording {args.prefix}/** from {', '.join(connect)}"
+              f"{' to ' + to if to else ''}", file=sys.stderr, flush=True)
+
+    def on_live(url: str) -> None:
+        print(f"live view: open {url} in Foxglove or Lichtblick", file=sys.stderr, flush=True)
+
     try:
-        stats = run_recorder(args.prefix, connect, args.file, metadata=md)
+        stats = run_recorder(args.prefix, connect, args.file, metadata=md, viewer_path=viewer,
+                             live=live, on_live=on_live)
     except ConnectionError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:
-        raise UsageError(f"cannot write {args.file}: {exc.strerror or exc}") from None
+        raise UsageError(f"cannot write {args.file or viewer}: {exc.strerror or exc}") from None
+    except RuntimeError as exc:  # the live view's server (LiveViewError)
+        raise UsageError(str(exc)) from None
     if not args.quiet:
-        print(f"recorded {stats['messages']} messages to {args.file}", file=sys.stderr)
+        print(f"recorded {stats['messages']} messages to {args.file}"
+              + (f"; {stats['viewer_messages']} viewer messages to {viewer}" if viewer else "")
+              + (f" ({stats['viewer_invalid']} invalid left out)"
+                 if stats["viewer_invalid"] else ""), file=sys.stderr)
     return EXIT_OK
 
 
@@ -139,10 +164,21 @@ def _replay_dashboard(groups: dict, goals: dict, robots: dict, t_log: float, sen
     return Group(gt, rt)
 
 
+def refuse_viewer_file(raw, path: str, command: str) -> None:
+    """A viewer file has no wire messages: name the raw log instead (one line)."""
+    from swarm.log.viewer import LAYOUT_KEY, LAYOUT_NAME
+
+    if raw.info.get(LAYOUT_KEY) == LAYOUT_NAME:
+        src = raw.info.get("raw_log")
+        raise UsageError(f"{path}: is a viewer file (for Foxglove, Lichtblick); swarm {command} "
+                         f"reads the raw log{f' ({src})' if src else ''}")
+
+
 @_one_line_errors
 def cmd_replay(args: argparse.Namespace) -> int:
     from collections import Counter
 
+    from swarm.launch.viewing import check_view_port, live_address
     from swarm.observer.recorder import open_bus
 
     from swarm.log.mcaplog import LogError, read_raw
@@ -155,10 +191,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
     if args.prefix is not None:
         check_prefix(args.prefix)
+    view_at = live_address(args)
+    # with --foxglove alone, the log is shown, not republished: no hub is needed
+    publish = not (view_at is not None and args.port is None and not args.connect)
+    if view_at is not None:
+        check_view_port(*view_at)
     try:
         raw = read_raw(args.file, allow_truncated=args.truncated)
     except LogError as exc:
         raise _log_error(exc) from None
+    refuse_viewer_file(raw, args.file, "replay")
     if len(raw) == 0:
         raise UsageError(f"{args.file}: no messages to replay")
     old = _replay_prefix(raw, raw.info.get("prefix"))
@@ -175,25 +217,42 @@ def cmd_replay(args: argparse.Namespace) -> int:
     sent = 0
     wall0 = time.monotonic()
     live = None
+    view = feed = None
     try:
-        if args.port is not None:
-            port = args.port or free_port()
-            hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port",
-                                    str(port)], stdin=subprocess.DEVNULL,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            if not wait_for_port("127.0.0.1", port, 15.0):
-                raise UsageError(f"the hub did not listen on port {port} within 15 s")
-            connect = [f"tcp/127.0.0.1:{port}"]
+        if view_at is not None:
+            from swarm.log.viewer import SceneInfo, ViewerFeed, channel_schemas
+            from swarm.net.foxglove_ws import LiveView, LiveViewError
+
+            try:
+                view = LiveView(view_at[0], view_at[1], channel_schemas)
+            except LiveViewError as exc:
+                raise UsageError(str(exc)) from None
+            feed = ViewerFeed(SceneInfo.from_metadata(raw.info), [view])
+            print(f"live view: open {view.url} in Foxglove or Lichtblick", file=sys.stderr,
+                  flush=True)
+        bus_ctx: contextlib.AbstractContextManager = contextlib.nullcontext(None)
+        if publish:
+            if args.port is not None:
+                port = args.port or free_port()
+                hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port",
+                                        str(port)], stdin=subprocess.DEVNULL,
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                if not wait_for_port("127.0.0.1", port, 15.0):
+                    raise UsageError(f"the hub did not listen on port {port} within 15 s")
+                connect = [f"tcp/127.0.0.1:{port}"]
+            else:
+                connect = connect_endpoints(args)
+            print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
+                  f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
+            try:
+                bus_ctx = contextlib.closing(open_bus(new, connect))  # open already
+            except ConnectionError as exc:
+                raise UsageError(str(exc)) from None
         else:
-            connect = connect_endpoints(args)
-        print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
-              f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
-        try:
-            bus_ctx = open_bus(new, connect)
-        except ConnectionError as exc:
-            raise UsageError(str(exc)) from None
-        with contextlib.closing(bus_ctx) as bus:  # open already; Bus.__enter__ would reopen
-            stop.wait(args.wait)  # let subscribers of a fresh hub be matched
+            print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to the "
+                  f"live view only", file=sys.stderr, flush=True)
+        with bus_ctx as bus:
+            stop.wait(args.wait)  # let subscribers of a fresh hub (or a viewer) be matched
             if args.dashboard:
                 from rich.console import Console
                 from rich.live import Live
@@ -217,7 +276,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     break
                 if stop.is_set():
                     break
-                bus.put_bytes(topics[c], data[i])
+                if bus is not None:
+                    bus.put_bytes(topics[c], data[i])
+                if feed is not None:
+                    feed.feed_raw(topics[c], data[i], t)
                 sent += 1
                 kind = kinds[c]
                 counts[kind or "unknown"] += 1
@@ -245,6 +307,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     finally:
         if live is not None:
             live.stop()
+        if view is not None:
+            view.close()
         if hub is not None:
             hub.terminate()
             try:
@@ -260,6 +324,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
                "by_kind": dict(sorted(counts.items())), "log_span_s": round(span, 3),
                "speed": args.speed, "wall_time_s": round(time.monotonic() - wall0, 3),
                "interrupted": stop.is_set()}
+    if view is not None:
+        summary["live_view"] = view.url
+        summary["viewer_messages"] = view.messages
     print_summary(summary, title=f"swarm replay: {args.file}")
     return EXIT_OK if sent == len(order) else EXIT_FAIL
 
@@ -340,15 +407,19 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 @_one_line_errors
 def cmd_export(args: argparse.Namespace) -> int:
-    from swarm.log.mcaplog import LogError, export_json
+    from swarm.log.mcaplog import LogError
+    from swarm.log.viewer import export_viewer, viewer_path_for
 
+    out = args.out or viewer_path_for(args.file)
     try:
-        n = export_json(args.file, args.out, allow_truncated=args.truncated)
+        n = export_viewer(args.file, out, allow_truncated=args.truncated)
     except LogError as exc:
         raise _log_error(exc) from None
     except OSError as exc:
-        raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
-    print(f"exported {n} messages of {args.file} as JSON channels into {args.out}")
+        raise UsageError(f"cannot write {out}: {exc.strerror}") from None
+    left = f"; {n['invalid']} invalid messages left out" if n["invalid"] else ""
+    print(f"exported {args.file} for Foxglove and Lichtblick into {out}: {n['messages']} "
+          f"messages{left}")
     return EXIT_OK
 
 
@@ -356,11 +427,18 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
     """Register record, replay, analyze, recover and export on the ``swarm`` parser."""
     p = sub.add_parser("record", help="record every message under the prefix to an MCAP file",
                        description="Subscribe to PREFIX/** on the hub and write every message "
-                                   "(bytes as they came) to FILE.mcap until Ctrl-C/SIGTERM.")
-    p.add_argument("file", metavar="FILE.mcap")
+                                   "(bytes as they came) to FILE.mcap until Ctrl-C/SIGTERM, "
+                                   "and what the viewers show to FILE.foxglove.mcap "
+                                   "(Foxglove, Lichtblick); --foxglove serves it live too.")
+    p.add_argument("file", metavar="FILE.mcap", nargs="?",
+                   help="the raw log (none: only the live view of --foxglove)")
     net_options(p)
     p.add_argument("--metadata", metavar="JSON",
                    help="extra entries for the log's metadata record (a JSON object)")
+    p.add_argument("--viewer", metavar="PATH",
+                   help="write the viewer file here (default FILE.foxglove.mcap)")
+    p.add_argument("--no-viewer", action="store_true", help="write no viewer file")
+    foxglove_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")
     p.set_defaults(func=cmd_record)
 
@@ -381,6 +459,7 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
                    help="wait this long after connecting before the first message (0.5)")
     p.add_argument("--truncated", action="store_true",
                    help="replay the complete chunks of a truncated file")
+    foxglove_options(p)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("analyze", help="summary and figures of a run from its log",
@@ -402,11 +481,13 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
     p.add_argument("out", metavar="OUT.mcap", nargs="?")
     p.set_defaults(func=cmd_recover)
 
-    p = sub.add_parser("export", help="copy a log with JSON channels (for Foxglove)",
-                       description="Write a copy of FILE.mcap whose channels are JSON-encoded "
-                                   "with JSON Schema, which Foxglove can open.")
+    p = sub.add_parser("export", help="the viewer file of a raw log (Foxglove, Lichtblick)",
+                       description="Write the viewer file of FILE.mcap, as the recorder writes "
+                                   "it live: the 3D scene, one topic per robot and per group, "
+                                   "the events, all JSON with schemas the viewers parse "
+                                   "(default OUT: FILE.foxglove.mcap).")
     p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("out", metavar="OUT.mcap")
+    p.add_argument("out", metavar="OUT.mcap", nargs="?")
     p.add_argument("--truncated", action="store_true",
                    help="export the complete chunks of a truncated file")
     p.set_defaults(func=cmd_export)

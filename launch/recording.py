@@ -1,4 +1,12 @@
-"""Where ``swarm launch`` records, and how it starts and waits for its recorder."""
+"""Where ``swarm launch`` records and writes its processes' output, and how it starts and
+waits for its recorder.
+
+A run's files share one stem: ``runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap`` is the raw log,
+``….foxglove.mcap`` beside it the viewer file, and the folder ``runs/<scenario>-…/``
+holds every child process's output (``agent-3.log``, ``observer-0.log``, ...), so that a
+crashed process's traceback is kept without ``--logs``.  ``--record FILE.mcap`` moves all
+three (``FILE.foxglove.mcap``, ``FILE/``); ``--logs DIR`` moves the output alone.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +18,8 @@ from pathlib import Path
 
 from swarm.launch.common import UsageError
 
-__all__ = ["launch_record_path", "recorder_args", "wait_for_recorder"]
+__all__ = ["launch_record_path", "run_folder", "recorder_args", "wait_for_recorder",
+           "tail_lines"]
 
 
 def launch_record_path(record: str | None, no_record: bool, scenario_name: str) -> str | None:
@@ -45,22 +54,76 @@ def launch_record_path(record: str | None, no_record: bool, scenario_name: str) 
         raise UsageError(f"cannot write {record or 'runs/'}: {exc.strerror}") from None
 
 
-def recorder_args(path: str, scenario, prefix: str, net: list[str]) -> list[str]:
+def run_folder(record: str | None, scenario_name: str) -> Path:
+    """The folder of a run's process output: the raw log's path without ``.mcap``, or
+    with --no-record a new ``runs/<scenario>-<YYYYmmdd-HHMMSS>/``."""
+    try:
+        if record:
+            folder = Path(record[:-5] if record.endswith(".mcap") else record + ".out")
+            folder.mkdir(parents=True, exist_ok=True)
+            return folder
+        Path("runs").mkdir(exist_ok=True)
+        stem = f"runs/{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        for k in range(1, 1000):
+            folder = Path(stem if k == 1 else f"{stem}-{k}")
+            try:
+                folder.mkdir()
+                return folder
+            except FileExistsError:
+                continue
+        raise UsageError(f"cannot find a free folder name like {stem}/")
+    except OSError as exc:
+        raise UsageError(f"cannot write {record or 'runs/'}: {exc.strerror}") from None
+
+
+def recorder_args(path: str | None, scenario, prefix: str, net: list[str],
+                  viewer: bool = True, live: tuple[str, int] | None = None) -> list[str]:
     """Arguments of ``swarm record`` for the launcher (``net``: --connect/--prefix)."""
+    from swarm.launch.viewing import viewer_metadata
+
     from swarm.log.mcaplog import run_metadata
 
-    md = run_metadata(scenario, sys.argv, "launch", prefix=prefix)
-    return ["record", path, *net, "--quiet", "--metadata", json.dumps(md)]
+    md = run_metadata(scenario, sys.argv, "launch", prefix=prefix,
+                      extra=viewer_metadata(scenario))
+    args = ["record", *([path] if path else []), *net, "--quiet", "--metadata", json.dumps(md)]
+    if not viewer:
+        args.append("--no-viewer")
+    if live is not None:
+        args += ["--foxglove", str(live[1]), "--host", live[0]]
+    return args
 
 
-def wait_for_recorder(proc: subprocess.Popen, path: str, deadline_s: float = 15.0) -> bool:
+def tail_lines(path: str | Path, n: int = 12, max_bytes: int = 64 << 10) -> list[str]:
+    """The last ``n`` lines of a process's output file (empty if it has none)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - max_bytes))
+            data = f.read()
+    except OSError:
+        return []
+    lines = data.decode("utf-8", "replace").splitlines()
+    return [ln.rstrip() for ln in lines if ln.strip()][-n:]
+
+
+def wait_for_recorder(proc: subprocess.Popen, path: str | None, deadline_s: float = 15.0,
+                      live: tuple[str, int] | None = None) -> bool:
     """Wait until the recorder has written its header (its subscriber is declared by
-    then); False at the deadline.  Raises RuntimeError if the recorder exits."""
+    then), or, recording nothing, until its live view listens; False at the deadline.
+    Raises RuntimeError if the recorder exits."""
+    from swarm.net.zenoh_bus import wait_for_port
+
     end = time.monotonic() + deadline_s
     while time.monotonic() < end:
         if proc.poll() is not None:
             raise RuntimeError(f"the recorder exited with status {proc.returncode} "
-                               f"before recording to {path}")
+                               f"before recording to {path or 'its live view'}")
+        if path is None:
+            if live is None or wait_for_port(live[0] if live[0] != "0.0.0.0" else "127.0.0.1",
+                                             live[1], 0.1):
+                return True
+            continue
         try:
             if Path(path).stat().st_size > 0:
                 return True

@@ -1,5 +1,5 @@
 """The recorder process: every message under the prefix to an MCAP file (docs/architecture.md
-sections 2 and 8).
+sections 2 and 8), and what the viewers show, to a second file and a live view.
 
 The Zenoh callback only appends (key, bytes, receive time) to a deque, so it
 never slows a publisher; the main loop drains the deque into
@@ -7,6 +7,13 @@ never slows a publisher; the main loop drains the deque into
 the payload's ``t_ns``), ends a chunk about every second (a SIGKILL then loses
 about a second) and, on SIGINT/SIGTERM, closes the session, stores what is
 still queued and finishes the file with its summary and index.
+
+The same drain feeds :class:`swarm.log.viewer.ViewerFeed`: it decodes and validates
+each payload (what fails is counted, never shown) and writes the viewer file beside
+the raw log (``run.foxglove.mcap``: JSON channels, Foxglove's scene, one topic per
+robot) and, with a live view, sends the same bytes over Foxglove's WebSocket protocol.
+The raw log stays the bytes as they came, every copy included; the viewer file is
+made from them (README, "Seeing the swarm": why two files).
 """
 
 from __future__ import annotations
@@ -15,10 +22,12 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 import msgpack
 
 from swarm.log.mcaplog import McapRecorder
+from swarm.log.viewer import SceneInfo, ViewerFeed, ViewerFile
 from swarm.net.zenoh_bus import Bus, install_stop_handlers
 from swarm.wire import keys
 
@@ -63,30 +72,42 @@ def publish_time_of(data: bytes, default: int) -> int:
 def run_recorder(
     prefix: str,
     connect: list[str],
-    path: str | os.PathLike,
+    path: str | os.PathLike | None,
     metadata: dict[str, str] | None = None,
     stop: threading.Event | None = None,
     flush_s: float = FLUSH_S,
+    viewer_path: str | os.PathLike | None = None,
+    live: tuple[str, int] | None = None,
+    on_live: Callable[[str], None] | None = None,
 ) -> dict:
     """Record ``{prefix}/**`` into ``path`` until ``stop`` is set (or SIGINT/SIGTERM).
 
     The file appears once the subscriber is declared (the launcher waits for it),
     then the liveliness token ``{prefix}/alive/recorder/0`` is declared.
 
+    Args:
+        path: the raw log (None: none, e.g. a live view alone).
+        viewer_path: the viewer file (None: none).
+        live: (host, port) of a live Foxglove WebSocket view (None: none); it listens
+            once the subscriber is declared, and ``on_live(url)`` is told its address.
+
     Returns:
         counters: messages written, per-kind counts are in the file; ``no_t_ns``
-        counts payloads stored with their receive time as publish time.
+        counts payloads stored with their receive time as publish time;
+        ``viewer_messages`` and ``viewer_invalid`` what the viewer wrote and refused.
     """
     stop = stop or threading.Event()
     restore_signals = install_stop_handlers(stop)
     queue: deque[tuple[str, bytes, int]] = deque()
     append = queue.append
-    stats = {"messages": 0, "no_t_ns": 0, "flushes": 0, "max_backlog": 0, "path": str(path)}
+    stats = {"messages": 0, "no_t_ns": 0, "flushes": 0, "max_backlog": 0,
+             "path": None if path is None else str(path), "viewer_messages": 0,
+             "viewer_invalid": 0}
 
     def on_sample(key: str, data: bytes, recv_ns: int) -> None:
         append((key, data, recv_ns))
 
-    def drain(rec: McapRecorder) -> None:
+    def drain(rec: McapRecorder | None, feed: ViewerFeed | None) -> None:
         # in slices, with a short sleep between them: the writer holds the GIL while it
         # works, and Zenoh's thread needs it for every sample it hands over
         while queue:
@@ -101,28 +122,62 @@ def run_recorder(
                     stats["no_t_ns"] += 1
                     t = recv_ns
                 batch.append((key, data, recv_ns, t))
-            stats["messages"] += rec.write_raw_many(batch)
+            if rec is not None:
+                stats["messages"] += rec.write_raw_many(batch)
+            if feed is not None:
+                feed_raw = feed.feed_raw
+                for key, data, recv_ns, _t in batch:
+                    feed_raw(key, data, recv_ns)
             if queue:
                 time.sleep(_YIELD_S)
 
+    rec: McapRecorder | None = None
+    view: ViewerFile | None = None
+    server = None
     try:
         bus = open_bus(prefix, connect)
         try:
             bus.subscribe_raw(keys.everything(prefix), on_sample)
-            rec = McapRecorder(path, metadata=metadata)
+            sinks: list = []
             try:
+                if path is not None:
+                    rec = McapRecorder(path, metadata=metadata)
+                if viewer_path is not None:
+                    md = dict(metadata or {})
+                    if path is not None:
+                        md["raw_log"] = str(path)
+                    view = ViewerFile(viewer_path, metadata=md)
+                    sinks.append(view)
+                if live is not None:
+                    from swarm.log.viewer import channel_schemas
+                    from swarm.net.foxglove_ws import LiveView
+
+                    server = LiveView(live[0], live[1], channel_schemas)
+                    sinks.append(server)
+                    if on_live is not None:
+                        on_live(server.url)
+                feed = ViewerFeed(SceneInfo.from_metadata(metadata or {}), sinks) \
+                    if sinks else None
                 bus.declare_alive("recorder", 0)
                 next_flush = time.monotonic() + flush_s
                 while not stop.wait(DRAIN_S):
-                    drain(rec)
+                    drain(rec, feed)
                     if time.monotonic() >= next_flush:
-                        rec.flush(fsync=True)
+                        if rec is not None:
+                            rec.flush(fsync=True)
+                        if view is not None:
+                            view.flush()
                         stats["flushes"] += 1
                         next_flush = time.monotonic() + flush_s
                 bus.close()  # no more callbacks; then store what is still queued
-                drain(rec)
+                drain(rec, feed)
+                if feed is not None:
+                    stats["viewer_messages"] = feed.messages
+                    stats["viewer_invalid"] = feed.invalid
             finally:
-                rec.close()
+                for closer in (rec, view, server):
+                    if closer is not None:
+                        closer.close()
         finally:
             bus.close()
     finally:

@@ -17,7 +17,6 @@ from swarm.log.mcaplog import (
     UNKNOWN_SCHEMA,
     LogError,
     McapRecorder,
-    export_json,
     is_truncated,
     read_messages,
     read_raw,
@@ -277,32 +276,6 @@ def test_missing_file_and_corrupt_chunk(tmp_path):
     with pytest.raises(LogError) as info:
         list(read_messages(path))
     assert "\n" not in str(info.value)
-
-
-def test_export_json_for_foxglove(tmp_path):
-    src = tmp_path / "a.mcap"
-    msgs = sample_messages()
-    write_log(src, msgs, metadata={"scenario": "x"})
-    out = tmp_path / "a.json.mcap"
-    n = export_json(src, out)
-    assert n == len(msgs) - 1  # the garbage payload cannot be shown
-    with open(out, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        got: dict[str, list[dict]] = {}
-        for schema, channel, message in reader.iter_messages():
-            assert channel.message_encoding == "json"
-            assert schema.encoding == "jsonschema"
-            kind = kind_of_key(channel.topic)
-            assert json.loads(schema.data) == (JSON_SCHEMAS[kind] if kind else UNKNOWN_SCHEMA)
-            got.setdefault(channel.topic, []).append(json.loads(message.data))
-        assert {m.name: dict(m.metadata) for m in reader.iter_metadata()} == {
-            "swarm": {"scenario": "x"}}
-    assert summary.statistics.message_count == n
-    want: dict[str, list[dict]] = {}
-    for key, data, _t in msgs[:-1]:
-        want.setdefault(key, []).append(msgpack.unpackb(data))
-    assert got == want
 
 
 def test_file_structure_indexes_and_crcs(tmp_path):

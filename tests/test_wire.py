@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from viewer_rules import schema_errors
 
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
@@ -377,43 +378,18 @@ def test_the_wire_document_holds_the_tables_of_the_code():
     assert markdown() in doc, "docs/wire.md is stale: run python -m swarm.wire.doc --write"
 
 
-def _viewer_parses(schema: dict, where: str = "") -> list[str]:
-    """What a viewer's JSON-Schema channel parser (Lichtblick's parseJsonSchema, the rules
-    it applies to each property) would reject in ``schema``: an object must list its
-    properties, each with a type it knows; array items must be typed, not arrays."""
-    bad = []
-    if schema.get("type") != "object" or not isinstance(schema.get("properties"), dict):
-        return [f"{where or 'root'}: an object with properties"]
-    for name, prop in schema["properties"].items():
-        at = f"{where}.{name}" if where else name
-        t = prop.get("type")
-        if "const" in prop or ("enum" in prop and t is None):
-            bad.append(f"{at}: const or untyped enum")
-        if t == "object":
-            bad += _viewer_parses(prop, at)
-        elif t == "array":
-            it = prop.get("items", {}).get("type")
-            if it == "object":
-                bad += _viewer_parses(prop["items"], at + "[]")
-            elif it not in ("boolean", "string", "number", "integer"):
-                bad.append(f"{at}: array items of type {it!r}")
-        elif t not in ("boolean", "string", "number", "integer"):
-            bad.append(f"{at}: type {t!r}")
-    return bad
-
-
 @pytest.mark.parametrize("kind", sorted(JSON_SCHEMAS))
 def test_every_json_schema_is_one_a_viewer_parses(kind):
-    assert _viewer_parses(JSON_SCHEMAS[kind]) == []
+    assert schema_errors(JSON_SCHEMAS[kind]) == []
 
 
 def test_the_viewer_rules_reject_what_they_should():
-    assert _viewer_parses({"type": "object", "properties": {"a": {"const": 2}}})
-    assert _viewer_parses({"type": "object", "properties": {"a": {"enum": ["x"]}}})
-    assert _viewer_parses({"type": "object", "properties": {
+    assert schema_errors({"type": "object", "properties": {"a": {"const": 2}}})
+    assert schema_errors({"type": "object", "properties": {"a": {"enum": ["x"]}}})
+    assert schema_errors({"type": "object", "properties": {
         "a": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}}})
-    assert _viewer_parses({"type": "object"})
-    assert _viewer_parses({"type": "object", "properties": {"a": {"type": "object"}}})
+    assert schema_errors({"type": "object"})
+    assert schema_errors({"type": "object", "properties": {"a": {"type": "object"}}})
 
 
 @pytest.mark.parametrize("kind", ["robot_state", "abstract", "goal", "members", "event",

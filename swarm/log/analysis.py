@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm.core.params import RobotParams
-from swarm.log.mcaplog import LogMessages, Progress, RawLog, read_raw
+from swarm.log.mcaplog import LogError, LogMessages, Progress, RawLog, read_raw
 from swarm.log.summary import SummaryBuilder
 
 __all__ = ["analyze", "draw_figures", "Traces", "RobotTrace", "run_parameters",
@@ -261,6 +261,10 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
     """
     raw = read_raw(path, progress=progress, allow_truncated=allow_truncated)
     info = raw.info
+    if info.get("layout") == "foxglove":  # swarm.log.viewer.LAYOUT_KEY, LAYOUT_NAME
+        src = info.get("raw_log")
+        raise LogError(f"{path}: is a viewer file (for Foxglove, Lichtblick); swarm analyze "
+                       f"reads the raw log{f' ({src})' if src else ''}")
     rho, tol, hold = run_parameters(info)
     t0, t_stop = _start_and_stop(raw)
     t_end = t_stop if t_stop is not None else 2**63 - 1

@@ -65,7 +65,7 @@ from swarm.wire import JSON_SCHEMAS, SCHEMA_VERSION, WireError, decode, encode, 
 
 __all__ = [
     "LogError", "McapRecorder", "run_metadata", "RawLog", "LogMessages", "read_raw",
-    "read_messages", "read_metadata", "is_truncated", "recover", "export_json",
+    "read_messages", "read_metadata", "is_truncated", "recover",
     "METADATA_NAME", "MESSAGE_ENCODING", "UNKNOWN_SCHEMA",
 ]
 
@@ -144,6 +144,8 @@ def run_metadata(sc: Any | None, argv: Iterable[str], mode: str, prefix: str = "
             "tolerance": json.dumps([float(v) for v in sc.tolerance]),
             "hold_s": repr(float(sc.hold_s)),
             "goals": json.dumps([list(g.x) for g in sc.goals]),
+            "obstacles": json.dumps([np.asarray(o, dtype=float).tolist()
+                                     for o in getattr(sc, "obstacles", ())]),
         })
     for k, v in (extra or {}).items():
         md[str(k)] = str(v)
@@ -167,7 +169,8 @@ class _ChunkWriter:
 
     _MSG = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
 
-    def __init__(self, stream: Any, chunk_size: int, compression: str, library: str) -> None:
+    def __init__(self, stream: Any, chunk_size: int, compression: str, library: str,
+                 level: int = 3) -> None:
         self._out = stream
         self._pos = 0
         self._chunk_size = chunk_size
@@ -175,7 +178,7 @@ class _ChunkWriter:
         if compression == "zstd":
             import zstandard
 
-            self._compress = zstandard.ZstdCompressor(level=3).compress
+            self._compress = zstandard.ZstdCompressor(level=level).compress
         elif compression == "lz4":
             import lz4.frame  # optional dependency, as in mcap
 
@@ -904,7 +907,7 @@ def read_messages(path: str | os.PathLike, kinds: Iterable[str | None] | None = 
     return LogMessages(raw, kinds, progress)
 
 
-# --- recovery and export -------------------------------------------------------------
+# --- recovery -------------------------------------------------------------
 
 def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     try:
@@ -961,45 +964,3 @@ def recover(path: str | os.PathLike, out: str | os.PathLike) -> int:
         finally:
             w.finish()
     return saved
-
-
-def export_json(path: str | os.PathLike, out: str | os.PathLike,
-                allow_truncated: bool = False) -> int:
-    """Write a copy of a log with JSON-encoded channels (message encoding "json", JSON
-    Schema), in log-time order, so that Foxglove can open it; returns the number of
-    messages written (payloads that are not JSON-representable maps are left out)."""
-    if _same_file(path, out):
-        raise LogError(f"{out}: the export must not overwrite the log")
-    raw = read_raw(path, allow_truncated=allow_truncated)
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    written = 0
-    with open(out, "wb") as f:
-        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
-        w.start(profile="", library=f"swarm-shapes {_version('swarm-shapes')} (json export)")
-        for name, md in raw.metadata.items():
-            w.add_metadata(name, md)
-        schema_ids: dict[bytes, int] = {}
-        channel_ids: list[int] = []
-        for topic, kind in zip(raw.topics, raw.kinds, strict=True):
-            s = raw.schemas.get(topic)
-            text = s[2] if s is not None and s[1] == SCHEMA_ENCODING else _schema_text(kind)
-            name = s[0] if s is not None else (f"swarm.{kind}" if kind else "swarm.unknown")
-            sid = schema_ids.get(text)
-            if sid is None:
-                sid = w.register_schema(name, SCHEMA_ENCODING, text)
-                schema_ids[text] = sid
-            channel_ids.append(w.register_channel(topic, "json", sid, {"kind": kind or ""}))
-        dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
-        ch, lt, pt, data = raw.channel, raw.log_time, raw.publish_time, raw.data
-        for i in raw.order().tolist():
-            try:
-                msg = msgpack.unpackb(data[i], raw=False, strict_map_key=False)
-                if not isinstance(msg, dict):
-                    continue
-                text = dumps(msg).encode()
-            except Exception:  # not msgpack, bytes values, NaN: nothing Foxglove can show
-                continue
-            w.add_message(channel_ids[ch[i]], int(lt[i]), text, int(pt[i]))
-            written += 1
-        w.finish()
-    return written
