@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from swarm.launch import commands, logs_cli
+from swarm.launch import commands, inspect_cli, logs_cli
 from swarm.launch.common import EXIT_USAGE, Parser, UsageError, scenario_options
 
 from swarm import __version__
@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_subcommands(sub, common)
     logs_cli.add_log_subcommands(sub, common)
+    inspect_cli.add_inspect_subcommands(sub)
     return parser
 
 

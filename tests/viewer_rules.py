@@ -118,3 +118,31 @@ def mcap_channel_errors(path) -> dict[str, list[str]]:
         if errs:
             out[ch.topic] = errs
     return out
+
+
+# --- the official schemas ---------------------------------------------------------------
+
+SCHEMAS_PACKAGE = __import__("pathlib").Path(__file__).resolve().parent / "foxglove-schemas"
+
+
+def official_foxglove_schemas() -> dict[str, dict]:
+    """Foxglove's JSON Schemas of its well-known messages, by name (``foxglove.Log``...),
+    from the ``@foxglove/schemas`` npm package pinned in tests/foxglove-schemas (a test
+    dependency, installed by ``.ci/run`` or here, with npm, the first time)."""
+    import shutil
+    import subprocess
+
+    module = SCHEMAS_PACKAGE / "node_modules" / "@foxglove" / "schemas" / "jsonschema.js"
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        raise RuntimeError("the official Foxglove schemas need Node.js and npm "
+                           "(tests/foxglove-schemas)")
+    if not module.exists():
+        subprocess.run([npm, "ci", "--no-audit", "--no-fund", "--silent"], cwd=SCHEMAS_PACKAGE,
+                       check=True, timeout=600)
+    out = subprocess.run(
+        [node, "-e", "const s = require(process.argv[1]); const o = {};"
+         "for (const [k, v] of Object.entries(s)) o['foxglove.' + k] = v;"
+         "process.stdout.write(JSON.stringify(o));", str(module)],
+        check=True, capture_output=True, timeout=60)
+    return json.loads(out.stdout)

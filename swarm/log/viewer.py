@@ -58,7 +58,7 @@ import numpy as np
 import orjson
 
 from swarm.core.abstraction import abstract_error
-from swarm.log.summary import RecentSeqs
+from swarm.log.summary import FAULT_KINDS, RecentSeqs
 from swarm.wire import JSON_SCHEMAS, WireError, decode, kind_of_key
 from swarm.wire.schema import Int, Num, Obj
 
@@ -368,8 +368,7 @@ class _Robot:
 
 
 _LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4}
-_WARN_EVENTS = ("drop", "freeze", "kill-observer", "kill-hub", "restart-observer",
-                "restart-hub", "net-fault", "stall")
+_WARN_EVENTS = (*FAULT_KINDS, "stall")
 
 
 class Viewer:
