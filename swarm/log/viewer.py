@@ -59,7 +59,8 @@ import orjson
 
 from swarm.core.abstraction import abstract_error
 from swarm.log.summary import FAULT_KINDS, RecentSeqs
-from swarm.wire import JSON_SCHEMAS, WireError, decode, kind_of_key
+from swarm.wire import JSON_SCHEMAS, WireError, kind_of_key
+from swarm.wire.compiled import decode_compiled
 from swarm.wire.schema import Int, Num, Obj
 
 __all__ = [
@@ -282,21 +283,26 @@ def _scene(ts: str, entities: list[str]) -> bytes:
             f'"entities":[{",".join(entities)}]}}').encode()
 
 
-_N_ELLIPSE = 36
-_CIRCLE = np.column_stack([np.cos(np.linspace(0, 2 * np.pi, _N_ELLIPSE, endpoint=False)),
-                           np.sin(np.linspace(0, 2 * np.pi, _N_ELLIPSE, endpoint=False))])
+_N_ELLIPSE = 32
+_CIRCLES: dict[int, list[tuple[float, float]]] = {}
 
 
-def _ellipse_xy(x: Sequence[float], n: int = _N_ELLIPSE) -> np.ndarray:
-    """(n, 2) points of the 1-sigma ellipse of abstract state x: semi-axes sqrt(s1),
-    sqrt(s2) along theta (docs/math.md section 1)."""
-    c = _CIRCLE if n == _N_ELLIPSE else np.column_stack(
-        [np.cos(np.linspace(0, 2 * np.pi, n, endpoint=False)),
-         np.sin(np.linspace(0, 2 * np.pi, n, endpoint=False))])
+def _ellipse_xy(x: Sequence[float], n: int = _N_ELLIPSE) -> list[float]:
+    """The n points of the 1-sigma ellipse of abstract state x, flat [x0, y0, x1, ...]:
+    semi-axes sqrt(s1), sqrt(s2) along theta (docs/math.md section 1).  Plain floats:
+    for 32 points, numpy's calls cost more than the arithmetic."""
+    circle = _CIRCLES.get(n)
+    if circle is None:
+        circle = _CIRCLES[n] = [(math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n))
+                                for k in range(n)]
     a, b = math.sqrt(max(0.0, x[3])), math.sqrt(max(0.0, x[4]))
     ct, st = math.cos(x[2]), math.sin(x[2])
-    px, py = c[:, 0] * a, c[:, 1] * b
-    return np.column_stack([x[0] + ct * px - st * py, x[1] + st * px + ct * py])
+    ax, ay, bx, by = a * ct, a * st, -b * st, b * ct
+    mx, my = x[0], x[1]
+    out: list[float] = []
+    for c, s in circle:
+        out += (mx + ax * c + bx * s, my + ay * c + by * s)
+    return out
 
 
 def _ellipse_points(x: Sequence[float], z: float, n: int = _N_ELLIPSE) -> str:
@@ -304,7 +310,7 @@ def _ellipse_points(x: Sequence[float], z: float, n: int = _N_ELLIPSE) -> str:
     fmt = _PT_FMT.get((n, z))
     if fmt is None:
         fmt = _PT_FMT[(n, z)] = ",".join(['{"x":%.3f,"y":%.3f,"z":' + f"{z:g}}}"] * n)
-    return fmt % tuple(_ellipse_xy(x, n).ravel().tolist())
+    return fmt % tuple(_ellipse_xy(x, n))
 
 
 _PT_FMT: dict[tuple[int, float], str] = {}
@@ -759,7 +765,7 @@ class ViewerFeed:
         if kind is None or kind == "control":
             return
         try:
-            msg = decode(data, kind, key)
+            msg = decode_compiled(data, kind, key)
         except WireError as exc:
             self.invalid += 1
             self.last_error = f"{kind}: {exc}"
