@@ -205,8 +205,9 @@ def bench_pairs(mode: str, repeat: int, window_s: float, tmp: Path) -> None:
         rows.append(pair)
         key = "recorder" if mode == "recorder" else "total"
         off, on = pair[False][key], pair[True][key]
-        extra = f", client got {pair[True]['client_messages']} messages" if mode == "live" \
-            else ""
+        extra = (f", client got {pair[True]['client_messages']} messages; recorder "
+                 f"{pair[False]['recorder']:.4f} -> {pair[True]['recorder']:.4f} cores"
+                 if mode == "live" else "")
         print(f"pair {k + 1}: {key} CPU {off:.4f} cores without, {on:.4f} with: "
               f"x{on / off:.3f} (steal {pair[False]['steal']:.1f} / "
               f"{pair[True]['steal']:.1f} %{extra})", flush=True)

@@ -81,7 +81,8 @@ def launch_summary(tmp_path: Path, *args: str, timeout: float = 240.0) -> tuple[
     out = tmp_path / f"launch-{time.monotonic_ns()}.json"
     proc = subprocess.Popen(
         swarm_cmd("launch", *args, "--headless", "--json", str(out), "--port", str(free_port())),
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        cwd=tmp_path)  # the run folder of the processes' output (runs/...) goes there
     try:
         rc = proc.wait(timeout)
     finally:

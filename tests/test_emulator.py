@@ -130,7 +130,7 @@ def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
         swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record",
                   "--json", str(o), "--port", str(free_port()), "--seed", str(seed),
                   "--duration", "60"),
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
         for o, seed in zip(outs, (1, 2), strict=True)]
     try:
         for p in procs:
@@ -167,7 +167,7 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
         swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record",
                   "--port", str(free_port()), "--duration", "120", "--json",
                   str(tmp_path / "s.json")),
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
     kids: list[int] = []
     try:
         # hub + observer + supervisor + 4 agents

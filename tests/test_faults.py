@@ -112,7 +112,7 @@ def test_hostile_messages_on_every_key_are_dropped_and_counted(tmp_path):
         swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--no-record",
                   "--json",
                   str(out), "--port", str(port), "--duration", "60"),
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
     sent = 0
     try:
         assert wait_for_port("127.0.0.1", port, 30.0)

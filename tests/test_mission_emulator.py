@@ -279,7 +279,7 @@ def _launch(tmp_path, name: str, *extra: str, timeout: float = 300.0) -> tuple[i
     proc = subprocess.Popen(
         swarm_cmd("launch", str(EXAMPLES / f"{name}.toml"), "--headless", "--json", str(out),
                   "--no-record", "--port", str(free_port()), *extra),
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.monotonic()
     try:
         rc = proc.wait(timeout)
