@@ -104,6 +104,15 @@ def test_zenoh_is_imported_by_the_network_module_alone():
     assert users == [ZENOH_MODULE]
 
 
+def test_the_foxglove_server_is_imported_by_the_live_view_module_alone():
+    """The WebSocket server is network I/O, in the transport layer (swarm.net), like
+    Zenoh: nothing else opens sockets to viewers."""
+    users = sorted(m for m in MODULES
+                   if any(i == "foxglove" or i.startswith("foxglove.") for i in
+                          _imports(MODULES[m], m)))
+    assert users == ["swarm.net.foxglove_ws"]
+
+
 def test_nothing_imports_in_a_circle():
     graph = {m: _project_imports(m) for m in MODULES}
     # a package's __init__ and its modules are one thing to Python when the __init__

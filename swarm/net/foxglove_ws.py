@@ -10,8 +10,8 @@ code that writes the file (``swarm.log.viewer``); this module only carries them,
 knows nothing of what they mean.
 
 The SDK speaks the subprotocol ``foxglove.sdk.v1``: Foxglove opens it, and so does
-Lichtblick from its releases of 2026 on (older ones offer only
-``foxglove.websocket.v1`` and fail to connect).
+Lichtblick since its pull request #819 (December 2025); older Lichtblick releases offer
+only ``foxglove.websocket.v1`` and fail to connect.
 """
 
 from __future__ import annotations
