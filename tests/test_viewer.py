@@ -450,3 +450,30 @@ def test_info_agrees_with_the_file(run, tmp_path):
     rates = json.loads(out.read_text())["channels"]["/scene"]["rate_hz"]
     assert rates == pytest.approx(SCENE_HZ, rel=0.02)
     assert len(rl) > 0
+
+
+def test_a_split_and_a_merge_change_the_groups_drawn(tmp_path):
+    raw = tmp_path / "split.mcap"
+    main(["sim", "split-auction", "--record", str(raw), "-q"])
+    got = _messages(viewer_path_for(raw))
+    events = {m[4]["name"]: m[2] for m in got["/events"]}
+    t_split, t_merge = events["event/split"], events["event/merge"]
+
+    def groups_at(t):
+        scene = _state_at(got["/scene"], t)[4]
+        return sorted(e["id"] for e in scene["entities"]
+                      if e["id"].startswith("group/") and not e["id"].endswith("/goal"))
+
+    assert groups_at(t_split - 10**8) == ["group/0"]
+    assert groups_at(t_split + 5 * 10**8) == ["group/1", "group/2"]  # group 0 retired
+    assert groups_at(t_merge + 5 * 10**8) == ["group/3"]
+    # each robot's disc takes its new group's colour
+    scene = _state_at(got["/scene"], t_split + 5 * 10**8)[4]
+    members = {}
+    for e in scene["entities"]:
+        if e["id"].startswith("robot/"):
+            md = {kv["key"]: kv["value"] for kv in e["metadata"]}
+            members.setdefault(md["group"], set()).add(
+                tuple(e["cylinders"][0]["color"][k] for k in "rgb"))
+    assert set(members) == {"1", "2"} and all(len(c) == 1 for c in members.values())
+    assert members["1"] != members["2"]

@@ -395,6 +395,7 @@ class Viewer:
         self.goals: dict[int, dict] = {}
         self.bodies: set[int] = set()
         self.stopped: set[int] = set()  # dropped or frozen by a fault
+        self.retired: set[int] = set()  # groups an empty membership retired
         self.seen = RecentSeqs()
         self.copies = 0  # robot states heard twice (a cell change), written once
         self._next_scene = -1
@@ -429,8 +430,9 @@ class Viewer:
             outs.append(Out(robot_topic(rid), log_ns, msg["t_ns"], seq, _dumps(msg)))
         elif kind == "abstract":
             g = msg["group"]
-            self.groups[g] = msg
-            self._group_t[g] = log_ns
+            if g not in self.retired:  # (the observer's last word on a group just retired
+                self.groups[g] = msg  # is on its topic, but not in the picture)
+                self._group_t[g] = log_ns
             outs.append(Out(group_topic(g, "abstract"), log_ns, msg["t_ns"], msg["seq"],
                             _dumps(msg)))
             goal = self.goals.get(g)
@@ -448,9 +450,13 @@ class Viewer:
             outs.append(Out(group_topic(g, "goal"), log_ns, msg["t_ns"], msg["seq"],
                             _dumps(msg)))
         elif kind == "members":
-            if not msg["members"]:  # the group is retired
-                self.groups.pop(msg["group"], None)
-                self.goals.pop(msg["group"], None)
+            g = msg["group"]
+            if not msg["members"]:  # the group is retired: it leaves the picture
+                self.retired.add(g)
+                self.groups.pop(g, None)
+                self.goals.pop(g, None)
+            else:
+                self.retired.discard(g)
         elif kind == "bodies":
             now = {b["id"] for b in msg["bodies"]}
             for rid in sorted(now - self.bodies):
