@@ -114,10 +114,13 @@ def cmd_record(args: argparse.Namespace) -> int:
     except RuntimeError as exc:  # the live view's server (LiveViewError)
         raise UsageError(str(exc)) from None
     if not args.quiet:
-        print(f"recorded {stats['messages']} messages to {args.file}"
-              + (f"; {stats['viewer_messages']} viewer messages to {viewer}" if viewer else "")
-              + (f" ({stats['viewer_invalid']} invalid left out)"
-                 if stats["viewer_invalid"] else ""), file=sys.stderr)
+        said = [f"recorded {stats['messages']} messages to {args.file}"] if args.file else []
+        if viewer or live is not None:
+            said.append(f"{stats['viewer_messages']} viewer messages"
+                        + (f" to {viewer}" if viewer else " served live")
+                        + (f" ({stats['viewer_invalid']} invalid messages left out)"
+                           if stats["viewer_invalid"] else ""))
+        print("; ".join(said), file=sys.stderr)
     return EXIT_OK
 
 
