@@ -405,8 +405,6 @@ class Viewer:
         self._goal_cache: dict[int, tuple[tuple, str]] = {}
         self._group_t: dict[int, int] = {}  # log time of each group's abstract state
         self._group_cache: dict[int, tuple[tuple, str]] = {}
-        self._map: bytes | None = None
-        self.counts: dict[str, int] = {}
 
     def _next_seq(self, topic: str) -> int:
         s = self._seq.get(topic, 0)
@@ -507,10 +505,8 @@ class Viewer:
         outs = [] if outs is None else outs
         if self._next_map < 0 or log_ns >= self._next_map:
             self._next_map = log_ns + self.map_every_ns
-            if self._map is None:
-                self._map = self._map_json
             outs.append(Out(TOPIC_MAP, log_ns, log_ns, self._next_seq(TOPIC_MAP),
-                            self._map(log_ns)))
+                            self.map_json(log_ns)))
         if self.robots or self.groups:
             if self._next_scene < 0 or log_ns >= self._next_scene:
                 nxt = self._next_scene + self.scene_every_ns
@@ -630,7 +626,7 @@ class Viewer:
         return _entity(ts, f"group/{g}/goal", (("group", str(g)), ("goal", str(goal["index"]))),
                        lines=f"[{dashed}]", spheres=centre)
 
-    def _map_json(self, log_ns: int) -> bytes:
+    def map_json(self, log_ns: int) -> bytes:
         """The ``/scene/map`` SceneUpdate: obstacles and the plan."""
         ts = _ts(log_ns)
         ents = []
