@@ -32,6 +32,7 @@ from swarm.log.mcaplog import read_raw
 from swarm.log.viewer import (
     SCENE_HZ,
     STALE_S,
+    Out,
     SceneInfo,
     ViewerFeed,
     ViewerFile,
@@ -477,3 +478,27 @@ def test_a_split_and_a_merge_change_the_groups_drawn(tmp_path):
                 tuple(e["cylinders"][0]["color"][k] for k in "rgb"))
     assert set(members) == {"1", "2"} and all(len(c) == 1 for c in members.values())
     assert members["1"] != members["2"]
+
+
+def test_a_truncated_viewer_file_is_recovered_whole_to_its_last_flush(run, tmp_path):
+    """A recorder killed mid-run leaves its viewer file without a footer, like the raw log;
+    swarm recover makes it a valid file with every message flushed, its channels still
+    parseable."""
+    _, view = run
+    src = _messages(view)
+    cut = tmp_path / "cut.foxglove.mcap"
+    f = ViewerFile(cut)
+    n = 0
+    for topic, msgs in src.items():
+        for _name, seq, lt, pt, m in msgs[:50]:
+            f.write(Out(topic, lt, pt, seq, json.dumps(m).encode()))
+            n += 1
+    f.flush()  # what a killed recorder leaves: no summary, no footer
+    f._file.close()
+    out = tmp_path / "fixed.mcap"
+    assert main(["recover", str(cut), str(out)]) == 0
+    assert mcap_channel_errors(out) == {}
+    got = _messages(out)
+    assert sum(len(v) for v in got.values()) == n
+    assert {t: [m[1] for m in v] for t, v in got.items()} == {
+        t: [m[1] for m in v[:50]] for t, v in src.items()}
