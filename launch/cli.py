@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from swarm import __version__
-from swarm.launch import commands, logs_cli
+from swarm.launch import commands, inspect_cli, logs_cli
 from swarm.launch.common import (
     EXIT_INTERRUPTED,
     EXIT_USAGE,
@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_subcommands(sub, common)
     logs_cli.add_log_subcommands(sub, common)
+    inspect_cli.add_inspect_subcommands(sub)
     for p in sub.choices.values():  # -v and --log-level on every command
         logging_options(p)
     return parser

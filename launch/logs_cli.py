@@ -27,6 +27,7 @@ from swarm.launch.common import (
     positive_float,
     write_json,
 )
+from swarm.launch.viewing import foxglove_options
 from swarm.net.zenoh_bus import install_stop_handlers
 
 __all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cmd_recover",
@@ -65,10 +66,15 @@ def default_recovered_path(path: str) -> str:
 
 @_one_line_errors
 def cmd_record(args: argparse.Namespace) -> int:
+    from swarm.launch.viewing import check_view_port, live_address
     from swarm.log.mcaplog import run_metadata
+    from swarm.log.viewer import viewer_path_for
     from swarm.observer.recorder import run_recorder
 
     connect = connect_endpoints(args)
+    live = live_address(args)
+    if args.file is None and live is None:
+        raise UsageError("give FILE.mcap, --foxglove [PORT], or both")
     from swarm.net.zenoh_bus import reachable
 
     if not reachable(connect):
@@ -84,19 +90,41 @@ def cmd_record(args: argparse.Namespace) -> int:
         if not isinstance(extra, dict):
             raise UsageError("--metadata must be a JSON object of strings")
         md.update({str(k): str(v) for k, v in extra.items()})
-    if Path(args.file).is_dir():
-        raise UsageError(f"cannot write {args.file}: is a directory")
+    viewer = None
+    if args.file is not None:
+        if Path(args.file).is_dir():
+            raise UsageError(f"cannot write {args.file}: is a directory")
+        if not args.no_viewer:
+            viewer = args.viewer or viewer_path_for(args.file)
+    elif args.viewer:
+        viewer = args.viewer
+    if live is not None:
+        check_view_port(*live)
     if not args.quiet:
-        print(f"recording {args.prefix}/** from {', '.join(connect)} to {args.file}",
-              file=sys.stderr, flush=True)
+        to = ", ".join(str(p) for p in (args.file, viewer) if p)
+        print(f"recording {args.prefix}/** from {', '.join(connect)}"
+              f"{' to ' + to if to else ''}", file=sys.stderr, flush=True)
+
+    def on_live(url: str) -> None:
+        print(f"live view: open {url} in Foxglove or Lichtblick", file=sys.stderr, flush=True)
+
     try:
-        stats = run_recorder(args.prefix, connect, args.file, metadata=md)
+        stats = run_recorder(args.prefix, connect, args.file, metadata=md, viewer_path=viewer,
+                             live=live, on_live=on_live)
     except ConnectionError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:
-        raise UsageError(f"cannot write {args.file}: {exc.strerror or exc}") from None
+        raise UsageError(f"cannot write {args.file or viewer}: {exc.strerror or exc}") from None
+    except RuntimeError as exc:  # the live view's server (LiveViewError)
+        raise UsageError(str(exc)) from None
     if not args.quiet:
-        print(f"recorded {stats['messages']} messages to {args.file}", file=sys.stderr)
+        said = [f"recorded {stats['messages']} messages to {args.file}"] if args.file else []
+        if viewer or live is not None:
+            said.append(f"{stats['viewer_messages']} viewer messages"
+                        + (f" to {viewer}" if viewer else " served live")
+                        + (f" ({stats['viewer_invalid']} invalid messages left out)"
+                           if stats["viewer_invalid"] else ""))
+        print("; ".join(said), file=sys.stderr)
     return EXIT_OK
 
 
@@ -178,10 +206,21 @@ class ReplayView:
         return Group(gt, rt)
 
 
+def refuse_viewer_file(raw, path: str, command: str) -> None:
+    """A viewer file has no wire messages: name the raw log instead (one line)."""
+    from swarm.log.viewer import LAYOUT_KEY, LAYOUT_NAME
+
+    if raw.info.get(LAYOUT_KEY) == LAYOUT_NAME:
+        src = raw.info.get("raw_log")
+        raise UsageError(f"{path}: is a viewer file (for Foxglove, Lichtblick); swarm {command} "
+                         f"reads the raw log{f' ({src})' if src else ''}")
+
+
 @_one_line_errors
 def cmd_replay(args: argparse.Namespace) -> int:
     from collections import Counter
 
+    from swarm.launch.viewing import check_view_port, live_address
     from swarm.log.mcaplog import LogError, read_raw
     from swarm.net.zenoh_bus import free_port, wait_for_port
     from swarm.observer.recorder import open_bus
@@ -193,10 +232,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
     if args.prefix is not None:
         check_prefix(args.prefix)
+    view_at = live_address(args)
+    # with --foxglove alone, the log is shown, not republished: no hub is needed
+    publish = not (view_at is not None and args.port is None and not args.connect)
+    if view_at is not None:
+        check_view_port(*view_at)
     try:
         raw = read_raw(args.file, allow_truncated=args.truncated)
     except LogError as exc:
         raise _log_error(exc) from None
+    refuse_viewer_file(raw, args.file, "replay")
     if len(raw) == 0:
         raise UsageError(f"{args.file}: no messages to replay")
     old = _replay_prefix(raw, raw.info.get("prefix"))
@@ -213,38 +258,55 @@ def cmd_replay(args: argparse.Namespace) -> int:
     sent = 0
     wall0 = time.monotonic()
     live = None
+    view = feed = None
     try:
-        if args.port is not None:
-            port = args.port or free_port()
-            hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port",
-                                    str(port)], stdin=subprocess.DEVNULL,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            if not wait_for_port("127.0.0.1", port, 15.0):
-                raise UsageError(f"the hub did not listen on port {port} within 15 s")
-            connect = [f"tcp/127.0.0.1:{port}"]
-        else:
-            connect = connect_endpoints(args)
-            from swarm.net.zenoh_bus import reachable
+        if view_at is not None:
+            from swarm.log.viewer import SceneInfo, ViewerFeed, channel_schemas
+            from swarm.net.foxglove_ws import LiveView, LiveViewError
 
-            if not reachable(connect):
-                raise UsageError(f"no hub answers at {', '.join(connect)}: start one there "
-                                 f"(swarm hub), or give --port 0 to replay into a hub of "
-                                 f"its own")
-        print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
-              f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
-        try:
-            bus_ctx = open_bus(new, connect)
-        except ConnectionError as exc:
-            raise UsageError(str(exc)) from None
-        with contextlib.closing(bus_ctx) as bus:  # open already; Bus.__enter__ would reopen
-            stop.wait(args.wait)  # let subscribers of a fresh hub be matched
+            try:
+                view = LiveView(view_at[0], view_at[1], channel_schemas)
+            except LiveViewError as exc:
+                raise UsageError(str(exc)) from None
+            feed = ViewerFeed(SceneInfo.from_metadata(raw.info), [view])
+            print(f"live view: open {view.url} in Foxglove or Lichtblick", file=sys.stderr,
+                  flush=True)
+        bus_ctx: contextlib.AbstractContextManager = contextlib.nullcontext(None)
+        if publish:
+            if args.port is not None:
+                port = args.port or free_port()
+                hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port",
+                                        str(port)], stdin=subprocess.DEVNULL,
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                if not wait_for_port("127.0.0.1", port, 15.0):
+                    raise UsageError(f"the hub did not listen on port {port} within 15 s")
+                connect = [f"tcp/127.0.0.1:{port}"]
+            else:
+                connect = connect_endpoints(args)
+                from swarm.net.zenoh_bus import reachable
+
+                if not reachable(connect):
+                    raise UsageError(f"no hub answers at {', '.join(connect)}: start one "
+                                     f"there (swarm hub), or give --port 0 to replay into a "
+                                     f"hub of its own")
+            print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
+                  f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
+            try:
+                bus_ctx = contextlib.closing(open_bus(new, connect))  # open already
+            except ConnectionError as exc:
+                raise UsageError(str(exc)) from None
+        else:
+            print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to the "
+                  f"live view only", file=sys.stderr, flush=True)
+        with bus_ctx as bus:
+            stop.wait(args.wait)  # let subscribers of a fresh hub (or a viewer) be matched
             if args.dashboard:
                 from rich.console import Console
                 from rich.live import Live
 
                 live = Live(console=Console(stderr=True), refresh_per_second=4)
                 live.start()
-            view = ReplayView()
+            view_state = ReplayView()
             t_first = int(raw.log_time[order[0]])
             lt = raw.log_time[order].tolist()
             ch = raw.channel[order].tolist()
@@ -259,7 +321,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     break
                 if stop.is_set():
                     break
-                bus.put_bytes(topics[c], data[i])
+                if bus is not None:
+                    bus.put_bytes(topics[c], data[i])
+                if feed is not None:
+                    feed.feed_raw(topics[c], data[i], t)
                 sent += 1
                 kind = kinds[c]
                 counts[kind or "unknown"] += 1
@@ -269,17 +334,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     except Exception:
                         m = None
                     if m is not None:
-                        view.feed(kind, m)
+                        view_state.feed(kind, m)
                     now = time.monotonic()
                     if now >= next_draw:
                         next_draw = now + 0.25
-                        live.update(view.render((t - t_first) * 1e-9, sent))
+                        live.update(view_state.render((t - t_first) * 1e-9, sent))
             if live is not None:
-                live.update(view.render((lt[-1] - t_first) * 1e-9, sent))
+                live.update(view_state.render((lt[-1] - t_first) * 1e-9, sent))
             time.sleep(0.2)  # let the last messages leave before the session closes
     finally:
         if live is not None:
             live.stop()
+        if view is not None:
+            view.close()
         if hub is not None:
             hub.terminate()
             try:
@@ -295,6 +362,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
                "by_kind": dict(sorted(counts.items())), "log_span_s": round(span, 3),
                "speed": args.speed, "wall_time_s": round(time.monotonic() - wall0, 3),
                "interrupted": stop.is_set()}
+    if view is not None:
+        summary["live_view"] = view.url
+        summary["viewer_messages"] = view.messages
     print_summary(summary, title=f"swarm replay: {args.file}")
     return EXIT_OK if sent == len(order) else EXIT_FAIL
 
@@ -375,15 +445,19 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 @_one_line_errors
 def cmd_export(args: argparse.Namespace) -> int:
-    from swarm.log.mcaplog import LogError, export_json
+    from swarm.log.mcaplog import LogError
+    from swarm.log.viewer import export_viewer, viewer_path_for
 
+    out = args.out or viewer_path_for(args.file)
     try:
-        n = export_json(args.file, args.out, allow_truncated=args.truncated)
+        n = export_viewer(args.file, out, allow_truncated=args.truncated)
     except LogError as exc:
         raise _log_error(exc) from None
     except OSError as exc:
-        raise UsageError(f"cannot write {args.out}: {exc.strerror}") from None
-    print(f"exported {n} messages of {args.file} as JSON channels into {args.out}")
+        raise UsageError(f"cannot write {out}: {exc.strerror}") from None
+    left = f"; {n['invalid']} invalid messages left out" if n["invalid"] else ""
+    print(f"exported {args.file} for Foxglove and Lichtblick into {out}: {n['messages']} "
+          f"messages{left}")
     return EXIT_OK
 
 
@@ -391,11 +465,18 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
     """Register record, replay, analyze, recover and export on the ``swarm`` parser."""
     p = sub.add_parser("record", help="record every message under the prefix to an MCAP file",
                        description="Subscribe to PREFIX/** on the hub and write every message "
-                                   "(bytes as they came) to FILE.mcap until Ctrl-C/SIGTERM.")
-    p.add_argument("file", metavar="FILE.mcap")
+                                   "(bytes as they came) to FILE.mcap until Ctrl-C/SIGTERM, "
+                                   "and what the viewers show to FILE.foxglove.mcap "
+                                   "(Foxglove, Lichtblick); --foxglove serves it live too.")
+    p.add_argument("file", metavar="FILE.mcap", nargs="?",
+                   help="the raw log (none: only the live view of --foxglove)")
     net_options(p)
     p.add_argument("--metadata", metavar="JSON",
                    help="extra entries for the log's metadata record (a JSON object)")
+    p.add_argument("--viewer", metavar="PATH",
+                   help="write the viewer file here (default FILE.foxglove.mcap)")
+    p.add_argument("--no-viewer", action="store_true", help="write no viewer file")
+    foxglove_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")
     p.set_defaults(func=cmd_record)
 
@@ -416,6 +497,7 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
                    help="wait this long after connecting before the first message (0.5)")
     p.add_argument("--truncated", action="store_true",
                    help="replay the complete chunks of a truncated file")
+    foxglove_options(p)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("analyze", help="summary and figures of a run from its log",
@@ -443,11 +525,13 @@ def add_log_subcommands(sub: argparse._SubParsersAction, common: argparse.Argume
     p.add_argument("out", metavar="OUT.mcap", nargs="?")
     p.set_defaults(func=cmd_recover)
 
-    p = sub.add_parser("export", help="copy a log with JSON channels (for Foxglove)",
-                       description="Write a copy of FILE.mcap whose channels are JSON-encoded "
-                                   "with JSON Schema, which Foxglove can open.")
+    p = sub.add_parser("export", help="the viewer file of a raw log (Foxglove, Lichtblick)",
+                       description="Write the viewer file of FILE.mcap, as the recorder writes "
+                                   "it live: the 3D scene, one topic per robot and per group, "
+                                   "the events, all JSON with schemas the viewers parse "
+                                   "(default OUT: FILE.foxglove.mcap).")
     p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("out", metavar="OUT.mcap")
+    p.add_argument("out", metavar="OUT.mcap", nargs="?")
     p.add_argument("--truncated", action="store_true",
                    help="export the complete chunks of a truncated file")
     p.set_defaults(func=cmd_export)
