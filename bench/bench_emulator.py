@@ -70,12 +70,13 @@ def _cpu_times() -> list[int]:
 IO_NICE: list[str] = []  # --io-nice N for the agents, when given on the command line
 
 
-def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> dict:
-    sc = load_scenario("paper-20-robots").with_overrides(
+def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1,
+            estimator: str = "observer", scenario: str = "paper-20-robots") -> dict:
+    sc = load_scenario(scenario).with_overrides(
         robots=n, seed=seed, rate_hz=(rate, rate) if rate else None,
-        duration_s=window_s + 5.0)
-    args = ["paper-20-robots", "-n", str(n), "--seed", str(seed),
-            "--duration", str(window_s + 5.0)]
+        duration_s=window_s + 5.0, estimator=estimator)
+    args = [scenario, "-n", str(n), "--seed", str(seed),
+            "--duration", str(window_s + 5.0), "--estimator", estimator]
     if rate:
         args += ["--rate", f"{rate}:{rate}"]
     samples: dict = {"cpu0": None, "cpu1": None, "t0": 0.0, "t1": 0.0, "rss": [],
