@@ -23,10 +23,12 @@ from swarm.wire.messages import (
     control_msg,
     event_msg,
     goal_msg,
+    hub_time_msg,
     members_msg,
     robot_state_msg,
 )
 from swarm.wire.schema import (
+    FAULT_EVENTS,
     JSON_SCHEMAS,
     KINDS,
     MAX_ABS,
@@ -46,7 +48,8 @@ __all__ = [
     "DecodeCounter", "encode_brief", "decode_brief", "unpack_brief", "brief_of", "BRIEF",
     "Brief", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES", "QP_STATUSES",
     "robot_state_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg", "control_msg",
-    "bodies_msg", "bodies_request", "bid_request", "bid_reply",
+    "bodies_msg", "bodies_request", "bid_request", "bid_reply", "hub_time_msg",
+    "FAULT_EVENTS",
 ]
 
 #: Kinds whose payload names a robot, and the kinds that name a group: the id in the key
@@ -74,7 +77,8 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
     """Decode and validate one payload of ``kind``; raises WireError if it does not fit.
 
     With ``key``, the id in the key must match the payload's: ``robot/{id}/...`` for a
-    robot's messages, ``group/{g}/...`` for a group's.
+    robot's messages, ``group/{g}/...`` for a group's; and an event's kind must be the
+    one its key names (``event/{kind}``; ``event/fault`` carries the faults).
     """
     m = validate(unpack(data), kind)
     if key is not None:
@@ -89,6 +93,11 @@ def check_key(m: dict, kind: str, key: str) -> None:
             raise WireError(f"id {m['id']} does not match key {key}")
     elif kind in _GROUP_KEYED and id_of_key(key) != str(m["group"]):
         raise WireError(f"group {m['group']} does not match key {key}")
+    elif kind == "event":
+        # the key names the kind: who may publish on a key may publish that kind only
+        k = key.rsplit("/", 1)[-1]
+        if m["kind"] != k and not (k == "fault" and m["kind"] in FAULT_EVENTS):
+            raise WireError(f"event kind {m['kind']!r} does not match key {key}")
 
 
 def decode_brief(data: bytes, key: str | None = None) -> dict:

@@ -21,7 +21,7 @@ END = "<!-- end of the generated tables -->"
 
 #: The kinds documented, in the order of the document.
 ORDER = ("robot_state", "abstract", "goal", "members", "event", "bodies", "control",
-         "bodies_request", "bid_request", "bid_reply")
+         "bodies_request", "bid_request", "bid_reply", "hub_time")
 
 
 def _fmt(x: float) -> str:

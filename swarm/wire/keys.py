@@ -120,6 +120,19 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         """Commands from the launcher to a process."""
         return f"{prefix}/control/{target}"
 
+    # -- the hubs' clocks (outside every prefix: a hub serves every swarm it routes) --
+    @staticmethod
+    def hub_time(zid: str) -> str:
+        """The queryable of one hub that answers with its clock (docs/security.md).  A
+        verbatim chunk (``@swarm``): no subscriber's wildcard, ``{prefix}/**`` included,
+        matches it."""
+        return f"@swarm/hub/{zid}/time"
+
+    @staticmethod
+    def hub_times() -> str:
+        """Every hub's clock queryable."""
+        return "@swarm/hub/*/time"
+
     @staticmethod
     def everything(prefix: str) -> str:
         """Every key of the swarm (the recorder, the launcher)."""

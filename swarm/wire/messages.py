@@ -13,7 +13,7 @@ from typing import Any
 from swarm.wire.schema import SCHEMA_VERSION
 
 __all__ = ["robot_state_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg",
-           "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply"]
+           "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply", "hub_time_msg"]
 
 _V = SCHEMA_VERSION
 
@@ -124,3 +124,9 @@ def bid_reply(rid: int, auction: int, rnd: int, slot: int, bid: float) -> dict:
     """A robot's answer to a round: its bid, or ``slot`` -1 when it holds a slot."""
     return {"schema": _V, "id": int(rid), "auction": int(auction), "round": int(rnd),
             "slot": int(slot), "bid": float(bid)}
+
+
+def hub_time_msg(t_ns: int, synced: bool, hub: str, rtt_ms: float = -1.0) -> dict:
+    """A hub's clock, in answer to a hub-time query (docs/security.md, "One clock")."""
+    return {"schema": _V, "t_ns": int(t_ns), "synced": bool(synced), "hub": str(hub),
+            "rtt_ms": float(rtt_ms)}

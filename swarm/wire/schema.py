@@ -18,7 +18,7 @@ from typing import Any
 
 __all__ = [
     "SCHEMA_VERSION", "WireError", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES",
-    "QP_STATUSES", "KINDS", "SPECS", "JSON_SCHEMAS", "validate", "DecodeCounter",
+    "QP_STATUSES", "KINDS", "FAULT_EVENTS", "SPECS", "JSON_SCHEMAS", "validate", "DecodeCounter",
     "Num", "Int", "Bool", "Str", "Vec", "NumList", "Ids", "Obj", "ObjList", "Kind",
 ]
 
@@ -346,6 +346,9 @@ ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
     "lost": Int(desc="outgoing states dropped so far by an injected loss"),
     "stuck_s": Num(0.0, 1e9, "how long the robot has been stuck (0: it is not)"),
     "detours": Int(desc="detours this robot started since it began"),
+    "clock_offset_ms": Num(-1e9, 1e9, "the robot process's clock: the swarm's time minus "
+                                      "its own wall clock (docs/security.md, \"One clock\")"),
+    "clock_rtt_ms": Num(0.0, 1e9, "round trip of the hub-time query that offset rests on"),
 })
 
 ABSTRACT = Kind("abstract", "a group's abstract state, computed by the observer", {
@@ -440,8 +443,23 @@ BID_REPLY = Kind("bid_reply", "a robot's answer to an auction round", {
     "bid": Num(desc="the price bid"),
 })
 
+HUB_TIME = Kind("hub_time", "a hub's clock, the reply to a hub-time query (docs/security.md)", {
+    "t_ns": Int(0, 2**63 - 1, "the swarm's time at the hub when it answered, ns"),
+    "synced": Bool(desc="the hub's clock is the swarm's: a root hub, or synced to one"),
+    "hub": Str(desc="the hub's Zenoh id"),
+}, {
+    "rtt_ms": Num(-1.0, 1e9, "round trip of the hub's own estimate against the hub it "
+                            "takes its clock from (-1: a root hub)"),
+})
+
+#: The kinds of event each event key carries: ``{prefix}/event/{kind}`` carries events of
+#: that kind, and ``{prefix}/event/fault`` the faults.  A receiver drops any other pairing,
+#: so that the right to publish on a key (docs/security.md) is the right to one kind.
+FAULT_EVENTS = ("drop", "freeze", "kill-observer", "restart-observer", "kill-hub",
+                "restart-hub", "net-fault")
+
 _KINDS: tuple[Kind, ...] = (ROBOT_STATE, ABSTRACT, GOAL, MEMBERS, EVENT, CONTROL, BODIES,
-                            BODIES_REQUEST, BID_REQUEST, BID_REPLY)
+                            BODIES_REQUEST, BID_REQUEST, BID_REPLY, HUB_TIME)
 #: The kinds published (each has keys, :mod:`swarm.wire.keys`), and the query kinds.
 KINDS = ("robot_state", "abstract", "goal", "members", "event", "control", "bodies")
 
