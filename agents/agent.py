@@ -12,8 +12,9 @@ import numpy as np
 
 from swarm.mission.faults import NetFault
 from swarm.net.faults import LinkFaults
-from swarm.net.host import WallClock, run_node
-from swarm.net.zenoh_bus import Bus, stop_on_signals
+from swarm.net.host import WallClock, open_clocked, run_node
+from swarm.net.security import Identity
+from swarm.net.zenoh_bus import stop_on_signals
 from swarm.nodes.robot import RobotConfig, RobotNode
 
 __all__ = ["run_agent"]
@@ -21,7 +22,9 @@ __all__ = ["run_agent"]
 
 def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
               io_nice: int = 5, stop: threading.Event | None = None,
-              duration_s: float | None = None, clock: WallClock | None = None) -> dict:
+              duration_s: float | None = None, clock: WallClock | None = None,
+              identity: Identity | None = None, overrides: dict | None = None,
+              skew_ms: float = 0.0) -> dict:
     """Run one robot until ``stop`` is set (SIGINT/SIGTERM set it too) or ``duration_s``.
 
     Args:
@@ -29,17 +32,30 @@ def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
         connect: the hub's endpoints.
         net: injected latency, jitter and loss of its outgoing states.
         io_nice: Zenoh's threads run this many nice levels below the control loop.
+        clock: a clock of the caller's (tests); by default the swarm's clock, estimated
+            against the hub (docs/security.md, "One clock").
+        identity: the robot's certificate (a secure swarm).
+        overrides: a user's Zenoh settings.
+        skew_ms: an injected error of this process's wall clock (``--clock-skew``).
 
     Returns:
         counters: ``ticks``, ``missed``, ``invalid``, ``lost`` and the final ``pose``.
+
+    Raises:
+        HubRefused: the hub cannot be reached or refuses this robot (one line).
     """
     stop = stop_on_signals(stop)
     net = net or NetFault()
-    clock = clock or WallClock()
-    node = RobotNode(cfg, start_ns=clock())
     faults = LinkFaults(net.latency_ms / 1e3, net.jitter_ms / 1e3, net.loss,
                         np.random.default_rng([cfg.seed, cfg.rid, 7]))
-    with Bus(cfg.prefix, connect=connect) as bus:
+    bus, synced, sync = open_clocked(cfg.prefix, connect, identity, overrides,
+                                     skew_ns=round(skew_ms * 1e6))
+    clock = clock or synced
+    try:
+        node = RobotNode(cfg, start_ns=clock())
         stats = run_node(node, bus, clock, stop, faults, io_nice, duration_s)
+    finally:
+        sync.stop()
+        bus.close()
     return {"ticks": node.seq, "missed": node.missed, "invalid": stats["invalid"],
             "lost": stats["lost"], "pose": list(node.pose)}

@@ -10,12 +10,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from swarm.launch import commands, logs_cli
+from swarm.launch import commands, keys_cli, logs_cli
 from swarm.launch.common import EXIT_USAGE, Parser, UsageError, scenario_options
 
 from swarm import __version__
 from swarm.mission.faults import FaultError
 from swarm.mission.scenario import ScenarioError
+from swarm.net.errors import HubRefused, ZenohConfigError
+from swarm.net.security import SecurityError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_subcommands(sub, common)
     logs_cli.add_log_subcommands(sub, common)
+    keys_cli.add_keys_subcommands(sub)
     return parser
 
 
@@ -39,8 +42,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return EXIT_USAGE
         return int(args.func(args))
-    except (UsageError, ScenarioError, FaultError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (UsageError, ScenarioError, FaultError, SecurityError, HubRefused,
+            ZenohConfigError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -21,7 +21,9 @@ from swarm.launch.common import (
     connect_endpoints,
     fault_options,
     fault_plan,
+    identity_of,
     int_at_least,
+    key_dir,
     net_fault_options,
     net_options,
     positive_float,
@@ -29,7 +31,9 @@ from swarm.launch.common import (
     run_ok,
     scenario_passthrough,
     scope_option,
+    secure_options,
     write_json,
+    zenoh_overrides,
 )
 
 from swarm.mission.faults import parse_fault_args
@@ -67,13 +71,38 @@ def cmd_sim(args: argparse.Namespace) -> int:
 # --- roles -----------------------------------------------------------------------------
 
 def cmd_hub(args: argparse.Namespace) -> int:
-    from swarm.net.zenoh_bus import run_hub, stop_on_signals
+    from swarm.net.security import acl_config
+    from swarm.net.zenoh_bus import parse_endpoint, run_hub, stop_on_signals
 
-    stop = stop_on_signals()
     if not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535 (got {args.port})")
-    print(f"hub listening on tcp/{args.host}:{args.port}", file=sys.stderr, flush=True)
-    run_hub(args.port, args.host, stop, connect=args.connect)
+    check_prefix(args.prefix)
+    kd = key_dir(args)
+    identity = acl = None
+    proto = "tcp"
+    if kd is not None:
+        identity = kd.identity("hub", args.hub_id)
+        acl = acl_config(args.prefix, kd.robots, kd.hubs)
+        proto = "tls"
+    for e in args.connect or []:
+        try:
+            other, _, _ = parse_endpoint(e)
+        except ValueError:
+            other = ""
+        if other != proto:
+            raise UsageError(f"--connect of a {'secure' if kd else 'plain'} hub must look like "
+                             f"{proto}/HOST:PORT (got {e!r})")
+    overrides = zenoh_overrides(args)
+    stop = stop_on_signals()
+
+    def ready(zid: str) -> None:
+        what = f" as hub-{args.hub_id} (mutual TLS, access control for prefix " \
+               f"{args.prefix})" if kd else ""
+        print(f"hub {zid} listening on {proto}/{args.host}:{args.port}{what}",
+              file=sys.stderr, flush=True)
+
+    run_hub(args.port, args.host, stop, connect=args.connect, identity=identity, acl=acl,
+            overrides=overrides, on_ready=ready)
     return EXIT_OK
 
 
@@ -92,7 +121,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
     net = parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss).default_net
     cfg = robot_config(sc, args.id, scope=args.scope, cell_m=args.cell, prefix=args.prefix)
     cfg = dataclasses.replace(cfg, latency_probe=args.latency_probe)
-    run_agent(cfg, connect, net, io_nice=args.io_nice)
+    run_agent(cfg, connect, net, io_nice=args.io_nice,
+              identity=identity_of(args, "agent", args.id), overrides=zenoh_overrides(args),
+              skew_ms=args.clock_skew)
     return EXIT_OK
 
 
@@ -101,7 +132,8 @@ def cmd_observer(args: argparse.Namespace) -> int:
 
     sc = resolve_scenario(args)
     run_observer(args.prefix, connect_endpoints(args), rate_hz=args.rate_hz or sc.observer_rate_hz,
-                 noise_m=sc.observer_noise_m, seed=sc.seed)
+                 noise_m=sc.observer_noise_m, seed=sc.seed,
+                 identity=identity_of(args, "observer"), overrides=zenoh_overrides(args))
     return EXIT_OK
 
 
@@ -109,7 +141,8 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     from swarm.observer.supervisor import run_supervisor
 
     sc = resolve_scenario(args)
-    run_supervisor(sc, args.prefix, connect_endpoints(args), start_timeout_s=args.start_timeout)
+    run_supervisor(sc, args.prefix, connect_endpoints(args), start_timeout_s=args.start_timeout,
+                   identity=identity_of(args, "supervisor"), overrides=zenoh_overrides(args))
     return EXIT_OK
 
 
@@ -125,11 +158,20 @@ def cmd_launch(args: argparse.Namespace) -> int:
     plan = fault_plan(args, sc)
     from swarm.launch.recording import launch_record_path
 
+    kd = key_dir(args)
+    if kd is not None:  # every identity of the launch must be there, before anything starts
+        for role, ident in [("hub", 0), ("launcher", 0), ("observer", 0), ("supervisor", 0),
+                            *([("recorder", 0)] if not args.no_record else []),
+                            *(("agent", i) for i in range(sc.robots))]:
+            kd.identity(role, ident)
+    zenoh_overrides(args)  # checked here: one line, before any process starts
     record = launch_record_path(args.record, args.no_record, sc.name)
     opts = LaunchOptions(scenario=sc, scenario_args=scenario_passthrough(args), port=args.port,
                          prefix=args.prefix, headless=args.headless, faults=plan,
                          log_dir=None if args.logs is None else Path(args.logs), record=record,
-                         extra_agent_args=["--scope", scope], probe_every=args.probe_every)
+                         extra_agent_args=["--scope", scope], probe_every=args.probe_every,
+                         secure=None if kd is None else str(kd.path),
+                         zenoh_config=args.zenoh_config)
     summary = run_launch(opts)
     summary["scope"] = scope
     write_json(args.json, summary)
@@ -215,6 +257,7 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
                         "(default: runs/<scenario>-<YYYYmmdd-HHMMSS>.mcap)")
     p.add_argument("--no-record", action="store_true", help="do not record")
     scope_option(p)
+    secure_options(p)
     p.add_argument("--probe-every", type=int_at_least(1), default=5, metavar="K",
                    help="robots 0, K, 2K, ... time the arrival of each abstract state, for "
                         "net_latency_ms.observer_to_robot (default 5; 1: every robot). A "
@@ -238,7 +281,14 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1; 0.0.0.0 for other machines)")
     p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
-                   help="another hub to connect to (repeatable)")
+                   help="another hub to link to (tls/HOST:PORT with --secure; repeatable). "
+                        "This hub then takes its clock from it (docs/security.md)")
+    p.add_argument("--prefix", default="swarm",
+                   help="the prefix whose keys the access control covers (--secure; "
+                        "default: swarm)")
+    p.add_argument("--hub-id", type=int_at_least(0), default=0, metavar="K",
+                   help="with --secure: this hub's identity, hub-K (default 0)")
+    secure_options(p)
     p.set_defaults(func=cmd_hub)
 
     p = sub.add_parser("agent", parents=[common], help="run one robot process")
@@ -255,6 +305,9 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--io-nice", type=int_at_least(0), default=5, metavar="N",
                    help="run Zenoh's threads N nice levels below the control loop (Linux; "
                         "default 5, 0: same level)")
+    p.add_argument("--clock-skew", type=float, default=0.0, metavar="MS",
+                   help="fault injection: this robot's wall clock is MS ms off (the swarm's "
+                        "clock must undo it; default 0)")
     net_options(p)
     net_fault_options(p)
     p.set_defaults(func=cmd_agent)

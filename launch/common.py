@@ -98,8 +98,46 @@ def run_ok(summary: dict) -> bool:
 
 def net_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="tcp/HOST:PORT",
-                   help=f"hub endpoint (default tcp/127.0.0.1:{DEFAULT_PORT}; repeatable)")
+                   help=f"hub endpoint: tcp/HOST:PORT, udp/..., or tls/HOST:PORT with "
+                        f"--secure (default tcp/127.0.0.1:{DEFAULT_PORT}, with --secure "
+                        f"tls/127.0.0.1:{DEFAULT_PORT}; repeatable)")
     p.add_argument("--prefix", default="swarm", help="key-expression prefix (default: swarm)")
+    secure_options(p)
+
+
+def secure_options(p: argparse.ArgumentParser) -> None:
+    """``--secure DIR`` and ``--zenoh-config FILE`` (docs/security.md)."""
+    p.add_argument("--secure", metavar="DIR",
+                   help="connect with this process's identity from DIR ('swarm keys init "
+                        "DIR'): TLS, a certificate of the swarm's CA, the hub's access "
+                        "control (docs/security.md)")
+    p.add_argument("--zenoh-config", metavar="FILE.json5",
+                   help="Zenoh settings merged into this process's configuration (they win "
+                        "over the project's, except mode and endpoints)")
+
+
+def key_dir(args: argparse.Namespace):
+    """The :class:`swarm.net.security.KeyDir` of ``--secure`` (None without it)."""
+    from swarm.net.security import KeyDir
+
+    return None if not getattr(args, "secure", None) else KeyDir.load(args.secure)
+
+
+def identity_of(args: argparse.Namespace, role: str, ident: int | str = 0):
+    """This process's :class:`swarm.net.security.Identity` (None without ``--secure``);
+    SecurityError, one line, if the key directory lacks it."""
+    kd = key_dir(args)
+    return None if kd is None else kd.identity(role, ident)
+
+
+def zenoh_overrides(args: argparse.Namespace) -> dict | None:
+    """The settings of ``--zenoh-config`` (checked against Zenoh: ZenohConfigError)."""
+    path = getattr(args, "zenoh_config", None)
+    if not path:
+        return None
+    from swarm.net.zenoh_bus import load_zenoh_config
+
+    return load_zenoh_config(path)
 
 
 def net_fault_options(p) -> None:
@@ -126,6 +164,10 @@ def fault_options(p: argparse.ArgumentParser, hub: bool = True) -> None:
     f.add_argument("--kill-hub", action="append", metavar="T[:DOWN]",
                    help="kill the hub at T, restart it DOWN s later" if hub
                    else argparse.SUPPRESS)
+    f.add_argument("--clock-skew", action="append", metavar="ID:MS|random:K:MS",
+                   help="robot ID's wall clock is MS ms off (negative: behind), or K robots "
+                        "drawn from the seed, +MS and -MS in turn; the swarm's clock must "
+                        "undo it (repeatable)" if hub else argparse.SUPPRESS)
 
 
 def fault_plan(args: argparse.Namespace, sc: Scenario):
@@ -135,7 +177,8 @@ def fault_plan(args: argparse.Namespace, sc: Scenario):
 
     return parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
                             faults=args.fault, drops=args.drop, freezes=args.freeze,
-                            kill_observer=args.kill_observer, kill_hub=args.kill_hub)
+                            kill_observer=args.kill_observer, kill_hub=args.kill_hub,
+                            clock_skew=getattr(args, "clock_skew", None))
 
 
 def scope_option(p: argparse.ArgumentParser) -> None:
@@ -145,11 +188,29 @@ def scope_option(p: argparse.ArgumentParser) -> None:
                         "neighbours, not with N), or every robot's state (all)")
 
 
+#: The endpoint kinds ``--connect`` takes.
+PROTOCOLS = ("tcp", "udp", "tls")
+
+
 def connect_endpoints(args: argparse.Namespace) -> list[str]:
-    eps = args.connect or [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    """The ``--connect`` endpoints: tcp/, udp/ or (with ``--secure``) tls/ HOST:PORT."""
+    from swarm.net.zenoh_bus import parse_endpoint
+
+    secure = bool(getattr(args, "secure", None))
+    eps = args.connect or [f"{'tls' if secure else 'tcp'}/127.0.0.1:{DEFAULT_PORT}"]
     for e in eps:
-        if not (e.startswith("tcp/") or e.startswith("udp/")) or ":" not in e:
-            raise UsageError(f"--connect must look like tcp/HOST:PORT (got {e!r})")
+        try:
+            proto, _, _ = parse_endpoint(e)
+        except ValueError:
+            proto = ""
+        if proto not in PROTOCOLS:
+            raise UsageError(f"--connect must look like tcp/HOST:PORT, udp/HOST:PORT or "
+                             f"tls/HOST:PORT (got {e!r})")
+        if secure and proto != "tls":
+            raise UsageError(f"--secure connects with TLS: give tls/HOST:PORT (got {e!r})")
+        if proto == "tls" and not secure:
+            raise UsageError(f"{e}: a tls/ endpoint needs --secure DIR (the swarm's CA and "
+                             f"this process's certificate)")
     check_prefix(args.prefix)
     return eps
 

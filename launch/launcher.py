@@ -8,6 +8,7 @@ SIGKILL after a grace period.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -26,8 +27,17 @@ from swarm.core.tick import obstacle_edges
 from swarm.log.summary import SummaryBuilder
 from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
+from swarm.net.clock import WallClock
+from swarm.net.host import open_clocked
 from swarm.net.sched import lower_priority
-from swarm.net.zenoh_bus import Bus, free_port, install_stop_handlers, wait_for_port
+from swarm.net.security import KeyDir
+from swarm.net.zenoh_bus import (
+    Bus,
+    free_port,
+    install_stop_handlers,
+    load_zenoh_config,
+    wait_for_port,
+)
 from swarm.wire import event_msg, keys, kind_of_key
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]
@@ -48,6 +58,8 @@ class LaunchOptions:
     sampler: Callable[[Launcher, float], None] | None = None  # called ~4 Hz while running
     record: str | None = None  # MCAP file the recorder writes (None: no recorder)
     probe_every: int = 5  # robots 0, K, 2K, ... are latency probes (swarm agent --latency-probe)
+    secure: str | None = None  # key directory (swarm keys init): TLS, identities, ACL
+    zenoh_config: str | None = None  # a user's Zenoh settings, for every process
 
 
 @dataclass
@@ -67,7 +79,9 @@ class Launcher:
     def __init__(self, opts: LaunchOptions) -> None:
         self.opts = opts
         self.port = opts.port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.keys = None if opts.secure is None else KeyDir.load(opts.secure)
+        self.endpoint = f"{'tls' if self.keys else 'tcp'}/127.0.0.1:{self.port}"
+        self.security: dict = {"mode": "plain"}  # what the probe found (a secure launch)
         self.children: list[Child] = []
         self._stopping = False
         self.monitor: _Monitor | None = None  # what run_launch learns from the bus
@@ -90,12 +104,24 @@ class Launcher:
         self.children.append(child)
         return child
 
+    def security_args(self) -> list[str]:
+        """``--secure`` and ``--zenoh-config`` for a child."""
+        out = [] if self.opts.secure is None else ["--secure", str(self.opts.secure)]
+        return out + ([] if not self.opts.zenoh_config else
+                      ["--zenoh-config", str(self.opts.zenoh_config)])
+
     def start_all(self) -> None:
         o = self.opts
-        common = ["--connect", self.endpoint, "--prefix", o.prefix]
-        self.spawn("hub", "0", ["hub", "--port", str(self.port)])
+        common = ["--connect", self.endpoint, "--prefix", o.prefix, *self.security_args()]
+        self.spawn("hub", "0", ["hub", "--port", str(self.port), "--prefix", o.prefix,
+                                *self.security_args()])
         if not wait_for_port("127.0.0.1", self.port, 15.0):
             raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
+        if self.keys is not None:  # before any other process: nobody else hears the probe
+            from swarm.launch.probe import probe_rights
+
+            self.security = probe_rights(self.endpoint, o.prefix,
+                                         self.keys.identity("launcher"))
         if o.record:
             from swarm.launch.recording import recorder_args, wait_for_recorder
 
@@ -106,8 +132,10 @@ class Launcher:
                                        "--start-timeout", str(o.start_timeout_s)])
         for i in range(o.scenario.robots):
             probe = ["--latency-probe"] if i % max(1, o.probe_every) == 0 else []
+            skew = o.faults.skew_for(i)
             self.spawn("agent", str(i), ["agent", *o.scenario_args, "--id", str(i), *common,
                                          *o.faults.net_for(i).agent_args(), *probe,
+                                         *(["--clock-skew", str(skew)] if skew else []),
                                          *o.extra_agent_args])
 
     def find(self, role: str, ident: str) -> Child | None:
@@ -197,6 +225,7 @@ class _Monitor:
 
     def __init__(self, sc: Scenario) -> None:
         self.sc = sc
+        self.clock: WallClock = WallClock()  # the launcher's, on the swarm's time
         self.lock = threading.Lock()
         self.builder: SummaryBuilder | None = None
         self.pending: list[tuple[str, dict]] = []
@@ -260,7 +289,7 @@ def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
     rt = Table(title="robots", title_justify="left")
     for col in ("id", "rate Hz", "mode", "qp", "nbrs", "abs age ms"):
         rt.add_column(col, justify="right")
-    now = time.time_ns()
+    now = mon.clock()
     for rid, m in sorted(robots.items())[:40]:
         rate = 1.0 / m["dt_s"] if m["dt_s"] > 0 else 0.0
         stale = (now - m["t_ns"]) * 1e-9 > 1.0
@@ -276,7 +305,7 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -
     """Carry out one timed fault and publish it as an event (recorded like any message)."""
     details = {"robot": f.target} if f.target >= 0 else {}
     # publish before acting: after a hub kill nothing would get through
-    bus.put(keys.event(prefix, "fault"), event_msg(time.time_ns(), f.action, f.describe(),
+    bus.put(keys.event(prefix, "fault"), event_msg(bus.clock(), f.action, f.describe(),
                                                    **details))
     if f.action == "drop":
         launcher.signal_child("agent", str(f.target), signal.SIGKILL)
@@ -317,6 +346,22 @@ def _monitor(inbox, mon: _Monitor, halt: threading.Event,
             return
 
 
+def _clock_report(robots: dict[int, dict], faults: FaultPlan) -> dict:
+    """The summary's ``clock``: the offsets the robots last reported (their swarm clock
+    minus their own wall clock), the round trips those rest on, and ``error_ms``, the
+    largest |offset + injected skew|: on one machine every process shares the kernel's
+    clock, so the true offset of a robot is minus its skew."""
+    offs = {rid: m["clock_offset_ms"] for rid, m in robots.items() if "clock_offset_ms" in m}
+    if not offs:
+        return {}
+    errs = [abs(v + faults.skew_for(rid)) for rid, v in offs.items()]
+    rtts = sorted(m["clock_rtt_ms"] for m in robots.values() if "clock_rtt_ms" in m)
+    return {"robots": len(offs), "offset_ms_min": round(min(offs.values()), 3),
+            "offset_ms_max": round(max(offs.values()), 3),
+            "rtt_ms_median": round(rtts[len(rtts) // 2], 3) if rtts else None,
+            "error_ms_max": round(max(errs), 3)}
+
+
 def run_launch(opts: LaunchOptions, console=None) -> dict:
     """Run one launch to the end; returns the summary dict."""
     from rich.console import Console
@@ -330,9 +375,14 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     mon = launcher.monitor = _Monitor(sc)  # (a sampler reads it: the robots' latest states)
     reason = "duration"
     wall0 = time.monotonic()
+    clock_report: dict = {}
     try:
         launcher.start_all()
-        with Bus(opts.prefix, connect=[launcher.endpoint]) as bus:
+        identity = None if launcher.keys is None else launcher.keys.identity("launcher")
+        overrides = None if not opts.zenoh_config else load_zenoh_config(opts.zenoh_config)
+        bus, clock, sync = open_clocked(opts.prefix, [launcher.endpoint], identity, overrides)
+        mon.clock = clock
+        with contextlib.closing(bus):
             # the monitor drains its queue a few times a second: no wake-up per message
             inbox = bus.subscribe_drained(keys.everything(opts.prefix), None, capacity=1 << 17)
             # the start of the run, seen at once: the monitor, at its lower priority, can
@@ -381,7 +431,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 t_run_at.append(t_run)
                 for text in opts.faults.net_descriptions():  # recorded with the run
                     bus.put(keys.event(opts.prefix, "fault"),
-                            event_msg(time.time_ns(), "net-fault", text))
+                            event_msg(clock(), "net-fault", text))
                 last_line = 0.0
                 schedule = list(opts.faults.timed)
                 while not failed:
@@ -417,7 +467,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 # the end of the run, recorded like any message: an analysis of the log
                 # stops here, before the processes are ended one by one
                 bus.put(keys.event(opts.prefix, "stop"),
-                        event_msg(time.time_ns(), "stop", f"launcher stopping: {reason}"))
+                        event_msg(clock(), "stop", f"launcher stopping: {reason}"))
                 halt.set()
                 monitor.join(5.0)
                 if live is not None:
@@ -438,12 +488,17 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 if mon.monitor_errors:
                     summary["monitor_errors"] = {"count": mon.monitor_errors,
                                                  "last": mon.monitor_last_error}
+                clock_report = _clock_report(mon.robots, opts.faults)
+            sync.stop()
     finally:
         launcher.stop_all()
         restore_signals()
     summary["agents_started"] = len(set(launcher.agent_pids()))
     summary.update(exit_report(launcher.children))
     summary["stopped_because"] = reason
+    summary["security"] = launcher.security
+    if clock_report:
+        summary["clock"] = clock_report
     if opts.record:
         summary["record"] = opts.record
     summary["wall_time_s"] = round(time.monotonic() - wall0, 3)

@@ -66,11 +66,14 @@ def default_recovered_path(path: str) -> str:
 
 @_one_line_errors
 def cmd_record(args: argparse.Namespace) -> int:
+    from swarm.launch.common import identity_of, zenoh_overrides
     from swarm.observer.recorder import run_recorder
 
     from swarm.log.mcaplog import run_metadata
 
     connect = connect_endpoints(args)
+    identity = identity_of(args, "recorder")
+    overrides = zenoh_overrides(args)
     md = run_metadata(None, sys.argv, "record", prefix=args.prefix)
     if args.metadata:
         try:
@@ -86,7 +89,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(f"recording {args.prefix}/** from {', '.join(connect)} to {args.file}",
               file=sys.stderr, flush=True)
     try:
-        stats = run_recorder(args.prefix, connect, args.file, metadata=md)
+        stats = run_recorder(args.prefix, connect, args.file, metadata=md, identity=identity,
+                             overrides=overrides)
     except ConnectionError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import threading
 
-from swarm.net.host import WallClock, run_node
-from swarm.net.zenoh_bus import Bus, stop_on_signals
+from swarm.net.host import open_clocked, run_node
+from swarm.net.security import Identity
+from swarm.net.zenoh_bus import stop_on_signals
 from swarm.nodes.observer import ObserverNode
 
 __all__ = ["run_observer"]
@@ -14,12 +15,17 @@ __all__ = ["run_observer"]
 
 def run_observer(prefix: str, connect: list[str], rate_hz: float = 20.0, noise_m: float = 0.0,
                  seed: int = 0, stale_s: float = 1.0, stop: threading.Event | None = None,
-                 duration_s: float | None = None) -> dict:
-    """Run until ``stop`` is set (or SIGINT/SIGTERM) or ``duration_s``; returns counters."""
+                 duration_s: float | None = None, identity: Identity | None = None,
+                 overrides: dict | None = None) -> dict:
+    """Run until ``stop`` is set (or SIGINT/SIGTERM) or ``duration_s``; returns counters.
+    HubRefused (one line) if the hub cannot be reached or refuses the observer."""
     stop = stop_on_signals(stop)
-    clock = WallClock()
-    node = ObserverNode(prefix, rate_hz, noise_m, seed, stale_s, start_ns=clock())
-    with Bus(prefix, connect=connect) as bus:
+    bus, clock, sync = open_clocked(prefix, connect, identity, overrides)
+    try:
+        node = ObserverNode(prefix, rate_hz, noise_m, seed, stale_s, start_ns=clock())
         stats = run_node(node, bus, clock, stop, duration_s=duration_s)
+    finally:
+        sync.stop()
+        bus.close()
     return {"published": node.published, "bodies_published": node.bodies_seq,
             "invalid": stats["invalid"]}

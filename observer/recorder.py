@@ -19,7 +19,9 @@ from collections import deque
 import msgpack
 
 from swarm.log.mcaplog import McapRecorder
-from swarm.net.zenoh_bus import Bus, install_stop_handlers
+from swarm.net.clock import ClockSync, WallClock
+from swarm.net.security import Identity
+from swarm.net.zenoh_bus import Bus, HubRefused, install_stop_handlers
 from swarm.wire import keys
 
 __all__ = ["run_recorder", "publish_time_of", "open_bus"]
@@ -67,11 +69,14 @@ def run_recorder(
     metadata: dict[str, str] | None = None,
     stop: threading.Event | None = None,
     flush_s: float = FLUSH_S,
+    identity: Identity | None = None,
+    overrides: dict | None = None,
 ) -> dict:
     """Record ``{prefix}/**`` into ``path`` until ``stop`` is set (or SIGINT/SIGTERM).
 
     The file appears once the subscriber is declared (the launcher waits for it),
-    then the liveliness token ``{prefix}/alive/recorder/0`` is declared.
+    then the liveliness token ``{prefix}/alive/recorder/0`` is declared.  Log times are
+    on the swarm's clock (:mod:`swarm.net.clock`), like every sender's ``t_ns``.
 
     Returns:
         counters: messages written, per-kind counts are in the file; ``no_t_ns``
@@ -106,7 +111,12 @@ def run_recorder(
                 time.sleep(_YIELD_S)
 
     try:
-        bus = open_bus(prefix, connect)
+        bus = open_bus(prefix, connect, identity, overrides)
+        clock = WallClock()
+        sync = ClockSync(clock, bus.hub_time_sample)
+        sync.wait_synced(5.0)
+        sync.start()
+        bus.clock = clock
         try:
             bus.subscribe_raw(keys.everything(prefix), on_sample)
             rec = McapRecorder(path, metadata=metadata)
@@ -124,17 +134,22 @@ def run_recorder(
             finally:
                 rec.close()
         finally:
+            sync.stop()
             bus.close()
     finally:
         restore_signals()
     return stats
 
 
-def open_bus(prefix: str, connect: list[str]) -> Bus:
-    """An open client Bus, or ConnectionError (one line) if no hub answers in time."""
-    bus = Bus(prefix, connect=connect)
+def open_bus(prefix: str, connect: list[str], identity: Identity | None = None,
+             overrides: dict | None = None) -> Bus:
+    """An open client Bus, or ConnectionError (one line) if no hub answers in time or the
+    hub refuses this process (:class:`swarm.net.zenoh_bus.HubRefused`)."""
+    bus = Bus(prefix, connect=connect, identity=identity, overrides=overrides)
     try:
         bus.open()
+    except HubRefused:
+        raise
     except Exception as exc:  # zenoh's error type: this module does not import zenoh
         text = " ".join(str(exc).split()).split(" at /")[0][:160]
         raise ConnectionError(f"cannot connect to {', '.join(connect)}: {text}") from None

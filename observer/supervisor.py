@@ -6,8 +6,9 @@ from __future__ import annotations
 import threading
 
 from swarm.mission.scenario import Scenario
-from swarm.net.host import WallClock, run_node
-from swarm.net.zenoh_bus import Bus, stop_on_signals
+from swarm.net.host import open_clocked, run_node
+from swarm.net.security import Identity
+from swarm.net.zenoh_bus import stop_on_signals
 from swarm.nodes.from_scenario import supervisor_node
 
 __all__ = ["run_supervisor"]
@@ -16,12 +17,17 @@ __all__ = ["run_supervisor"]
 def run_supervisor(sc: Scenario, prefix: str, connect: list[str],
                    expected_robots: int | None = None, start_timeout_s: float = 30.0,
                    stop: threading.Event | None = None,
-                   duration_s: float | None = None) -> dict:
-    """Run until ``stop`` is set (or SIGINT/SIGTERM) or ``duration_s``; returns counters."""
+                   duration_s: float | None = None, identity: Identity | None = None,
+                   overrides: dict | None = None) -> dict:
+    """Run until ``stop`` is set (or SIGINT/SIGTERM) or ``duration_s``; returns counters.
+    HubRefused (one line) if the hub cannot be reached or refuses the supervisor."""
     stop = stop_on_signals(stop)
-    clock = WallClock()
-    node = supervisor_node(sc, prefix, clock(), expected_robots, start_timeout_s)
-    with Bus(prefix, connect=connect) as bus:
+    bus, clock, sync = open_clocked(prefix, connect, identity, overrides)
+    try:
+        node = supervisor_node(sc, prefix, clock(), expected_robots, start_timeout_s)
         stats = run_node(node, bus, clock, stop, duration_s=duration_s)
+    finally:
+        sync.stop()
+        bus.close()
     return {"goals_published": node.seq, "splits": node.mission.splits,
             "merges": node.mission.merges, "invalid": stats["invalid"]}

@@ -3,7 +3,9 @@
 Network faults (latency, jitter, loss) are applied by each agent to the state
 messages it publishes; process faults (drop, freeze, kill the observer or the
 hub) are carried out by the launcher at their time.  Every fault is published
-as an event (``{prefix}/event/fault``) and so recorded.
+as an event (``{prefix}/event/fault``) and so recorded.  A clock skew
+(``--clock-skew``) makes chosen robots' wall clocks wrong from their start: the
+swarm's clock must undo it (docs/security.md, "One clock").
 """
 
 from __future__ import annotations
@@ -60,6 +62,11 @@ class FaultPlan:
     default_net: NetFault = field(default_factory=NetFault)
     per_robot: dict[int, NetFault] = field(default_factory=dict)
     timed: list[TimedFault] = field(default_factory=list)
+    clock_skew: dict[int, float] = field(default_factory=dict)  # robot id -> ms
+
+    def skew_for(self, rid: int) -> float:
+        """The injected error of robot ``rid``'s wall clock, ms (0: none)."""
+        return self.clock_skew.get(rid, 0.0)
 
     def net_for(self, rid: int) -> NetFault:
         return self.per_robot.get(rid, self.default_net)
@@ -71,6 +78,8 @@ class FaultPlan:
             out.append(f"all robots: {self.default_net.describe()}")
         for rid, nf in sorted(self.per_robot.items()):
             out.append(f"robot {rid}: {nf.describe()}")
+        for rid, ms in sorted(self.clock_skew.items()):
+            out.append(f"robot {rid}: clock skew {ms:+g} ms")
         return out
 
     def describe(self) -> list[str]:
@@ -113,8 +122,13 @@ def parse_fault_args(
     freezes: list[str] | None = None,
     kill_observer: list[str] | None = None,
     kill_hub: list[str] | None = None,
+    clock_skew: list[str] | None = None,
 ) -> FaultPlan:
-    """Turn the launch options into a FaultPlan (raises FaultError, one line)."""
+    """Turn the launch options into a FaultPlan (raises FaultError, one line).
+
+    ``clock_skew``: ``ID:MS`` (robot ID's wall clock is MS ms off, negative: behind) or
+    ``random:K:MS`` (K robots drawn from the seed, their skews alternating +MS and -MS in
+    the order drawn, so that both signs are there)."""
     plan = FaultPlan()
     lat, jit = _latency(latency, "--latency") if latency else (0.0, 0.0)
     los = _num(loss, "--loss", 0, 1) if loss else 0.0
@@ -163,6 +177,22 @@ def parse_fault_args(
             if down:
                 plan.timed.append(TimedFault(ts + _num(down, f"--kill-{name} DOWN", 0),
                                              f"restart-{name}"))
+    skew_rng = np.random.default_rng([seed, 11])
+    for spec in clock_skew or []:
+        m = re.fullmatch(r"random:(\d+):(.+)|(\d+):(.+)", spec)
+        if not m:
+            raise FaultError(f"--clock-skew must be ID:MS or random:K:MS (got {spec!r})")
+        if m.group(1) is not None:
+            k = int(m.group(1))
+            ms = _num(m.group(2), "--clock-skew MS", 0, 60000)
+            pool = [i for i in range(n) if i not in plan.clock_skew]
+            if not 1 <= k <= len(pool):
+                raise FaultError(f"--clock-skew random:K: K must be in 1..{len(pool)}, got {k}")
+            for j, rid in enumerate(skew_rng.choice(pool, size=k, replace=False).tolist()):
+                plan.clock_skew[int(rid)] = ms if j % 2 == 0 else -ms
+        else:
+            plan.clock_skew[_robot(m.group(3), n, "--clock-skew")] = _num(
+                m.group(4), "--clock-skew MS", -60000, 60000)
     alive = n - len({f.target for f in plan.timed if f.action in ("drop", "freeze")})
     if alive < 3:
         raise FaultError(f"dropping and freezing leaves {alive} robots; at least 3 must stay")

@@ -25,12 +25,15 @@ import time
 from collections import deque
 from typing import Any
 
+from swarm.net.clock import ClockSync, WallClock
 from swarm.net.faults import LinkFaults
+from swarm.net.security import Identity
 from swarm.net.zenoh_bus import Bus, Drained
 from swarm.nodes.base import NEVER, Node, Put, Query, Subscription
 from swarm.wire import brief_of, encode, encode_brief
 
-__all__ = ["WallClock", "Outbox", "run_node", "LINK_EVERY_S", "RENICE_EVERY_S"]
+__all__ = ["WallClock", "Outbox", "run_node", "open_clocked", "LINK_EVERY_S",
+           "RENICE_EVERY_S", "SYNC_DEADLINE_S"]
 
 _log = logging.getLogger("swarm.host")
 
@@ -42,21 +45,37 @@ _IDLE_WAIT_S = 1.0
 _SLEEP_MAX_S = 0.25  # a plain sleep is not cut short by a stop: at most this long
 
 
-class WallClock:
-    """The swarm's clock in a process: the wall clock when it was made, advanced by the
-    monotonic clock (so that a state's stamp and its body's integration never disagree),
-    plus an offset (a common time base, or an injected skew)."""
+#: How long a process waits at start for its hub's clock (a hub linked to another may
+#: need a moment to be synced itself).
+SYNC_DEADLINE_S = 5.0
 
-    def __init__(self, offset_ns: int = 0) -> None:
-        self._wall0 = time.time_ns()
-        self._mono0 = time.monotonic_ns()
-        self.offset_ns = offset_ns
 
-    def __call__(self) -> int:
-        return self._wall0 + (time.monotonic_ns() - self._mono0) + self.offset_ns
+def open_clocked(prefix: str, connect: list[str], identity: Identity | None = None,
+                 overrides: dict | None = None, skew_ns: int = 0,
+                 sync_deadline_s: float = SYNC_DEADLINE_S) -> tuple[Bus, WallClock, ClockSync]:
+    """Open a client bus and put a clock on the swarm's time (:mod:`swarm.net.clock`).
 
-    def seconds_until(self, t_ns: int) -> float:
-        return (t_ns - self()) * 1e-9
+    The first estimate is made here, before the caller makes its node; a thread estimates
+    again every few seconds (``sync.stop()`` ends it).  A hub that never answers leaves
+    the process on its own wall clock, with a warning.  ``skew_ns`` is an injected error
+    of this process's wall clock (``--clock-skew``): the estimate undoes it.
+
+    Raises:
+        HubRefused: one line, if the hub cannot be reached or refuses this process.
+    """
+    bus = Bus(prefix, connect=connect, identity=identity, overrides=overrides).open()
+    clock = WallClock(skew_ns=skew_ns)
+    bus.clock = clock
+    sync = ClockSync(clock, bus.hub_time_sample)
+    try:
+        if not sync.wait_synced(sync_deadline_s):
+            _log.warning("no hub answered with its clock within %.0f s: this process runs "
+                         "on its own wall clock until one does", sync_deadline_s)
+        sync.start()
+    except BaseException:
+        bus.close()
+        raise
+    return bus, clock, sync
 
 
 class Outbox:
@@ -240,6 +259,9 @@ def run_node(node: Node, bus: Bus, clock: WallClock, stop: threading.Event,
                 if now >= node.next_step_ns():
                     node.link.invalid = bus.invalid.total
                     node.link.lost = outbox.lost
+                    if clock.rtt_ns is not None:
+                        node.link.clock_offset_ns = clock.offset_ns
+                        node.link.clock_rtt_ns = clock.rtt_ns
                     outs = node.step(now, clock)
                     steps += 1
                 if node.subs_version != seen_version:

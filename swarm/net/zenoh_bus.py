@@ -1,10 +1,11 @@
 """The one module that talks to Eclipse Zenoh (docs/architecture.md, "Transports"; docs/wire.md).
 
-Session configuration (a star: one router hub on loopback, every other
-process a client of it, multicast scouting off), key expressions under a
-prefix, and the codec (:mod:`swarm.wire`).  Every received payload is decoded
-and validated here; what fails is dropped and counted in ``Bus.invalid``, so a
-malformed message never reaches a callback, let alone the math.
+Session configuration (a star: one router hub per machine, every other process a
+client of it, multicast scouting off; TLS, mutual authentication and access control for
+a secure swarm, docs/security.md; a user's own Zenoh settings merged in), key
+expressions under a prefix, the hub's clock service, and the codec (:mod:`swarm.wire`).
+Every received payload is decoded and validated here; what fails is dropped and counted
+in ``Bus.invalid``, so a malformed message never reaches a callback, let alone the math.
 
 Callbacks run on the Python thread zenoh-python hands each sample to, or with
 ``direct=True`` on Zenoh's own receive thread: either way they only decode, validate
@@ -17,21 +18,27 @@ import json
 import logging
 import os
 import socket
+import ssl
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from swarm.net import DEFAULT_PORT
+from swarm.net.clock import ClockSample, ClockSync, WallClock, best_offset
+from swarm.net.errors import HubRefused, ZenohConfigError
 from swarm.net.sched import nice_at_least, nice_of, thread_names
+from swarm.net.security import Identity
 from swarm.wire import (
     DecodeCounter,
     WireError,
     decode,
     decode_brief,
     encode,
+    hub_time_msg,
     keys,
     kind_of_key,
     unpack,
@@ -39,7 +46,10 @@ from swarm.wire import (
     validate,
 )
 
-__all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT"]
+__all__ = ["Bus", "zenoh_config", "free_port", "wait_for_port", "DEFAULT_PORT",
+           "HubRefused", "ZenohConfigError", "load_zenoh_config", "run_hub",
+           "parse_endpoint"]
+
 
 # Zenoh's runtimes start two worker threads each for receiving and for application
 # tasks.  With dozens of robot processes on a few cores, one each costs less: about 20 %
@@ -73,20 +83,93 @@ def wait_for_port(host: str, port: int, deadline_s: float) -> bool:
     return False
 
 
+_log_ready = False
+
+
+def init_zenoh_log() -> None:
+    """Let Zenoh log as the environment says (``RUST_LOG=info``, ``RUST_LOG=zenoh=debug``,
+    ...), to stderr; nothing without ``RUST_LOG``.  Once per process."""
+    global _log_ready
+    if not _log_ready:
+        _log_ready = True
+        if os.environ.get("RUST_LOG"):
+            try:
+                zenoh.try_init_log_from_env()
+            except Exception as exc:  # a logger set already: keep it
+                _log.debug("zenoh log: %s", exc)
+
+
+#: Settings of the command line that a user's Zenoh file may not change.
+_RESERVED = ("mode", "listen", "connect")
+#: How long a client's first connection attempt may take when the hub's port answers: a
+#: healthy hub opens a session in milliseconds; a refusing one never does.
+FIRST_TRY_MS = 2000
+#: How long a client waits for a hub that is not listening yet (it retries meanwhile).
+CONNECT_TIMEOUT_MS = 10000
+
+
+def _leaves(d: dict, path: str = "") -> Iterator[tuple[str, Any]]:
+    for k, v in d.items():
+        key = f"{path}/{k}" if path else str(k)
+        if isinstance(v, dict) and v:
+            yield from _leaves(v, key)
+        else:
+            yield key, v
+
+
+def load_zenoh_config(path: str | os.PathLike) -> dict:
+    """A user's Zenoh settings from a JSON5 file (``--zenoh-config``), checked against
+    Zenoh's own configuration (ZenohConfigError, one line, naming the setting)."""
+    import json5
+
+    try:
+        data = json5.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ZenohConfigError(f"--zenoh-config {path}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise ZenohConfigError(f"--zenoh-config {path}: not JSON5 ({exc})") from None
+    if not isinstance(data, dict):
+        raise ZenohConfigError(f"--zenoh-config {path}: expected an object of settings")
+    _apply_overrides(zenoh.Config(), data, str(path))
+    return data
+
+
+def _apply_overrides(conf: zenoh.Config, data: dict, where: str = "--zenoh-config") -> None:
+    for key, value in _leaves(data):
+        top = key.split("/", 1)[0]
+        if top in _RESERVED:
+            raise ZenohConfigError(f"{where}: {key} is set by the command line (--connect, "
+                                   f"--host, --port), not in a Zenoh file")
+        try:
+            conf.insert_json5(key, json.dumps(value))
+        except Exception as exc:
+            text = " ".join(str(exc).split()).split(" at /")[0]
+            raise ZenohConfigError(f"{where}: {key}: {text}") from None
+
+
 def zenoh_config(
     mode: str = "client",
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     lease_ms: int = 2000,
+    identity: Identity | None = None,
+    acl: dict | None = None,
+    overrides: dict | None = None,
+    timeout_ms: int = CONNECT_TIMEOUT_MS,
 ) -> zenoh.Config:
-    """Build a Zenoh config for the star topology of docs/architecture.md, "Zenoh, as measured".
+    """Build a Zenoh config for the topology of docs/architecture.md, "Zenoh, as measured".
 
     Args:
-        mode: "router" for the hub, "client" for every other process.
+        mode: "router" for a hub, "client" for every other process.
         listen: endpoints to listen on, e.g. ["tcp/127.0.0.1:7447"].
         connect: endpoints to connect to.
         lease_ms: the lease this process announces; a frozen process is seen as
             gone after about this long (its socket-close is seen at once).
+        identity: this process's certificate (mutual TLS, docs/security.md).
+        acl: a hub's ``access_control`` (:func:`swarm.net.security.acl_config`).
+        overrides: a user's Zenoh settings (:func:`load_zenoh_config`), applied last:
+            they win over the project's, except mode and endpoints.
+        timeout_ms: how long a client waits for its hub at open.
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -97,12 +180,97 @@ def zenoh_config(
         conf.insert_json5("listen/endpoints", "[]")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-        conf.insert_json5("connect/timeout_ms", "10000")
+        conf.insert_json5("connect/timeout_ms", str(int(timeout_ms)))
         conf.insert_json5("connect/retry", json.dumps(
             {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
+    if identity is not None:
+        conf.insert_json5("transport/link/tls", json.dumps(identity.tls_config()))
+    if acl is not None:
+        conf.insert_json5("access_control", json.dumps(acl))
+    if overrides:
+        _apply_overrides(conf, overrides)
     return conf
+
+
+def parse_endpoint(ep: str) -> tuple[str, str, int]:
+    """``tcp/HOST:PORT`` -> (proto, host, port); ValueError if it is not one.  IPv6 hosts
+    in brackets (``tls/[::1]:7447``)."""
+    proto, sep, rest = ep.partition("/")
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    host, colon, port = rest.rpartition(":")
+    if not sep or not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"not an endpoint: {ep!r}")
+    return proto, host.strip("[]"), int(port)
+
+
+def _port_open(host: str, port: int, timeout_s: float = 0.5) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def diagnose(ep: str, identity: Identity | None, timeout_s: float = 1.0) -> str | None:
+    """Why a hub's endpoint refuses this process, told by a TLS handshake of our own (Zenoh
+    says only "Timeout"); None if nothing definite is wrong (the hub may be slow, or not
+    listening yet)."""
+    try:
+        proto, host, port = parse_endpoint(ep)
+    except ValueError:
+        return None
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    if proto == "tls" and identity is not None:
+        ctx.load_verify_locations(str(identity.ca))
+        ctx.load_cert_chain(str(identity.cert), str(identity.key))
+    else:
+        ctx.check_hostname = False
+        ctx.verify_mode = ssl.CERT_NONE
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as raw:
+            with ctx.wrap_socket(raw, server_hostname=host) as tls:
+                tls.settimeout(timeout_s / 2)
+                try:
+                    tls.recv(1)  # TLS 1.3: the server's verdict on our certificate
+                except TimeoutError:
+                    pass
+                if proto != "tls":
+                    return (f"{host}:{port} is a secure hub (TLS): connect to "
+                            f"tls/{host}:{port} with --secure DIR")
+                return None
+    except ssl.SSLError as exc:
+        reason = (exc.reason or str(exc)).upper()
+        if proto != "tls":
+            if "CERTIFICATE_REQUIRED" in reason or "ALERT" in reason:
+                return (f"{host}:{port} is a secure hub (TLS): connect to "
+                        f"tls/{host}:{port} with --secure DIR")
+            return None
+        if "CERTIFICATE_REQUIRED" in reason:
+            return "the hub requires a client certificate: give --secure DIR"
+        if "UNKNOWN_CA" in reason or "BAD_CERTIFICATE" in reason or "DECRYPT" in reason:
+            return ("the hub refused this process's certificate (not signed by the CA the "
+                    "hub trusts: keys from another 'swarm keys init'?)")
+        if "EXPIRED" in reason:
+            return "a certificate has expired: make new keys with 'swarm keys init --force'"
+        if "VERIFY_FAILED" in reason:
+            why = getattr(exc, "verify_message", "") or reason.lower()
+            if "mismatch" in why or "not valid for" in why:
+                return (f"the hub's certificate is not valid for {host} (give "
+                        f"'swarm keys init --address {host}')")
+            return (f"the hub's certificate is not signed by this swarm's CA "
+                    f"({identity.ca if identity else 'none'}): {why}")
+        if "WRONG_VERSION" in reason or "RECORD" in reason or "PACKET" in reason:
+            return f"{host}:{port} does not speak TLS (a plain hub: connect to tcp/{host}:{port})"
+        return f"TLS handshake failed: {reason.lower()}"
+    except (ConnectionResetError, BrokenPipeError, EOFError) as exc:
+        if proto == "tls":
+            return f"{host}:{port} closed the TLS handshake ({exc.__class__.__name__}): not a " \
+                   f"secure hub?"
+        return None
+    except OSError:
+        return None
 
 
 class Bus:
@@ -117,6 +285,9 @@ class Bus:
         listen: endpoints to listen on (the hub).
         mode: "client" or "router".
         lease_ms: see :func:`zenoh_config`.
+        identity: this process's certificate and key (a secure swarm).
+        acl: the hub's access control (a secure hub).
+        overrides: a user's Zenoh settings (``--zenoh-config``).
     """
 
     def __init__(
@@ -126,6 +297,9 @@ class Bus:
         listen: list[str] | None = None,
         mode: str = "client",
         lease_ms: int = 2000,
+        identity: Identity | None = None,
+        acl: dict | None = None,
+        overrides: dict | None = None,
     ) -> None:
         self.prefix = prefix
         #: The swarm's clock (ns) that stamps what arrives: the wall clock by default, the
@@ -133,7 +307,12 @@ class Bus:
         self.clock: Callable[[], int] = time.time_ns
         self.invalid = DecodeCounter()
         self.received = 0
-        self._conf = zenoh_config(mode, listen, connect, lease_ms)
+        self.mode = mode
+        self.connect = list(connect or [])
+        self.identity = identity
+        self._conf_args = dict(mode=mode, listen=listen, connect=connect, lease_ms=lease_ms,
+                               identity=identity, acl=acl, overrides=overrides)
+        zenoh_config(**self._conf_args)  # a bad setting fails here, before any network
         self._session: zenoh.Session | None = None
         self._keep: list[Any] = []  # tokens and subscribers must stay referenced
         self._publishers: dict[str, Any] = {}
@@ -141,7 +320,45 @@ class Bus:
 
     # -- lifecycle ------------------------------------------------------------------
     def open(self) -> Bus:
-        self._session = zenoh.open(self._conf)
+        """Open the session (HubRefused, one line, if a client's hub refuses it or cannot
+        be reached).
+
+        A client whose hub's port answers gets :data:`FIRST_TRY_MS` for its first
+        attempt; if that fails, a TLS handshake of our own tells why (a missing or foreign
+        certificate, a hub certificate for another address, a plain hub dialled with TLS
+        or the other way round).  Only if nothing is definitely wrong (a hub not listening
+        yet, or slow) does it wait the full :data:`CONNECT_TIMEOUT_MS`.
+        """
+        init_zenoh_log()
+        if self.mode != "client" or not self.connect:
+            self._session = zenoh.open(zenoh_config(**self._conf_args))
+            return self
+        reachable = []
+        for ep in self.connect:
+            try:
+                _, host, port = parse_endpoint(ep)
+            except ValueError:
+                continue
+            if _port_open(host, port):
+                reachable.append(ep)
+        if reachable:
+            try:
+                self._session = zenoh.open(zenoh_config(**self._conf_args,
+                                                        timeout_ms=FIRST_TRY_MS))
+                return self
+            except Exception as exc:
+                _log.debug("first try: %s", exc)
+                for ep in reachable:
+                    why = diagnose(ep, self.identity)
+                    if why is not None:
+                        raise HubRefused(f"cannot connect to {ep}: {why}") from None
+        try:
+            self._session = zenoh.open(zenoh_config(**self._conf_args))
+        except Exception as exc:
+            why = next((w for w in (diagnose(ep, self.identity) for ep in self.connect)
+                        if w is not None), None)
+            text = why or " ".join(str(exc).split()).split(" at /")[0][:160]
+            raise HubRefused(f"cannot connect to {', '.join(self.connect)}: {text}") from None
         return self
 
     def close(self) -> None:
@@ -192,6 +409,70 @@ class Bus:
         if self._session is None:
             raise RuntimeError("the bus is not open")
         return self._session
+
+    def zid(self) -> str:
+        """This session's Zenoh id."""
+        return str(self.session.zid())
+
+    def hub_time_sample(self, clock: WallClock, timeout_s: float = 0.5) -> ClockSample | None:
+        """One NTP-style sample of this client's hub's clock (:mod:`swarm.net.clock`): the
+        query's send and receive times on ``clock.local()``, the hub's time in between.
+        None if no hub answers, or it is not synced itself."""
+        try:
+            zids = self.session.info.routers_zid()
+        except Exception:
+            return None
+        if not zids:
+            return None
+        got = self._hub_times(keys.hub_time(str(zids[0])), clock, timeout_s)
+        return best_offset([s for s, m in got if m["synced"]])
+
+    def _hub_times(self, selector: str, clock: WallClock,
+                   timeout_s: float) -> list[tuple[ClockSample, dict]]:
+        """Query hub clocks; each reply stamped on arrival, on Zenoh's thread."""
+        done = threading.Event()
+        out: list[tuple[int, dict]] = []
+
+        def on_reply(reply: Any) -> None:
+            t4 = clock.local()
+            ok = reply.ok
+            if ok is None:
+                return
+            try:
+                out.append((t4, decode(ok.payload.to_bytes(), "hub_time")))
+            except Exception as err:
+                self.invalid.drop("hub_time", err)
+
+        t1 = clock.local()
+        try:
+            self.session.get(selector, zenoh.handlers.Callback(on_reply, done.set,
+                                                               indirect=False),
+                             target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
+        except Exception as exc:
+            _log.debug("hub time: %s", exc)
+            return []
+        done.wait(timeout_s + 1.0)
+        return [(ClockSample(t1, m["t_ns"], t4), m) for t4, m in out]
+
+    def serve_hub_time(self, clock: WallClock, synced: Callable[[], bool]) -> str:
+        """Answer hub-time queries on this hub's key with ``clock``; returns the key."""
+        zid = self.zid()
+        key = keys.hub_time(zid)
+
+        def on_query(query: zenoh.Query) -> None:
+            with query:
+                try:
+                    t = clock()
+                    rtt = -1.0 if clock.rtt_ns is None else clock.rtt_ns * 1e-6
+                    query.reply(key, encode(hub_time_msg(t, synced(), zid, rtt)),
+                                encoding=_ENCODING)
+                except Exception as exc:
+                    _log.debug("hub time reply: %s", exc)
+
+        self._keep.append(self.session.declare_queryable(
+            key, zenoh.handlers.Callback(on_query, indirect=False), complete=True))
+        return key
 
     def hub_connected(self) -> bool:
         """True while this client has a router (the hub) connected."""
@@ -363,6 +644,16 @@ class Bus:
         self._keep.append(self.session.liveliness().declare_subscriber(
             keys.alive_of(self.prefix, role), on_sample, history=True))
 
+    def alive_now(self, role: str, timeout_s: float = 1.0) -> list[str]:
+        """The ids of ``role`` that hold a token now (a liveliness query; blocks)."""
+        try:
+            replies = self.session.liveliness().get(keys.alive_of(self.prefix, role),
+                                                    timeout=timeout_s)
+            return [str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok]
+        except Exception as exc:
+            _log.debug("alive_now: %s", exc)
+            return []
+
     # -- queries ------------------------------------------------------------------------
     def queryable(self, key: str, request_kind: str,
                   handler: Callable[[str, dict], dict | None]) -> None:
@@ -524,10 +815,39 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
 
 
 def run_hub(port: int, host: str = "127.0.0.1", stop: threading.Event | None = None,
-            extra_listen: list[str] | None = None, connect: list[str] | None = None) -> None:
-    """Run a Zenoh router on ``tcp/host:port`` until ``stop`` is set."""
-    listen = [f"tcp/{host}:{port}"] + list(extra_listen or [])
+            extra_listen: list[str] | None = None, connect: list[str] | None = None,
+            identity: Identity | None = None, acl: dict | None = None,
+            overrides: dict | None = None,
+            on_ready: Callable[[str], None] | None = None) -> None:
+    """Run a Zenoh router on ``tcp/host:port`` (``tls/`` with an identity) until ``stop``
+    is set.
+
+    It answers hub-time queries with its clock (:mod:`swarm.net.clock`).  A hub without
+    ``connect`` is a root: its clock is the swarm's.  A hub with ``connect`` takes its
+    clock from the closest synced hub it reaches, and says it is not synced until then.
+    ``on_ready(zid)`` is called once the router is open.
+    """
+    proto = "tls" if identity is not None else "tcp"
+    listen = [f"{proto}/{host}:{port}"] + list(extra_listen or [])
     stop = stop or threading.Event()
-    with Bus(listen=listen, connect=connect, mode="router"):
-        while not stop.wait(0.5):
-            pass
+    clock = WallClock()
+    with Bus(listen=listen, connect=connect, mode="router", identity=identity, acl=acl,
+             overrides=overrides) as bus:
+        sync: ClockSync | None = None
+        if connect:
+            own = bus.zid()
+
+            def sample(c: WallClock, timeout_s: float) -> ClockSample | None:
+                got = bus._hub_times(keys.hub_times(), c, timeout_s)
+                return best_offset([s for s, m in got if m["synced"] and m["hub"] != own])
+
+            sync = ClockSync(clock, sample).start()
+        bus.serve_hub_time(clock, (lambda: True) if sync is None else (lambda: sync.synced))
+        if on_ready is not None:
+            on_ready(bus.zid())
+        try:
+            while not stop.wait(0.5):
+                pass
+        finally:
+            if sync is not None:
+                sync.stop()

@@ -80,11 +80,15 @@ class Query:
 @dataclass(slots=True)
 class LinkStats:
     """What the transport tells a node about its link: messages it dropped as invalid,
-    messages lost by an injected fault, and the process id (0 in the twin)."""
+    messages lost by an injected fault, the process id (0 in the twin), and the offset of
+    the process's clock from its own wall clock with the round trip it rests on (None in
+    the twin, or before any estimate; docs/security.md, "One clock")."""
 
     invalid: int = 0
     lost: int = 0
     pid: int = 0
+    clock_offset_ns: int | None = None
+    clock_rtt_ns: int | None = None
 
 
 @dataclass

@@ -322,6 +322,9 @@ class RobotNode(Node):
                  "missed": self.missed, "invalid": link.invalid, "lost": link.lost}
         if link.pid:
             extra["pid"] = link.pid
+        if link.clock_offset_ns is not None:
+            extra["clock_offset_ms"] = link.clock_offset_ns * 1e-6
+            extra["clock_rtt_ms"] = (link.clock_rtt_ns or 0) * 1e-6
         self._lat_abstract = []
         self._lat_neighbour = []
         msg = robot_state_msg(cfg.rid, self.seq, sent_ns, self.group, pose_s, q, res,

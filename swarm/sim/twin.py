@@ -227,6 +227,9 @@ def run_twin(
     plan = faults or FaultPlan()
     if any(f.action.endswith("-hub") for f in plan.timed):
         raise FaultError("--kill-hub has no meaning in the twin: it has no hub")
+    if plan.clock_skew:
+        raise FaultError("--clock-skew has no meaning in the twin: its nodes share one "
+                         "simulated clock")
     world = _World(sc, prefix, t0_ns, scope, plan)
     robot = sc.robot
     walls = obstacle_edges(sc.obstacles)

@@ -13,7 +13,8 @@ from typing import Any
 from swarm.wire.schema import SCHEMA_VERSION
 
 __all__ = ["robot_state_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg",
-           "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply", "hub_time_msg"]
+           "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply",
+           "hub_time_msg"]
 
 _V = SCHEMA_VERSION
 
