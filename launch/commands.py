@@ -102,7 +102,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
 
     run_hub(args.port, args.host, stop, connect=args.connect, identity=identity, acl=acl,
-            overrides=overrides, on_ready=ready)
+            overrides=overrides, on_ready=ready, skew_ns=round(args.clock_skew * 1e6))
     return EXIT_OK
 
 
@@ -288,6 +288,9 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
                         "default: swarm)")
     p.add_argument("--hub-id", type=int_at_least(0), default=0, metavar="K",
                    help="with --secure: this hub's identity, hub-K (default 0)")
+    p.add_argument("--clock-skew", type=float, default=0.0, metavar="MS",
+                   help="fault injection: this hub's wall clock is MS ms off (a hub linked "
+                        "to another must undo it; default 0)")
     secure_options(p)
     p.set_defaults(func=cmd_hub)
 

@@ -103,7 +103,7 @@ def init_zenoh_log() -> None:
 _RESERVED = ("mode", "listen", "connect")
 #: How long a client's first connection attempt may take when the hub's port answers: a
 #: healthy hub opens a session in milliseconds; a refusing one never does.
-FIRST_TRY_MS = 2000
+FIRST_TRY_MS = 1000
 #: How long a client waits for a hub that is not listening yet (it retries meanwhile).
 CONNECT_TIMEOUT_MS = 10000
 
@@ -818,19 +818,20 @@ def run_hub(port: int, host: str = "127.0.0.1", stop: threading.Event | None = N
             extra_listen: list[str] | None = None, connect: list[str] | None = None,
             identity: Identity | None = None, acl: dict | None = None,
             overrides: dict | None = None,
-            on_ready: Callable[[str], None] | None = None) -> None:
+            on_ready: Callable[[str], None] | None = None, skew_ns: int = 0) -> None:
     """Run a Zenoh router on ``tcp/host:port`` (``tls/`` with an identity) until ``stop``
     is set.
 
     It answers hub-time queries with its clock (:mod:`swarm.net.clock`).  A hub without
     ``connect`` is a root: its clock is the swarm's.  A hub with ``connect`` takes its
     clock from the closest synced hub it reaches, and says it is not synced until then.
-    ``on_ready(zid)`` is called once the router is open.
+    ``on_ready(zid)`` is called once the router is open.  ``skew_ns``: an injected error
+    of the hub's own wall clock (tests: a linked hub must undo it).
     """
     proto = "tls" if identity is not None else "tcp"
     listen = [f"{proto}/{host}:{port}"] + list(extra_listen or [])
     stop = stop or threading.Event()
-    clock = WallClock()
+    clock = WallClock(skew_ns=skew_ns)
     with Bus(listen=listen, connect=connect, mode="router", identity=identity, acl=acl,
              overrides=overrides) as bus:
         sync: ClockSync | None = None
