@@ -123,11 +123,87 @@ def two_machines(tag: str = "") -> Iterator[Machines]:
         _ip("link", "del", va)  # gone with its namespace, normally
 
 
+# --- the recipe ------------------------------------------------------------------------------
+
+def _wait_log(path: Path, text: str, deadline_s: float, proc: subprocess.Popen) -> None:
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        if proc.poll() is not None:
+            raise RuntimeError(f"{path.name}: exited with {proc.returncode}: "
+                               f"{path.read_text(errors='replace')[-500:]}")
+        time.sleep(0.05)
+    raise RuntimeError(f"{path.name}: no {text!r} within {deadline_s} s")
+
+
+def run_two_hubs(log_dir: Path, keys: str | None, scenario: str, robots: int, on_b: list[int],
+                 machines: Machines | None = None, timeout_s: float = 120.0,
+                 extra: list[str] | None = None, skew_b_ms: float = 0.0) -> dict:
+    """The README's two-machine recipe: hub A with the observer, the supervisor and the
+    robots not in ``on_b``; hub B linked to A (``swarm hub --connect``) with the robots of
+    ``on_b``, each process connected to its own machine's hub.  With ``machines`` A and B
+    are two network namespaces, else two hubs on this machine's loopback.  ``on_b`` empty:
+    one hub, every process on A (the reference run).  ``skew_b_ms``: hub B's own wall
+    clock is that far off (it must take A's).  Returns the watcher's summary."""
+    proto = "tls" if keys else "tcp"
+    sec = ["--secure", keys] if keys else []
+    ns_a = machines.ns_a if machines else None
+    ns_b = machines.ns_b if machines else None
+    from swarm.net.zenoh_bus import free_port
+
+    port_a = free_port()
+    port_b = port_a if machines else free_port()  # two namespaces: the same port on each
+    host = "0.0.0.0" if machines else "127.0.0.1"
+    up_a = f"{proto}/{machines.addr_a if machines else '127.0.0.1'}:{port_a}"
+    procs: list[subprocess.Popen] = []
+    sc = [scenario, "-n", str(robots), *(extra or [])]
+    try:
+        hub_a = spawn(swarm("hub", "--host", host, "--port", str(port_a), *sec, ns=ns_a),
+                      log_dir, "hub-a")
+        procs.append(hub_a)
+        _wait_log(log_dir / "hub-a.log", "listening on", 20.0, hub_a)
+        if on_b:
+            hub_b = spawn(swarm("hub", "--host", host, "--port", str(port_b), *sec,
+                                "--hub-id", "1", "--connect", up_a, "--clock-skew",
+                                str(skew_b_ms), ns=ns_b), log_dir, "hub-b")
+            procs.append(hub_b)
+            _wait_log(log_dir / "hub-b.log", "listening on", 20.0, hub_b)
+        ep_a = f"{proto}/127.0.0.1:{port_a}"
+        ep_b = f"{proto}/127.0.0.1:{port_b}"
+        watcher_cmd = [sys.executable, str(Path(__file__).resolve()), "watch", scenario,
+                       "-n", str(robots), "--connect", ep_a, "--timeout", str(timeout_s),
+                       *sec]
+        if ns_a:
+            watcher_cmd = ["ip", "netns", "exec", ns_a, *watcher_cmd]
+        wlog = open(log_dir / "watcher.log", "wb")  # noqa: SIM115 - closed by stop_all
+        watcher = subprocess.Popen(watcher_cmd, stdout=subprocess.PIPE, stderr=wlog)
+        watcher._log = wlog  # type: ignore[attr-defined]
+        procs.append(watcher)
+        # subscribed before anything can start the run
+        _wait_log(log_dir / "watcher.log", "watching", 20.0, watcher)
+        for role in ("observer", "supervisor"):
+            procs.append(spawn(swarm(role, *sc, "--connect", ep_a, *sec, ns=ns_a), log_dir,
+                               role))
+        for i in range(robots):
+            b = i in on_b
+            procs.append(spawn(swarm("agent", *sc, "--id", str(i), "--connect",
+                                     ep_b if b else ep_a, *sec, ns=ns_b if b else ns_a),
+                               log_dir, f"agent-{i}"))
+        out, _ = watcher.communicate(timeout=timeout_s + 60)
+        if watcher.returncode != 0 or not out.strip():
+            raise RuntimeError(f"watcher failed: "
+                               f"{(log_dir / 'watcher.log').read_text()[-1500:]}")
+        return json.loads(out)
+    finally:
+        stop_all(procs)
+
+
 # --- the watcher ----------------------------------------------------------------------------
 
 def watch_swarm(scenario: str, connect: str, prefix: str = "swarm", secure: str | None = None,
                 timeout_s: float = 120.0, robots: int | None = None,
-                hold_after_s: float = 0.0) -> dict:
+                hold_after_s: float = 0.0, on_ready=None) -> dict:
     """Follow a swarm from outside (the launcher's bookkeeping) until it has converged or
     ``timeout_s`` passed; its summary, plus ``wall_s`` and ``clock_offset_ms``."""
     sys.path.insert(0, str(ROOT))
@@ -149,6 +225,8 @@ def watch_swarm(scenario: str, connect: str, prefix: str = "swarm", secure: str 
         mon = _Monitor(sc)
         mon.clock = clock
         inbox = bus.subscribe_drained(keys.everything(prefix), None, capacity=1 << 17)
+        if on_ready is not None:
+            on_ready()
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             inbox.drain(mon.on_message)
@@ -181,7 +259,8 @@ def main() -> None:
     w.add_argument("--timeout", type=float, default=120.0)
     w.add_argument("-n", "--robots", type=int)
     a = ap.parse_args()
-    s = watch_swarm(a.scenario, a.connect, a.prefix, a.secure, a.timeout, a.robots)
+    s = watch_swarm(a.scenario, a.connect, a.prefix, a.secure, a.timeout, a.robots,
+                    on_ready=lambda: print("watching", file=sys.stderr, flush=True))
     print(json.dumps(s))
 
 
