@@ -5,6 +5,11 @@
     python bench/bench_emulator.py --only scale    # just the N scan at 10 Hz
     python bench/bench_emulator.py --only twin     # twin vs emulator, time to converge
                                                    # (--repeat K launches each, default 3)
+    python bench/bench_emulator.py --only secure   # plain vs --secure, N = 20, 20 Hz, in
+                                                   # turns (--repeat K pairs): latency,
+                                                   # CPU, start-up
+    python bench/bench_emulator.py --only clock    # the offsets the robots estimate under
+                                                   # load, with --clock-skew random:5:300
 
 Each row is a real ``swarm launch`` (hub, observer, supervisor, recorder off, N agent
 processes) run for a fixed window without stopping at convergence.  Figures:
@@ -71,7 +76,8 @@ def _cpu_times() -> list[int]:
 IO_NICE: list[str] = []  # --io-nice N for the agents, when given on the command line
 
 
-def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> dict:
+def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1,
+            secure: str | None = None, faults=None) -> dict:
     sc = load_scenario("paper-20-robots").with_overrides(
         robots=n, seed=seed, rate_hz=(rate, rate) if rate else None,
         duration_s=window_s + 5.0)
@@ -80,7 +86,9 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
     if rate:
         args += ["--rate", f"{rate}:{rate}"]
     samples: dict = {"cpu0": None, "cpu1": None, "t0": 0.0, "t1": 0.0, "rss": [],
-                     "stat0": None, "stat1": None, "seq0": {}, "seq1": {}}
+                     "stat0": None, "stat1": None, "seq0": {}, "seq1": {}, "startup": None,
+                     "clock_err": []}
+    t_call = time.monotonic()
 
     def seqs(launcher) -> dict[int, int]:
         """Each agent's latest tick (its state's seq), by PID."""
@@ -89,6 +97,14 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
             return {m["pid"]: m["seq"] for m in mon.robots.values() if "pid" in m}
 
     def sampler(launcher, elapsed: float) -> None:
+        if samples["startup"] is None:  # the first call: the run has just started
+            samples["startup"] = time.monotonic() - t_call - elapsed
+        if elapsed >= 3.0 and faults is not None:  # each robot's offset against its skew
+            mon = launcher.monitor
+            with mon.lock:
+                samples["clock_err"] += [abs(m["clock_offset_ms"] + faults.skew_for(m["id"]))
+                                         for m in mon.robots.values()
+                                         if "clock_offset_ms" in m]
         pids = launcher.agent_pids()
         if samples["cpu0"] is None and elapsed >= 3.0:  # after start-up transients
             samples["cpu0"] = {p: _cpu_s(p) for p in pids}
@@ -102,9 +118,12 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
             samples["rss"] = [_rss_mb(p) for p in pids]
             samples["stat1"] = _cpu_times()
 
+    from swarm.mission.faults import FaultPlan
+
     opts = LaunchOptions(scenario=sc, scenario_args=args, headless=True,
                          stop_when_converged=False, sampler=sampler,
-                         extra_agent_args=["--scope", scope, *IO_NICE])
+                         extra_agent_args=["--scope", scope, *IO_NICE], secure=secure,
+                         faults=faults or FaultPlan())
     from rich.console import Console
 
     s = run_launch(opts, console=Console(file=open(os.devnull, "w")))  # noqa: SIM115
@@ -120,6 +139,8 @@ def emulate(n: int, rate: float, window_s: float, scope: str, seed: int = 1) -> 
     s["cpu_ms_per_tick"] = float(np.median(per_tick)) if per_tick else float("nan")
     s["cpu_agents_total"] = float(np.sum(cpu)) if cpu else float("nan")
     s["rss_mb"] = samples["rss"]
+    s["startup_s"] = samples["startup"] if samples["startup"] is not None else float("nan")
+    s["clock_err_ms"] = samples["clock_err"]
     # the machine's whole load over the window, and the time the hypervisor gave our
     # virtual CPUs to someone else (steal): a noisy neighbour shows up here
     a, b = samples["stat0"], samples["stat1"]
@@ -165,7 +186,7 @@ HEAD = (f"{'run':22} {'procs':>5} {'r_min':>6} {'r_med':>6} {'r_max':>6} {'ontim
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=("latency", "cpu", "scale", "twin"))
+    ap.add_argument("--only", choices=("latency", "cpu", "scale", "twin", "secure", "clock"))
     ap.add_argument("--window", type=float, default=20.0, help="seconds measured per run")
     ap.add_argument("--scan", type=int, nargs="+", default=[20, 50, 75, 100])
     ap.add_argument("--repeat", type=int, default=3, metavar="K",
@@ -194,6 +215,10 @@ def main() -> None:
             print(row(f"N=20 20Hz cells #{k + 1}", emulate(20, 20.0, args.window, "cells")),
                   flush=True)
         print()
+    if args.only == "secure":
+        secure_rows(args.repeat, args.window)
+    if args.only == "clock":
+        clock_rows(args.repeat, args.window)
     if args.only in (None, "scale"):
         print("largest N at 10 Hz with >= 95 % of ticks within 10 % of the period")
         print(HEAD)
@@ -225,6 +250,65 @@ def main() -> None:
                 tw = tw or float("nan")
                 print(f"{name:18} {seed:>4} {tw:>7.2f} {med:>7.2f} {min(ems):>7.2f} "
                       f"{max(ems):>7.2f} {med / tw:>6.2f} {max(ems) / tw:>6.2f}", flush=True)
+
+def _keys(n: int) -> str:
+    import tempfile
+
+    from swarm.net.security import create_key_dir
+
+    d = Path(tempfile.mkdtemp(prefix="bench-keys-")) / "keys"
+    return str(create_key_dir(d, robots=n).path)
+
+
+def secure_rows(repeat: int, window: float) -> None:
+    """Plain and secure launches of N = 20 at 20 Hz, in turns (the machine is noisy: each
+    pair is compared, then the pairs summed up)."""
+    keys = _keys(20)
+    print("plain vs --secure (mutual TLS + access control), N = 20, 20 Hz, cells; r-o-r: "
+          "latency robot -> observer -> robot, ms; start: launch to the run's start, s")
+    print(HEAD + f" {'start':>6}")
+    d_lat, d_cpu, d_start = [], [], []
+    for k in range(repeat):
+        pair = {}
+        for mode in ("plain", "secure"):
+            s = emulate(20, 20.0, window, "cells", secure=keys if mode == "secure" else None)
+            pair[mode] = s
+            print(row(f"{mode} #{k + 1}", s) + f" {s['startup_s']:>6.2f}", flush=True)
+        p, q = pair["plain"], pair["secure"]
+        lat = [sum(_lat(x, key, "median") for key in ("robot_to_observer", "observer_to_robot"))
+               for x in (p, q)]
+        d_lat.append(lat[1] - lat[0])
+        d_cpu.append(q["cpu_per_agent"] / p["cpu_per_agent"] - 1.0)
+        d_start.append(q["startup_s"] - p["startup_s"])
+        print(f"  pair {k + 1}: r-o-r {lat[0]:.2f} -> {lat[1]:.2f} ms ({d_lat[-1]:+.2f}), "
+              f"cpu {100 * d_cpu[-1]:+.1f} %, start-up {d_start[-1]:+.2f} s", flush=True)
+    print(f"secure - plain over {repeat} pairs: r-o-r median {np.median(d_lat):+.2f} ms "
+          f"(min {min(d_lat):+.2f}, max {max(d_lat):+.2f}; target <= +0.3), cpu per robot "
+          f"{100 * np.median(d_cpu):+.1f} % (min {100 * min(d_cpu):+.1f}, max "
+          f"{100 * max(d_cpu):+.1f}; target <= +10 %), start-up {np.median(d_start):+.2f} s "
+          f"(min {min(d_start):+.2f}, max {max(d_start):+.2f}; target <= +1 s)\n")
+
+
+def clock_rows(repeat: int, window: float) -> None:
+    """The offsets robots estimate under the load of N = 20 at 20 Hz, five of them with
+    their wall clocks 300 ms ahead or behind: |offset + skew| of every robot, sampled
+    about 4 times a second after the first 3 s."""
+    from swarm.mission.faults import parse_fault_args
+
+    print("clock offset error |estimate + injected skew|, N = 20, 20 Hz, secure, "
+          "--clock-skew random:5:300 (ms; target within 1)")
+    keys = _keys(20)
+    for k in range(repeat):
+        plan = parse_fault_args(20, 1 + k, clock_skew=["random:5:300"])
+        s = emulate(20, 20.0, window, "cells", seed=1 + k, secure=keys, faults=plan)
+        e = np.asarray(s["clock_err_ms"])
+        c = s.get("clock") or {}
+        print(f"run {k + 1} (seed {1 + k}): {e.size} samples, median {np.median(e):.3f}, "
+              f"p95 {np.percentile(e, 95):.3f}, max {e.max():.3f}; best round trips median "
+              f"{c.get('rtt_ms_median')} ms; machine busy {100 * s['machine_busy']:.0f} %, "
+              f"steal {100 * s['steal']:.1f} %", flush=True)
+    print()
+
 
 if __name__ == "__main__":
     main()

@@ -53,6 +53,30 @@ def test_a_skewed_clock_is_brought_onto_the_swarms_time():
     assert slow.estimate() is None and clock.offset_ns == before
 
 
+def test_a_busy_round_does_not_displace_a_better_one():
+    """The filter keeps the best samples of recent rounds: a round of long round trips (a
+    busy machine) is worse than an older round of short ones, unless that one is old."""
+    clock = WallClock()
+    rounds = iter([(200_000, 1_000_000), (8_000_000, 5_000_000)])  # (rtt, offset) per round
+
+    def sample(c: WallClock, _t: float) -> ClockSample:
+        rtt, off = current
+        t1 = c.local()
+        return ClockSample(t1, t1 + rtt // 2 + off, t1 + rtt)
+
+    sync = ClockSync(clock, sample, samples=2)
+    current = next(rounds)
+    sync.estimate()
+    assert clock.offset_ns == 1_000_000 and clock.rtt_ns == 200_000
+    current = next(rounds)
+    sync.estimate()
+    assert clock.offset_ns == 1_000_000  # the busy round is worse than the earlier one
+    # charged for its age, the earlier sample loses to the later one some minutes on
+    sync._kept[0] = (sync._kept[0][0] - 600_000_000_000, sync._kept[0][1])
+    sync.estimate()
+    assert clock.offset_ns == 5_000_000
+
+
 def test_clock_skew_options_parse_and_the_twin_refuses_them():
     plan = parse_fault_args(20, 1, clock_skew=["3:300", "random:4:250"])
     assert plan.skew_for(3) == 300.0

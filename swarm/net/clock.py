@@ -6,7 +6,10 @@ hub answers a query on its clock key (``@swarm/hub/{zid}/time``) with its clock;
 sends a few queries, keeps the one with the shortest round trip, and takes
 ``offset = T_hub - (t_send + t_receive) / 2``, whose error is at most half that round trip.
 It estimates at start, before its node exists, and again every :data:`RESYNC_S` seconds
-on a thread of its own (never on a robot's tick).
+on a thread of its own (never on a robot's tick).  Like NTP's clock filter it keeps the
+best samples of the last few rounds, each charged for its age at :data:`DRIFT` (the
+clocks may drift apart meanwhile), and applies the one whose error bound is smallest: a
+round taken while the machine was busy (long round trips) does not displace a better one.
 
 Several hubs: the swarm's clock is the clock of the root hub, the one started without
 ``--connect``.  A hub started with ``--connect`` estimates its own offset the same way,
@@ -24,17 +27,26 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["WallClock", "ClockSample", "best_offset", "ClockSync", "RESYNC_S", "SAMPLES"]
+__all__ = ["WallClock", "ClockSample", "best_offset", "ClockSync", "RESYNC_S", "SAMPLES",
+           "MAX_RTT_S", "DRIFT"]
 
 _log = logging.getLogger("swarm.clock")
 
 #: How often a process estimates its offset again.
-RESYNC_S = 10.0
+RESYNC_S = 5.0
 #: Queries per estimate (the one with the shortest round trip is kept).
 SAMPLES = 8
-#: An estimate whose best round trip is longer than this is not applied (a loaded moment;
-#: the previous offset stays).
-MAX_RTT_S = 0.02
+#: Rounds whose best samples are kept (the filter's memory: about 20 s).
+KEEP_ROUNDS = 4
+#: How fast two clocks may drift apart (NTP's figure, 15 ppm): an old sample's error
+#: bound grows by this much per second of its age.
+DRIFT = 15e-6
+#: At start, rounds go on (for up to :data:`START_BUDGET_S`) until a round trip is
+#: shorter than this: a machine busy starting twenty processes answers slowly.
+GOOD_RTT_S = 0.002
+START_BUDGET_S = 1.0
+#: A sample with a longer round trip is never applied (its error bound is too loose).
+MAX_RTT_S = 0.05
 
 
 class WallClock:
@@ -110,36 +122,46 @@ class ClockSync:
         self.every_s = every_s
         self.rounds = 0
         self.synced = False
+        self._kept: list[tuple[int, ClockSample]] = []  # (local time, best of a round)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def estimate(self, timeout_s: float = 0.5) -> ClockSample | None:
-        """One round; applies and returns its best sample (None: no usable answer)."""
+        """One round; applies the filter's best sample and returns it (None: no usable
+        answer yet)."""
         got = []
         for _ in range(self.samples):
             s = self.sample(self.clock, timeout_s)
             if s is not None:
                 got.append(s)
         best = best_offset(got)
-        if best is None:
+        if best is not None and best.rtt <= MAX_RTT_S * 1e9:
+            self._kept.append((self.clock.local(), best))
+            del self._kept[:-KEEP_ROUNDS]
+        if not self._kept:
             return None
-        if self.synced and best.rtt > MAX_RTT_S * 1e9:
-            return None  # a loaded moment: keep the offset of a better round
-        self.clock.offset_ns = best.offset
-        self.clock.rtt_ns = best.rtt
+        now = self.clock.local()
+        chosen = min(self._kept, key=lambda ks: ks[1].rtt / 2 + DRIFT * (now - ks[0]))[1]
+        self.clock.offset_ns = chosen.offset
+        self.clock.rtt_ns = chosen.rtt
         self.synced = True
         self.rounds += 1
-        return best
+        return chosen
 
     def wait_synced(self, deadline_s: float) -> bool:
-        """Estimate until one round succeeds or ``deadline_s`` passes (at start: the hub
-        may not be synced itself yet)."""
+        """Estimate until a round succeeds or ``deadline_s`` passes (at start: the hub may
+        not be synced itself yet); then, for up to :data:`START_BUDGET_S`, until a round
+        trip is short (:data:`GOOD_RTT_S`)."""
         end = time.monotonic() + deadline_s
         while True:
             if self.estimate() is not None:
-                return True
+                break
             if time.monotonic() >= end or self._stop.wait(0.1):
                 return False
+        better = time.monotonic() + START_BUDGET_S
+        while (self.clock.rtt_ns or 0) > GOOD_RTT_S * 1e9 and time.monotonic() < better:
+            self.estimate()
+        return True
 
     def start(self) -> ClockSync:
         self._thread = threading.Thread(target=self._run, name="clock-sync", daemon=True)

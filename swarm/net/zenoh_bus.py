@@ -323,11 +323,12 @@ class Bus:
         """Open the session (HubRefused, one line, if a client's hub refuses it or cannot
         be reached).
 
-        A client whose hub's port answers gets :data:`FIRST_TRY_MS` for its first
-        attempt; if that fails, a TLS handshake of our own tells why (a missing or foreign
-        certificate, a hub certificate for another address, a plain hub dialled with TLS
-        or the other way round).  Only if nothing is definitely wrong (a hub not listening
-        yet, or slow) does it wait the full :data:`CONNECT_TIMEOUT_MS`.
+        A client whose hub's port answers (or whose endpoint is tls/) gets
+        :data:`FIRST_TRY_MS` for its first attempt; if that fails, a TLS handshake of our
+        own tells why (a missing or foreign certificate, a hub certificate for another
+        address, a plain hub dialled with TLS or the other way round).  Only if nothing is
+        definitely wrong (a hub not listening yet, or slow) does it wait the full
+        :data:`CONNECT_TIMEOUT_MS`.
         """
         init_zenoh_log()
         if self.mode != "client" or not self.connect:
@@ -336,10 +337,12 @@ class Bus:
         reachable = []
         for ep in self.connect:
             try:
-                _, host, port = parse_endpoint(ep)
+                proto, host, port = parse_endpoint(ep)
             except ValueError:
                 continue
-            if _port_open(host, port):
+            # (a TLS listener that sees a connection close before its handshake holds
+            # back the next one by about 100 ms: tls/ is tried without looking first)
+            if proto == "tls" or _port_open(host, port):
                 reachable.append(ep)
         if reachable:
             try:
