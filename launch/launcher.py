@@ -120,8 +120,9 @@ class Launcher:
         if self.keys is not None:  # before any other process: nobody else hears the probe
             from swarm.launch.probe import probe_rights
 
+            overrides = None if not o.zenoh_config else load_zenoh_config(o.zenoh_config)
             self.security = probe_rights(self.endpoint, o.prefix,
-                                         self.keys.identity("launcher"))
+                                         self.keys.identity("launcher"), overrides=overrides)
         if o.record:
             from swarm.launch.recording import recorder_args, wait_for_recorder
 
@@ -237,6 +238,10 @@ class _Monitor:
         self.alive: set[str] = set()
         self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
         self.monitor_last_error = ""
+        #: The t_ns of the launcher's stop event: what was sent later is not the run's (as
+        #: ``swarm analyze`` reads the log, so that the two agree).
+        self.stop_ns: int | None = None
+        self.after_stop: set = set()  # robot ids and kinds heard from after the stop
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
         kind = kind_of_key(key)
@@ -259,6 +264,10 @@ class _Monitor:
                 self.groups[m["group"]] = m
             elif kind == "goal":
                 self.goals[m["group"]] = m["x"]
+            if self.stop_ns is not None and m["t_ns"] > self.stop_ns:
+                # (sent after the stop: the run's messages of that sender are all in)
+                self.after_stop.add(m["id"] if kind == "robot_state" else kind)
+                return
             if self.builder is None:
                 if kind in ("goal", "event", "members"):
                     self.pending.append((kind, m))
@@ -466,13 +475,27 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
             finally:
                 # the end of the run, recorded like any message: an analysis of the log
                 # stops here, before the processes are ended one by one
+                t_stop = clock()
+                with mon.lock:
+                    mon.stop_ns = t_stop
                 bus.put(keys.event(opts.prefix, "stop"),
-                        event_msg(clock(), "stop", f"launcher stopping: {reason}"))
+                        event_msg(t_stop, "stop", f"launcher stopping: {reason}"))
                 halt.set()
                 monitor.join(5.0)
                 if live is not None:
                     live.stop()
-            inbox.drain(mon.on_message, budget_s=2.0)  # what arrived since the last look
+            # what arrived since the last look, and what was still on its way at the stop:
+            # each sender's messages come in order, so once a live robot's state, an
+            # abstract state and a goal sent after the stop are in, so is the run
+            end_wait = time.monotonic() + 1.0
+            while True:
+                inbox.drain(mon.on_message, budget_s=2.0)
+                with mon.lock:
+                    live = {int(i) for i in mon.alive if i.isdigit()}
+                    done = live <= mon.after_stop and {"abstract", "goal"} <= mon.after_stop
+                if done or time.monotonic() >= end_wait:
+                    break
+                time.sleep(0.02)
             with mon.lock:
                 builder = mon.builder
                 summary = builder.summary() if builder is not None else {

@@ -32,7 +32,7 @@ def _forbidden(prefix: str) -> list[str]:
 
 
 def probe_rights(endpoint: str, prefix: str, identity: Identity,
-                 deadline_s: float = 5.0) -> dict:
+                 deadline_s: float = 5.0, overrides: dict | None = None) -> dict:
     """Probe a secure hub with the launcher's identity (see the module's docstring).
 
     Returns the summary's ``security`` entry: ``mode``, ``anonymous_refused`` (the hub
@@ -61,8 +61,8 @@ def probe_rights(endpoint: str, prefix: str, identity: Identity,
 
     allowed = keys.event(prefix, "security")
     forbidden = _forbidden(prefix)
-    watcher = Bus(prefix, connect=[endpoint], identity=identity).open()
-    actor = Bus(prefix, connect=[endpoint], identity=identity).open()
+    watcher = Bus(prefix, connect=[endpoint], identity=identity, overrides=overrides).open()
+    actor = Bus(prefix, connect=[endpoint], identity=identity, overrides=overrides).open()
     try:
         watcher.subscribe_raw(keys.everything(prefix), on_put)
         watcher.watch_alive("agent", on_token("agent"))
@@ -75,6 +75,7 @@ def probe_rights(endpoint: str, prefix: str, identity: Identity,
             for key in forbidden:
                 actor.put_bytes(key, marker)
             tag = f"probe round {k}"
+            # (before any clock sync: only the watcher hears it)
             actor.put(allowed, event_msg(time.time_ns(), "security", tag))
             return tag.encode()
 
