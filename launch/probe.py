@@ -40,8 +40,6 @@ def probe_rights(endpoint: str, prefix: str, identity: Identity,
     that got through: none, or the rights are wrong), ``allowed_delivered``, and ``ok``.
     """
     t0 = time.monotonic()
-    why = diagnose(endpoint, None)
-    anonymous_refused = why is not None and "client certificate" in why
     got: list[tuple[str, bytes]] = []
     tokens: set[str] = set()
     cond = threading.Condition()
@@ -105,6 +103,9 @@ def probe_rights(endpoint: str, prefix: str, identity: Identity,
     finally:
         actor.close()
         watcher.close()
+    # last: a TLS listener holds back the next connection for a moment after a refusal
+    why = diagnose(endpoint, None)
+    anonymous_refused = why is not None and "client certificate" in why
     return {"mode": "mutual TLS, access control", "identity": identity.name,
             "anonymous_refused": anonymous_refused,
             "forbidden_tried": len(forbidden) + 1, "forbidden_delivered": leaked,

@@ -247,3 +247,24 @@ def test_zenohs_log_follows_rust_log(tmp_path):
     loud = hub_output({"RUST_LOG": "info"})
     assert "zenoh" not in quiet.replace("hub ", "").lower()
     assert "zenoh" in loud.lower() and len(loud.splitlines()) > len(quiet.splitlines())
+
+
+def test_endpoints_and_identities_that_do_not_fit_are_refused_before_anything_starts(
+        keydir, tmp_path, capsys):
+    few = create_key_dir(tmp_path / "few", robots=3)
+    cases = [
+        (["agent", "paper-4-robots", "--id", "0", "--connect", "tls/127.0.0.1:1"],
+         "needs --secure"),
+        (["agent", "paper-4-robots", "--id", "0", "--secure", str(keydir.path), "--connect",
+          "tcp/127.0.0.1:1"], "give tls/HOST:PORT"),
+        (["agent", "paper-4-robots", "--id", "0", "--connect", "quic/127.0.0.1:1"],
+         "--connect must look like"),
+        (["launch", "paper-4-robots", "--secure", str(few.path), "--no-record"],
+         "no identity for robot 3"),
+        (["hub", "--secure", str(keydir.path), "--connect", "tcp/127.0.0.1:1"],
+         "must look like tls/HOST:PORT"),
+    ]
+    for argv, why in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert why in err and err.count("\n") == 1, (argv, err)

@@ -41,10 +41,10 @@ KEEP_ROUNDS = 4
 #: How fast two clocks may drift apart (NTP's figure, 15 ppm): an old sample's error
 #: bound grows by this much per second of its age.
 DRIFT = 15e-6
-#: At start, rounds go on (for up to :data:`START_BUDGET_S`) until a round trip is
-#: shorter than this: a machine busy starting twenty processes answers slowly.
-GOOD_RTT_S = 0.002
-START_BUDGET_S = 1.0
+#: The first rounds after the start come this often (a machine busy starting twenty
+#: processes answers slowly: better rounds soon replace a first poor one, without making
+#: the start wait).
+FIRST_ROUNDS, FIRST_EVERY_S = 5, 1.0
 #: A sample with a longer round trip is never applied (its error bound is too loose).
 MAX_RTT_S = 0.05
 
@@ -150,18 +150,13 @@ class ClockSync:
 
     def wait_synced(self, deadline_s: float) -> bool:
         """Estimate until a round succeeds or ``deadline_s`` passes (at start: the hub may
-        not be synced itself yet); then, for up to :data:`START_BUDGET_S`, until a round
-        trip is short (:data:`GOOD_RTT_S`)."""
+        not be synced itself yet)."""
         end = time.monotonic() + deadline_s
         while True:
             if self.estimate() is not None:
-                break
+                return True
             if time.monotonic() >= end or self._stop.wait(0.1):
                 return False
-        better = time.monotonic() + START_BUDGET_S
-        while (self.clock.rtt_ns or 0) > GOOD_RTT_S * 1e9 and time.monotonic() < better:
-            self.estimate()
-        return True
 
     def start(self) -> ClockSync:
         self._thread = threading.Thread(target=self._run, name="clock-sync", daemon=True)
@@ -169,7 +164,12 @@ class ClockSync:
         return self
 
     def _run(self) -> None:
-        while not self._stop.wait(self.every_s if self.synced else 0.2):
+        def pause() -> float:
+            if not self.synced:
+                return 0.2
+            return FIRST_EVERY_S if self.rounds < FIRST_ROUNDS else self.every_s
+
+        while not self._stop.wait(pause()):
             try:
                 self.estimate()
             except Exception as exc:  # a closing session: the next round, or the end
