@@ -12,13 +12,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @contextlib.contextmanager
-def running_hub(name: str, deadline_s: float = 30.0) -> Iterator[int]:
+def running_hub(name: str, deadline_s: float = 30.0, secure: str | None = None,
+                prefix: str = "swarm") -> Iterator[int]:
     """Start ``swarm hub`` on a free loopback port, yield the port, end the hub by its
-    PID.  Exits with a one-line message if it does not listen within ``deadline_s``."""
+    PID.  Exits with a one-line message if it does not listen within ``deadline_s``.
+    ``secure``: a key directory (``swarm keys init``): the hub on TLS with access control
+    for ``prefix``."""
     from swarm.net.zenoh_bus import free_port, wait_for_port
 
     port = free_port()
-    hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port", str(port)],
+    sec = [] if secure is None else ["--secure", secure, "--prefix", prefix]
+    hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port", str(port), *sec],
                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         if not wait_for_port("127.0.0.1", port, deadline_s):

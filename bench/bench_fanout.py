@@ -2,6 +2,7 @@
 
     python bench/bench_fanout.py                  # K = 1, 5, 20 at 20 Hz
     python bench/bench_fanout.py --k 1 20 50 --rate 10 --window 10
+    python bench/bench_fanout.py --compare --repeat 3   # plain and --secure in turns
 
 Nothing runs but the hub (``swarm hub`` on a free loopback port), one publisher (this
 process, publishing an abstract state like the observer's at ``--rate``) and K
@@ -48,7 +49,17 @@ from swarm.wire import abstract_msg, keys  # noqa: E402
 PREFIX = "fanout"
 
 
-def receiver(port: int, ident: int, probe: bool) -> None:
+def _connect(port: int, secure: str | None) -> list[str]:
+    return [f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"]
+
+
+def _identity(secure: str | None, role: str, ident: int = 0):
+    from swarm.net.security import KeyDir
+
+    return None if not secure else KeyDir.load(secure).identity(role, ident)
+
+
+def receiver(port: int, ident: int, probe: bool, secure: str | None = None) -> None:
     """A receiver process until its stdin closes.
 
     A probe records latencies and prints them as JSON at the end; the others read
@@ -63,7 +74,8 @@ def receiver(port: int, ident: int, probe: bool) -> None:
             lat.append((recv_ns - m["t_ns"]) * 1e-6)
         first.set()
 
-    with Bus(PREFIX, connect=[f"tcp/127.0.0.1:{port}"]) as bus:
+    with Bus(PREFIX, connect=_connect(port, secure),
+             identity=_identity(secure, "agent", ident)) as bus:
         key = keys.abstract(PREFIX, 0)
         if probe:
             bus.subscribe(key, on_abstract, "abstract_brief", direct=True)
@@ -91,7 +103,8 @@ def _message(seq: int, n: int) -> dict:
                         lat_in_ms=0.5)
 
 
-def run(port: int, k: int, rate_hz: float, window_s: float, probe_every: int) -> dict:
+def run(port: int, k: int, rate_hz: float, window_s: float, probe_every: int,
+        secure: str | None = None) -> dict:
     """K receivers (receivers 0, probe_every, ... probes), one publisher at ``rate_hz``
     for ``window_s``; the probes' latencies."""
     procs: list[subprocess.Popen] = []
@@ -104,10 +117,12 @@ def run(port: int, k: int, rate_hz: float, window_s: float, probe_every: int) ->
             all_here.set()
 
     try:
-        with Bus(PREFIX, connect=[f"tcp/127.0.0.1:{port}"]) as bus:
+        with Bus(PREFIX, connect=_connect(port, secure),
+                 identity=_identity(secure, "observer")) as bus:
             bus.watch_alive("agent", on_alive)
             procs = [subprocess.Popen([sys.executable, __file__, "--receiver", str(port), str(i),
-                                       str(int(i % probe_every == 0))],
+                                       str(int(i % probe_every == 0)), *([secure] if secure
+                                                                        else [])],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
                      for i in range(k)]
             key, period, seq = keys.abstract(PREFIX, 0), 1.0 / rate_hz, 0
@@ -144,8 +159,9 @@ def run(port: int, k: int, rate_hz: float, window_s: float, probe_every: int) ->
 
 
 def main() -> None:
-    if len(sys.argv) == 5 and sys.argv[1] == "--receiver":
-        receiver(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1")
+    if len(sys.argv) in (5, 6) and sys.argv[1] == "--receiver":
+        receiver(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1",
+                 sys.argv[5] if len(sys.argv) == 6 else None)
         return
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -155,9 +171,15 @@ def main() -> None:
                     help="receivers 0, P, 2P, ... time each message, the others only read "
                          "it into a ring, as in swarm launch (default 5; 1: all time it)")
     ap.add_argument("--window", type=float, default=10.0, help="seconds measured per row")
+    ap.add_argument("--compare", action="store_true",
+                    help="plain and secure (mutual TLS + access control) hubs in turns")
+    ap.add_argument("--repeat", type=int, default=3, help="pairs per K with --compare")
     args = ap.parse_args()
     if args.probe_every < 1 or min(args.k) < 1 or args.rate <= 0 or args.window <= 0:
         ap.error("--k and --probe-every need integers >= 1, --rate and --window > 0")
+    if args.compare:
+        compare(args)
+        return
     with running_hub("bench_fanout") as port:
         print(f"one message through the hub to K receivers at {args.rate:g} Hz "
               f"(ms, receive time minus send time; {args.window:g} s per row)")
@@ -177,6 +199,33 @@ def main() -> None:
                 print(f"floor of robot -> observer -> robot at N = {k}: "
                       f"{rows[1]['median'] + rows[k]['median']:.2f} ms "
                       f"(K = 1 median + K = {k} median)")
+
+
+def compare(args) -> None:
+    """Plain and secure rows in turns, for each K: the medians and their difference."""
+    import tempfile
+
+    from swarm.net.security import create_key_dir
+
+    keys_dir = str(create_key_dir(Path(tempfile.mkdtemp(prefix="fanout-keys-")) / "k",
+                                  robots=max(args.k)).path)
+    print(f"one message through the hub to K receivers at {args.rate:g} Hz, plain vs secure "
+          f"(mutual TLS + access control), in turns (ms; {args.window:g} s per row)")
+    print(f"{'K':>4} {'pair':>4} {'plain':>7} {'secure':>7} {'diff':>6} {'steal%':>6}")
+    for k in args.k:
+        diffs = []
+        for rep in range(args.repeat):
+            med = {}
+            for mode in ("plain", "secure"):
+                sec = keys_dir if mode == "secure" else None
+                with running_hub("bench_fanout", secure=sec, prefix=PREFIX) as port:
+                    r = run(port, k, args.rate, args.window, args.probe_every, sec)
+                med[mode] = r["median"]
+            diffs.append(med["secure"] - med["plain"])
+            print(f"{k:>4} {rep + 1:>4} {med['plain']:>7.3f} {med['secure']:>7.3f} "
+                  f"{diffs[-1]:>+6.3f} {100 * r['steal']:>6.1f}", flush=True)
+        print(f"K = {k}: secure - plain, median {statistics.median(diffs):+.3f} ms "
+              f"(min {min(diffs):+.3f}, max {max(diffs):+.3f})", flush=True)
 
 
 if __name__ == "__main__":
