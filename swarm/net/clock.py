@@ -36,6 +36,10 @@ _log = logging.getLogger("swarm.clock")
 RESYNC_S = 5.0
 #: Queries per estimate (the one with the shortest round trip is kept).
 SAMPLES = 8
+#: A round whose best round trip is longer than this (a busy machine: the reply's
+#: thread woke up late) takes up to :data:`MORE_BATCHES` more batches of queries.
+GOOD_RTT_S = 0.001
+MORE_BATCHES = 2
 #: Rounds whose best samples are kept (the filter's memory: about 20 s).
 KEEP_ROUNDS = 4
 #: How fast two clocks may drift apart (NTP's figure, 15 ppm): an old sample's error
@@ -129,12 +133,15 @@ class ClockSync:
     def estimate(self, timeout_s: float = 0.5) -> ClockSample | None:
         """One round; applies the filter's best sample and returns it (None: no usable
         answer yet)."""
-        got = []
-        for _ in range(self.samples):
-            s = self.sample(self.clock, timeout_s)
-            if s is not None:
-                got.append(s)
-        best = best_offset(got)
+        got: list[ClockSample] = []
+        for _batch in range(1 + MORE_BATCHES):
+            for _ in range(self.samples):
+                s = self.sample(self.clock, timeout_s)
+                if s is not None:
+                    got.append(s)
+            best = best_offset(got)
+            if best is None or best.rtt <= GOOD_RTT_S * 1e9:
+                break
         if best is not None and best.rtt <= MAX_RTT_S * 1e9:
             self._kept.append((self.clock.local(), best))
             del self._kept[:-KEEP_ROUNDS]
