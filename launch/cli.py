@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from swarm import __version__
-from swarm.launch import commands, inspect_cli, logs_cli
+from swarm.launch import commands, inspect_cli, keys_cli, logs_cli
 from swarm.launch.common import (
     EXIT_INTERRUPTED,
     EXIT_USAGE,
@@ -23,6 +23,8 @@ from swarm.launch.common import (
 )
 from swarm.mission.faults import FaultError
 from swarm.mission.scenario import ScenarioError
+from swarm.net.errors import HubRefused, ZenohConfigError
+from swarm.net.security import SecurityError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_subcommands(sub, common)
     logs_cli.add_log_subcommands(sub, common)
     inspect_cli.add_inspect_subcommands(sub)
+    keys_cli.add_keys_subcommands(sub)
     for p in sub.choices.values():  # -v and --log-level on every command
         logging_options(p)
     return parser
@@ -50,9 +53,10 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_USAGE
         setup_logging(args)
         return int(args.func(args))
-    except (UsageError, ScenarioError, FaultError, ConnectionError) as exc:
+    except (UsageError, ScenarioError, FaultError, SecurityError, HubRefused,
+            ZenohConfigError, ConnectionError) as exc:
         # (ConnectionError: swarm.net.zenoh_bus.BusError, a session that could not open)
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -8,6 +8,7 @@ SIGKILL after a grace period.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -28,8 +29,17 @@ from swarm.launch.report import ProgressLine, error_text, fault_status, robot_st
 from swarm.log.summary import SummaryBuilder, truth_of
 from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
+from swarm.net.clock import WallClock
+from swarm.net.host import open_clocked
 from swarm.net.sched import lower_priority
-from swarm.net.zenoh_bus import Bus, free_port, install_stop_handlers, wait_for_port
+from swarm.net.security import KeyDir
+from swarm.net.zenoh_bus import (
+    Bus,
+    free_port,
+    install_stop_handlers,
+    load_zenoh_config,
+    wait_for_port,
+)
 from swarm.wire import event_msg, keys, kind_of_key
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]
@@ -52,6 +62,8 @@ class LaunchOptions:
     viewer: bool = True  # the recorder writes the viewer file beside the raw log
     live: tuple[str, int] | None = None  # (host, port) of the live Foxglove view
     probe_every: int = 5  # robots 0, K, 2K, ... are latency probes (swarm agent --latency-probe)
+    secure: str | None = None  # key directory (swarm keys init): TLS, identities, ACL
+    zenoh_config: str | None = None  # a user's Zenoh settings, for every process
 
 
 @dataclass
@@ -72,7 +84,9 @@ class Launcher:
     def __init__(self, opts: LaunchOptions) -> None:
         self.opts = opts
         self.port = opts.port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.keys = None if opts.secure is None else KeyDir.load(opts.secure)
+        self.endpoint = f"{'tls' if self.keys else 'tcp'}/127.0.0.1:{self.port}"
+        self.security: dict = {"mode": "plain"}  # what the probe found (a secure launch)
         self.children: list[Child] = []
         self._stopping = False
         self.monitor: _Monitor | None = None  # what run_launch learns from the bus
@@ -97,12 +111,25 @@ class Launcher:
         self.children.append(child)
         return child
 
+    def security_args(self) -> list[str]:
+        """``--secure`` and ``--zenoh-config`` for a child."""
+        out = [] if self.opts.secure is None else ["--secure", str(self.opts.secure)]
+        return out + ([] if not self.opts.zenoh_config else
+                      ["--zenoh-config", str(self.opts.zenoh_config)])
+
     def start_all(self) -> None:
         o = self.opts
-        common = ["--connect", self.endpoint, "--prefix", o.prefix]
-        self.spawn("hub", "0", ["hub", "--port", str(self.port)])
+        common = ["--connect", self.endpoint, "--prefix", o.prefix, *self.security_args()]
+        self.spawn("hub", "0", ["hub", "--port", str(self.port), "--prefix", o.prefix,
+                                *self.security_args()])
         if not wait_for_port("127.0.0.1", self.port, 15.0):
             raise RuntimeError(f"the hub did not listen on port {self.port} within 15 s")
+        if self.keys is not None:  # before any other process: nobody else hears the probe
+            from swarm.launch.probe import probe_rights
+
+            overrides = None if not o.zenoh_config else load_zenoh_config(o.zenoh_config)
+            self.security = probe_rights(self.endpoint, o.prefix,
+                                         self.keys.identity("launcher"), overrides=overrides)
         if o.record or o.live:
             from swarm.launch.recording import recorder_args, wait_for_recorder
             rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common,
@@ -113,8 +140,10 @@ class Launcher:
                                        "--start-timeout", str(o.start_timeout_s)])
         for i in range(o.scenario.robots):
             probe = ["--latency-probe"] if i % max(1, o.probe_every) == 0 else []
+            skew = o.faults.skew_for(i)
             self.spawn("agent", str(i), ["agent", *o.scenario_args, "--id", str(i), *common,
                                          *o.faults.net_for(i).agent_args(), *probe,
+                                         *(["--clock-skew", str(skew)] if skew else []),
                                          *o.extra_agent_args])
 
     def find(self, role: str, ident: str) -> Child | None:
@@ -212,6 +241,7 @@ class _Monitor:
 
     def __init__(self, sc: Scenario) -> None:
         self.sc = sc
+        self.clock: WallClock = WallClock()  # the launcher's, on the swarm's time
         self.lock = threading.Lock()
         self.builder: SummaryBuilder | None = None
         self.pending: list[tuple[str, dict]] = []
@@ -224,9 +254,11 @@ class _Monitor:
         self.stalled: set[int] = set()  # groups whose L has stopped falling (stall events)
         self.gone: dict[int, str] = {}  # robots dropped or frozen: "dropped", "frozen"
         self.monitor_errors = 0  # messages the bookkeeping failed on (a bug if ever > 0)
-        # the stop event's time: what was sent later is not the run's (as in swarm analyze)
-        self.t_stop_ns: int | None = None
         self.monitor_last_error = ""
+        #: The t_ns of the launcher's stop event: what was sent later is not the run's (as
+        #: ``swarm analyze`` reads the log, so that the two agree).
+        self.stop_ns: int | None = None
+        self.after_stop: set = set()  # robot ids and kinds heard from after the stop
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
         kind = kind_of_key(key)
@@ -258,11 +290,13 @@ class _Monitor:
                     self.stalled.discard(m.get("group", -1))
                 elif k in ("drop", "freeze") and m.get("robot") is not None:
                     self.gone[m["robot"]] = fault_status(k)
+            if self.stop_ns is not None and m["t_ns"] > self.stop_ns:
+                # (sent after the stop: the run's messages of that sender are all in)
+                self.after_stop.add(m["id"] if kind in ("robot_state", "estimate") else kind)
+                return
             if self.builder is None:
                 if kind in ("goal", "event", "members"):
                     self.pending.append((kind, m))
-            elif self.t_stop_ns is not None and m["t_ns"] > self.t_stop_ns:
-                pass  # after the end of the run
             elif m["t_ns"] >= self.t0_ns or kind == "event":
                 self.builder.feed(kind, m)
 
@@ -294,7 +328,7 @@ def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
     rt = Table(title="robots", title_justify="left")
     for col in ("id", "rate Hz", "mode", "stuck s", "qp", "nbrs", "abs age ms"):
         rt.add_column(col, justify="right")
-    now = time.time_ns()
+    now = mon.clock()
     for rid, m in sorted(robots.items())[:40]:
         rate = 1.0 / m["dt_s"] if m["dt_s"] > 0 else 0.0
         mode = robot_status(m, now, gone.get(rid))
@@ -311,7 +345,7 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -
     """Carry out one timed fault and publish it as an event (recorded like any message)."""
     details = {"robot": f.target} if f.target >= 0 else {}
     # publish before acting: after a hub kill nothing would get through
-    bus.put(keys.event(prefix, "fault"), event_msg(time.time_ns(), f.action, f.describe(),
+    bus.put(keys.event(prefix, "fault"), event_msg(bus.clock(), f.action, f.describe(),
                                                    **details))
     if f.action == "drop":
         launcher.signal_child("agent", str(f.target), signal.SIGKILL)
@@ -352,6 +386,22 @@ def _monitor(inbox, mon: _Monitor, halt: threading.Event,
             return
 
 
+def _clock_report(robots: dict[int, dict], faults: FaultPlan) -> dict:
+    """The summary's ``clock``: the offsets the robots last reported (their swarm clock
+    minus their own wall clock), the round trips those rest on, and ``error_ms``, the
+    largest |offset + injected skew|: on one machine every process shares the kernel's
+    clock, so the true offset of a robot is minus its skew."""
+    offs = {rid: m["clock_offset_ms"] for rid, m in robots.items() if "clock_offset_ms" in m}
+    if not offs:
+        return {}
+    errs = [abs(v + faults.skew_for(rid)) for rid, v in offs.items()]
+    rtts = sorted(m["clock_rtt_ms"] for m in robots.values() if "clock_rtt_ms" in m)
+    return {"robots": len(offs), "offset_ms_min": round(min(offs.values()), 3),
+            "offset_ms_max": round(max(offs.values()), 3),
+            "rtt_ms_median": round(rtts[len(rtts) // 2], 3) if rtts else None,
+            "error_ms_max": round(max(errs), 3)}
+
+
 def run_launch(opts: LaunchOptions, console=None) -> dict:
     """Run one launch to the end; returns the summary dict."""
     from rich.console import Console
@@ -365,12 +415,17 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     mon = launcher.monitor = _Monitor(sc)  # (a sampler reads it: the robots' latest states)
     reason = "duration"
     wall0 = time.monotonic()
+    clock_report: dict = {}
     try:
         launcher.start_all()
         if opts.live is not None:
             console.print(f"live view: open ws://{opts.live[0]}:{opts.live[1]} in Foxglove or "
                           "Lichtblick", highlight=False)
-        with Bus(opts.prefix, connect=[launcher.endpoint]) as bus:
+        identity = None if launcher.keys is None else launcher.keys.identity("launcher")
+        overrides = None if not opts.zenoh_config else load_zenoh_config(opts.zenoh_config)
+        bus, clock, sync = open_clocked(opts.prefix, [launcher.endpoint], identity, overrides)
+        mon.clock = clock
+        with contextlib.closing(bus):
             # the monitor drains its queue a few times a second: no wake-up per message
             inbox = bus.subscribe_drained(keys.everything(opts.prefix), None, capacity=1 << 17)
             # the start of the run, seen at once: the monitor, at its lower priority, can
@@ -420,7 +475,7 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 t_run_at.append(t_run)
                 for text in opts.faults.net_descriptions():  # recorded with the run
                     bus.put(keys.event(opts.prefix, "fault"),
-                            event_msg(time.time_ns(), "net-fault", text))
+                            event_msg(clock(), "net-fault", text))
                 schedule = list(opts.faults.timed)
                 while not failed:
                     if stop.wait(0.25):
@@ -457,16 +512,27 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 line.done()
                 # the end of the run, recorded like any message: an analysis of the log
                 # stops here, before the processes are ended one by one
-                t_stop = time.time_ns()
+                t_stop = clock()
                 with mon.lock:
-                    mon.t_stop_ns = t_stop
+                    mon.stop_ns = t_stop
                 bus.put(keys.event(opts.prefix, "stop"),
                         event_msg(t_stop, "stop", f"launcher stopping: {reason}"))
                 halt.set()
                 monitor.join(5.0)
                 if live is not None:
                     live.stop()
-            inbox.drain(mon.on_message, budget_s=2.0)  # what arrived since the last look
+            # what arrived since the last look, and what was still on its way at the stop:
+            # each sender's messages come in order, so once a live robot's state, an
+            # abstract state and a goal sent after the stop are in, so is the run
+            end_wait = time.monotonic() + 1.0
+            while True:
+                inbox.drain(mon.on_message, budget_s=2.0)
+                with mon.lock:
+                    live = {int(i) for i in mon.alive if i.isdigit()}
+                    done = live <= mon.after_stop and {"abstract", "goal"} <= mon.after_stop
+                if done or time.monotonic() >= end_wait:
+                    break
+                time.sleep(0.02)
             with mon.lock:
                 builder = mon.builder
                 if builder is None:  # the run never started: the same keys, all empty
@@ -482,6 +548,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
                 if mon.monitor_errors:
                     summary["monitor_errors"] = {"count": mon.monitor_errors,
                                                  "last": mon.monitor_last_error}
+                clock_report = _clock_report(mon.robots, opts.faults)
+            sync.stop()
     finally:
         launcher.stop_all()
         restore_signals()
@@ -489,6 +557,9 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     summary.update(exit_report(launcher.children))
     summary["stopped_because"] = "stalled" if reason == "duration" and summary.get("stalled") \
         else reason
+    summary["security"] = launcher.security
+    if clock_report:
+        summary["clock"] = clock_report
     if opts.record:
         summary["record"] = opts.record
         if opts.viewer:

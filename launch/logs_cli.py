@@ -66,6 +66,7 @@ def default_recovered_path(path: str) -> str:
 
 @_one_line_errors
 def cmd_record(args: argparse.Namespace) -> int:
+    from swarm.launch.common import identity_of, zenoh_overrides
     from swarm.launch.viewing import check_view_port, live_address
     from swarm.log.mcaplog import run_metadata
     from swarm.log.viewer import viewer_path_for
@@ -81,6 +82,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise UsageError(f"no hub answers at {', '.join(connect)}: start one there "
                          f"(swarm hub --port PORT), or record a swarm launch (it records "
                          f"by default)")
+    identity = identity_of(args, "recorder")
+    overrides = zenoh_overrides(args)
     md = run_metadata(None, sys.argv, "record", prefix=args.prefix)
     if args.metadata:
         try:
@@ -110,7 +113,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     try:
         stats = run_recorder(args.prefix, connect, args.file, metadata=md, viewer_path=viewer,
-                             live=live, on_live=on_live)
+                             live=live, on_live=on_live, identity=identity,
+                             overrides=overrides)
     except ConnectionError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:

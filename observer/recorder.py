@@ -28,6 +28,8 @@ import msgpack
 
 from swarm.log.mcaplog import McapRecorder
 from swarm.log.viewer import SceneInfo, ViewerFeed, ViewerFile
+from swarm.net.clock import ClockSync, WallClock
+from swarm.net.security import Identity
 from swarm.net.zenoh_bus import Bus, install_stop_handlers
 from swarm.wire import keys
 
@@ -79,11 +81,14 @@ def run_recorder(
     viewer_path: str | os.PathLike | None = None,
     live: tuple[str, int] | None = None,
     on_live: Callable[[str], None] | None = None,
+    identity: Identity | None = None,
+    overrides: dict | None = None,
 ) -> dict:
     """Record ``{prefix}/**`` into ``path`` until ``stop`` is set (or SIGINT/SIGTERM).
 
     The file appears once the subscriber is declared (the launcher waits for it),
-    then the liveliness token ``{prefix}/alive/recorder/0`` is declared.
+    then the liveliness token ``{prefix}/alive/recorder/0`` is declared.  Log times are
+    on the swarm's clock (:mod:`swarm.net.clock`), like every sender's ``t_ns``.
 
     Args:
         path: the raw log (None: none, e.g. a live view alone).
@@ -135,7 +140,12 @@ def run_recorder(
     view: ViewerFile | None = None
     server = None
     try:
-        bus = open_bus(prefix, connect)
+        bus = open_bus(prefix, connect, identity, overrides)
+        clock = WallClock()
+        sync = ClockSync(clock, bus.hub_time_sample)
+        sync.wait_synced(5.0)
+        sync.start()
+        bus.clock = clock
         try:
             bus.subscribe_raw(keys.everything(prefix), on_sample)
             sinks: list = []
@@ -179,13 +189,15 @@ def run_recorder(
                     if closer is not None:
                         closer.close()
         finally:
+            sync.stop()
             bus.close()
     finally:
         restore_signals()
     return stats
 
 
-def open_bus(prefix: str, connect: list[str]) -> Bus:
-    """An open client Bus, or :class:`swarm.net.zenoh_bus.BusError` (a ConnectionError, one
-    line) if no hub answers in time."""
-    return Bus(prefix, connect=connect).open()
+def open_bus(prefix: str, connect: list[str], identity: Identity | None = None,
+             overrides: dict | None = None) -> Bus:
+    """An open client Bus, or :class:`swarm.net.zenoh_bus.HubRefused` (a ConnectionError,
+    one line) if no hub answers in time or the hub refuses this process."""
+    return Bus(prefix, connect=connect, identity=identity, overrides=overrides).open()

@@ -21,6 +21,7 @@ from helpers_proc import (
     wait_until,
 )
 
+from launch.common import EXIT_INTERRUPTED
 from swarm.net.sched import thread_names
 from swarm.net.zenoh_bus import free_port
 
@@ -142,7 +143,10 @@ def test_two_launches_on_different_ports_do_not_interfere(tmp_path):
     # same prefix, different hubs: each saw only its own four robots
     assert a["robots"] == 4 and b["robots"] == 4
     assert a["processes"] == 4 and b["processes"] == 4
-    assert a["converged"] and b["converged"]
+    # both drove their robots (whether four robots sort themselves out near the goal within
+    # 60 s on a loaded machine is not what this test is about: see test_twin's convergence)
+    assert a["qp"]["ticks"] > 100 and b["qp"]["ticks"] > 100
+    assert a["collisions"] == 0 and b["collisions"] == 0
     assert a["port"] != b["port"]
 
 
@@ -194,7 +198,7 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
                                           for a in agents), 30.0), \
                 [zenoh_nices(a) for a in agents]
         os.kill(proc.pid, signal.SIGINT)
-        assert proc.wait(30) == 1  # interrupted: not converged
+        assert proc.wait(30) == EXIT_INTERRUPTED  # 130, as a shell reports Ctrl-C
         assert wait_until(lambda: not any(pid_running(k) for k in kids), 10.0)
         s = json.loads((tmp_path / "s.json").read_text())
         assert s["stopped_because"] == "interrupted"

@@ -99,7 +99,11 @@ def test_lyapunov_does_not_increase_between_ticks(path, seed):
     rise = np.diff(big_l)
     held = ~relaxed[:-1]
     assert held.mean() > 0.9
-    assert np.all(rise[held] <= c * h[held] ** 2), rise[held].max()
+    # a detour (docs/math.md section 5, "Deadlock") drops the convergence row on purpose:
+    # the bound holds on the ticks where no robot detoured and no row was relaxed
+    kept = held & ~tr["detour"][:-1]
+    assert np.all(rise[kept] <= c * h[kept] ** 2), rise[kept].max()
+    assert kept.mean() > 0.3
     assert big_l[-1] < 1e-2 * big_l[0]
     assert res.summary["collisions_true"] == 0
 

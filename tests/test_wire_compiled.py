@@ -25,6 +25,7 @@ _EXTRA_VALID = {
                                     [0.0, 0.5], 0.01),
     "bid_reply": wire.bid_reply(2, 1, 0, 1, 0.52),
     "bodies_request": wire.bodies_request(3),
+    "hub_time": wire.hub_time_msg(10**18, True, "a1b2c3", rtt_ms=0.4),
     "robot_state_brief": {k: VALID["robot_state"][k]
                           for k in ("schema", "id", "t_ns", "group", "p", "u")},
 }

@@ -227,6 +227,9 @@ def run_twin(
     plan = faults or FaultPlan()
     if any(f.action.endswith("-hub") for f in plan.timed):
         raise FaultError("--kill-hub has no meaning in the twin: it has no hub")
+    if plan.clock_skew:
+        raise FaultError("--clock-skew has no meaning in the twin: its nodes share one "
+                         "simulated clock")
     world = _World(sc, prefix, t0_ns, scope, plan)
     robot = sc.robot
     walls = obstacle_edges(sc.obstacles)
@@ -263,6 +266,7 @@ def run_twin(
     tr_t: list[float] = []
     tr_L: list[float] = []
     tr_relaxed: list[bool] = []
+    tr_detour: list[bool] = []
     tr_x: list[np.ndarray] = []
     next_progress = t0_ns + 1_000_000_000
     sup, t = world.supervisor, t0_ns
@@ -309,6 +313,7 @@ def run_twin(
             tr_x.append(x_true)
             tr_L.append(lyapunov(x_true, sup.mission.active[0].seq.current, gains))
             tr_relaxed.append(any(r.last_tick.report.convergence_relaxed for r in ticked))
+            tr_detour.append(any(r.last_tick.mode == "detour" for r in ticked))
         if progress is not None and t >= next_progress:
             next_progress += 1_000_000_000
             g = builder.main_group()
@@ -333,5 +338,6 @@ def run_twin(
                                                        for r in world.robots]))
     if trace:
         result.trace = {"t": np.array(tr_t), "L": np.array(tr_L),
-                        "convergence_relaxed": np.array(tr_relaxed), "x": np.array(tr_x)}
+                        "convergence_relaxed": np.array(tr_relaxed),
+                        "detour": np.array(tr_detour), "x": np.array(tr_x)}
     return result

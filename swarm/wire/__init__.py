@@ -24,10 +24,12 @@ from swarm.wire.messages import (
     estimate_msg,
     event_msg,
     goal_msg,
+    hub_time_msg,
     members_msg,
     robot_state_msg,
 )
 from swarm.wire.schema import (
+    FAULT_EVENTS,
     JSON_SCHEMAS,
     KINDS,
     MAX_ABS,
@@ -35,6 +37,7 @@ from swarm.wire.schema import (
     MAX_ID,
     MODES,
     QP_STATUSES,
+    ROBOT_EVENTS,
     SCHEMA_VERSION,
     DecodeCounter,
     WireError,
@@ -47,7 +50,8 @@ __all__ = [
     "DecodeCounter", "encode_brief", "decode_brief", "unpack_brief", "brief_of", "BRIEF",
     "Brief", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES", "QP_STATUSES",
     "robot_state_msg", "estimate_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg",
-    "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply",
+    "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply", "hub_time_msg",
+    "FAULT_EVENTS",
 ]
 
 #: Kinds whose payload names a robot, and the kinds that name a group: the id in the key
@@ -75,7 +79,8 @@ def decode(data: bytes, kind: str, key: str | None = None) -> dict:
     """Decode and validate one payload of ``kind``; raises WireError if it does not fit.
 
     With ``key``, the id in the key must match the payload's: ``robot/{id}/...`` for a
-    robot's messages, ``group/{g}/...`` for a group's.
+    robot's messages, ``group/{g}/...`` for a group's; and an event's kind must be the
+    one its key names (``event/{kind}``; ``event/fault`` carries the faults).
     """
     m = validate(unpack(data), kind)
     if key is not None:
@@ -91,9 +96,17 @@ def check_key(m: dict, kind: str, key: str) -> None:
     elif kind in _GROUP_KEYED and id_of_key(key) != str(m["group"]):
         raise WireError(f"group {m['group']} does not match key {key}")
     elif kind == "event":
+        # a robot's own events (stuck, free again) live under its own keys; any other
+        # key names its kind: who may publish on a key may publish that kind only
         parts = key.split("/")
-        if len(parts) >= 4 and parts[-3] == "robot" and str(m.get("robot")) != parts[-2]:
-            raise WireError(f"a robot's event of robot {m.get('robot')} on key {key}")
+        if len(parts) >= 4 and parts[-3] == "robot" and parts[-1] == "event":
+            if str(m.get("robot")) != parts[-2] or m["kind"] not in ROBOT_EVENTS:
+                raise WireError(f"a robot's event {m['kind']!r} of robot {m.get('robot')} "
+                                f"on key {key}")
+            return
+        k = parts[-1]
+        if m["kind"] != k and not (k == "fault" and m["kind"] in FAULT_EVENTS):
+            raise WireError(f"event kind {m['kind']!r} does not match key {key}")
 
 
 def decode_brief(data: bytes, key: str | None = None) -> dict:

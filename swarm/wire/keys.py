@@ -57,6 +57,11 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{prefix}/robot/*/*/cell/{cell[0]}/{cell[1]}"
 
     @staticmethod
+    def all_cell_updates(prefix: str) -> str:
+        """Every robot's states and estimates in any cell (the right to read them all)."""
+        return f"{prefix}/robot/*/*/cell/**"
+
+    @staticmethod
     def robot_bid(prefix: str, rid: int | str) -> str:
         """A robot's queryable for the rounds of a split auction."""
         return f"{prefix}/robot/{rid}/bid"
@@ -142,6 +147,19 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
     def control(prefix: str, target: str) -> str:
         """Commands from the launcher to a process."""
         return f"{prefix}/control/{target}"
+
+    # -- the hubs' clocks (outside every prefix: a hub serves every swarm it routes) --
+    @staticmethod
+    def hub_time(zid: str) -> str:
+        """The queryable of one hub that answers with its clock (docs/security.md).  A
+        verbatim chunk (``@swarm``): no subscriber's wildcard, ``{prefix}/**`` included,
+        matches it."""
+        return f"@swarm/hub/{zid}/time"
+
+    @staticmethod
+    def hub_times() -> str:
+        """Every hub's clock queryable."""
+        return "@swarm/hub/*/time"
 
     @staticmethod
     def everything(prefix: str) -> str:
