@@ -34,3 +34,11 @@ def test_the_observer_killed_for_good_changes_nothing(tmp_path):
     rc, s = _launch(tmp_path, "paper-4-robots", "--duration", "60", "--kill-observer", "2")
     _ok(rc, s)
     assert any("kill observer" in f or "observer" in f for f in s["faults"])
+
+
+def test_a_split_by_auction_and_a_merge_by_consensus(tmp_path):
+    # after the split each subgroup's robots estimate their own subgroup, after the merge
+    # the merged group (docs/consensus.md section 5): both get to their goals
+    rc, s = _launch(tmp_path, "split-auction")
+    _ok(rc, s)
+    assert s["splits"] == 1 and s["merges"] == 1

@@ -85,17 +85,20 @@ def _blocked_robot(detour: bool) -> RobotNode:
     return RobotNode(cfg, start_ns=0)
 
 
-def _run(node: RobotNode, seconds: float) -> list:
-    """Tick the node with a fresh abstract state and goal pulling it into a body."""
+def _run(node: RobotNode, seconds: float, body: bool = True, mu1=lambda _t: 0.0) -> list:
+    """Tick the node with a fresh abstract state and goal pulling it into a body (or, with
+    ``body`` False, into a live robot that does not move); ``mu1(t_s)``: the group's
+    centroid, to make its L fall."""
     outs = []
     t = 0
     while t <= seconds * S:
-        node.on_message("abstract_brief", "k", abstract_msg(0, 1, t, [0, 0, 0, 1.0, 0.5],
-                                                             [0, 1, 2, 3]), t)
+        node.on_message("abstract_brief", "k", abstract_msg(
+            0, 1, t, [mu1(t / S), 0, 0, 1.0, 0.5], [0, 1, 2, 3]), t)
         node.on_message("goal", "k", goal_msg(0, 1, t, [3, 0, 0, 1.0, 0.5], [1, 1, .8, .8, .8],
                                               0, True), t)
         node.on_brief((7, 0, t, 0.65, 0.0, 0.0, 0.0), t)  # the body keeps saying where
-        node.table.confirm_bodies([7])
+        if body:
+            node.table.confirm_bodies([7])
         outs += node.step(t, lambda t=t: t)
         t = node.next_step_ns()
     return outs
@@ -125,6 +128,25 @@ def test_a_robot_behind_a_body_detours_round_it_with_the_detour_on():
     d = [math.hypot(m["p"][0] - 0.65, m["p"][1]) for m in states]
     assert min(d) >= 0.5 - 1e-6
     assert states[-1]["p"][0] > 0.65
+
+
+def _first_detour_s(outs: list) -> float | None:
+    t = [o.msg["t_ns"] / S for o in outs if o.kind == "robot_state" and o.msg["mode"] == "detour"]
+    return t[0] if t else None
+
+
+def test_in_open_space_a_robot_puts_off_its_detour_while_its_group_still_progresses():
+    # blocked by a live robot, with its group's L flat: stuck, and it detours after 1 s
+    flat = _run(_blocked_robot(detour=True), 7.0, body=False)
+    assert 1.0 <= _first_detour_s(flat) <= 1.2
+    # the same, with its group's L falling fast (robots sorting themselves out near the
+    # goal): slow, not stuck, until it has put its detour off for detour_max_s (4 s)
+    falling = _run(_blocked_robot(detour=True), 7.0, body=False,
+                   mu1=lambda ts: 2.9 * (1.0 - math.exp(-0.5 * ts)))
+    assert 4.0 <= _first_detour_s(falling) <= 5.5
+    # next to a body it detours at once, whatever its group does
+    body = _run(_blocked_robot(detour=True), 7.0, mu1=lambda ts: 2.9 * (1.0 - math.exp(-0.5 * ts)))
+    assert 1.0 <= _first_detour_s(body) <= 1.2
 
 
 # ---------------------------------------------------------------------------- the group
@@ -169,8 +191,9 @@ def test_a_block_of_a_robots_size_on_the_way_stalls_the_group_without_the_detour
 
 @pytest.mark.slow
 def test_survivors_behind_dropped_robots_get_there_with_the_detour():
+    # seed 1 leaves a survivor in a pocket between two bodies: out of it by 70 s
     sc = load_scenario(EXAMPLES_DIR / "paper-20-robots.toml").with_overrides(seed=1,
-                                                                            duration_s=60.0)
+                                                                            duration_s=120.0)
     plan = parse_fault_args(sc.robots, sc.seed, drops=["random:4@5"])
     off = run_twin(_detour(sc, False), faults=plan).summary
     assert not off["converged"] and off["stopped_because"] == "stalled"
@@ -185,4 +208,6 @@ def test_survivors_behind_dropped_robots_get_there_with_the_detour():
     assert on["collisions"] == 0 and on["collisions_true"] == 0
     stuck = {e["robot"] for e in events if e["kind"] == "stuck"}
     assert stuck - set(on["dropped"])  # survivors were stuck, and got out
-    assert set(on["stalls"]["robots"]) == stuck and on["stalls"]["count"] == 0
+    # the group stood still for a while (the survivor in the pocket), and got out
+    assert set(on["stalls"]["robots"]) == stuck and on["stalls"]["ended"]
+    assert not on["stalled"]

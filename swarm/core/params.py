@@ -63,10 +63,12 @@ class ControlParams:
     max_extrapolation_s: float = 1.0
     # deadlock (docs/math.md section 5, "Deadlock"): a robot that wants to move
     # (|u*| >= stuck_min_speed) but moves at less than stuck_ratio |u*| with rows active
-    # for stuck_after_s is stuck; it then detours (unless detour is off) for at most
-    # detour_max_s, or until nothing blocks u* any more
+    # for stuck_after_s, while its group's L fell by less than stuck_progress of itself,
+    # is stuck; it then detours (unless detour is off) for at most detour_max_s, or until
+    # nothing blocks u* any more
     detour: bool = True
     stuck_after_s: float = 1.0
+    stuck_progress: float = 0.2
     stuck_ratio: float = 0.2
     stuck_min_speed: float = 0.03
     detour_max_s: float = 4.0

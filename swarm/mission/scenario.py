@@ -232,6 +232,7 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     "control": {
         "gains": list, "safety": str, "watchdog_s": _NUM, "max_neighbours": int,
         "recovery_gain": _NUM, "detour": bool, "stuck_after_s": _NUM, "detour_max_s": _NUM,
+        "stuck_progress": _NUM,
     },
     "observer": {"rate_hz": _NUM, "mode": str, "noise_m": _NUM},
     "estimator": {"mode": str, "k_p": _NUM, "k_i": _NUM, "gamma": _NUM, "dt_max_s": _NUM,
@@ -369,6 +370,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         detour=ct.get("detour", True),
         stuck_after_s=_positive(ct.get("stuck_after_s", 1.0), "control.stuck_after_s"),
         detour_max_s=_positive(ct.get("detour_max_s", 4.0), "control.detour_max_s"),
+        stuck_progress=_unit(ct.get("stuck_progress", 0.2), "control.stuck_progress"),
     )
     phase = rb.get("phase", "random")
     if phase not in ("random", "aligned"):
@@ -485,6 +487,13 @@ def _estimator_params(es: dict) -> EstimatorParams:
             f"for steps of dt_max_s = {p.dt_max:g} s (docs/consensus.md section 2: the test "
             f"k_i^2 dt lambda^2 < gamma + k_p lambda for lambda up to 2)")
     return p
+
+
+def _unit(value: float, what: str) -> float:
+    v = float(value)
+    if not 0.0 <= v <= 1.0:
+        raise ScenarioError(f"{what} must be in [0, 1] (got {value})")
+    return v
 
 
 def _fraction(value: float, what: str) -> float:

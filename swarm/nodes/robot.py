@@ -21,10 +21,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.core.consensus import EstimatorParams
+from swarm.core.control import lyapunov
 from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
-from swarm.core.tick import TickResult, control_tick, detour_side, stop_tick
+from swarm.core.tick import (
+    Neighbours,
+    TickResult,
+    control_tick,
+    detour_side,
+    segment_distances,
+    stop_tick,
+)
 from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.nodes.base import Clock, Node, Put, Subscription
 from swarm.nodes.bodies import GoneTracker
@@ -134,6 +142,8 @@ class RobotNode(Node):
         self._events: list[dict] = []  # this robot's own events, sent with its next state
         self._stuck_told = False
         self._stuck_since = 0  # when the stuck spell that was told began
+        self._stuck_l = 0.0  # the group's L when this robot's slow spell began
+        self._slow_ns = 0  # how long its detour was put off while its group progressed
         self._lat_abstract: list[float] = []
         self._lat_neighbour: list[float] = []
         self._drain_ns = start_ns
@@ -346,7 +356,24 @@ class RobotNode(Node):
             return self.pose
         return unicycle_step(*self.pose, self.cmd[0], self.cmd[1], (t_ns - self.last_ns) * 1e-9)
 
-    def _deadlock(self, res: TickResult, now_ns: int, dt_s: float) -> None:
+    def _near_obstacle(self, nb: Neighbours) -> bool:
+        """A body (a dead or silent robot) or a wall within epsilon of this robot's P."""
+        q, robot = self.own_p, self.cfg.robot
+        if q is None:
+            return False
+        eps = robot.epsilon
+        qx, qy = float(q[0]), float(q[1])
+        for (px, py), still in zip(nb.positions, nb.static, strict=True):
+            if still and math.hypot(px - qx, py - qy) <= eps:
+                return True
+        walls = self.cfg.walls
+        if walls is not None and len(walls):
+            dist, _ = segment_distances(np.array([qx, qy]), walls)
+            return bool(dist.min() <= eps)
+        return False
+
+    def _deadlock(self, res: TickResult, now_ns: int, dt_s: float,
+                  big_l: float | None) -> None:
         """Tell a stuck robot, start and end its detours (docs/math.md section 5,
         "Deadlock").
 
@@ -387,11 +414,22 @@ class RobotNode(Node):
                     now_ns, "free", f"robot {rid} free again after {len(self._detour_sides)} "
                     f"detour(s)", robot=rid))
             self.stuck_ns = 0
+            self._slow_ns = 0
             self._detour_sides = []
             self._stuck_told = False
             return
+        if self.stuck_ns == 0:
+            self._stuck_l = math.inf if big_l is None else big_l
         self.stuck_ns += round(dt_s * 1e9)
         if self.stuck_ns < control.stuck_after_s * 1e9:
+            return
+        if big_l is not None and big_l < (1.0 - control.stuck_progress) * self._stuck_l \
+                and self._slow_ns < control.detour_max_s * 1e9:
+            # slow, not stuck: in open space, its group still gets nearer its goal
+            # (robots that sort themselves out near it); watch the next stretch, for at
+            # most detour_max_s in all
+            self._slow_ns += self.stuck_ns
+            self.stuck_ns = 0
             return
         side = 0
         if control.detour and res.blocked_from is not None:
@@ -470,7 +508,11 @@ class RobotNode(Node):
             res = control_tick(self.pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
                                self.qp, max(period * 1e-9, dt_actual), cfg.walls, self.detour,
                                hint)
-        self._deadlock(res, now_ns, dt_actual)
+        # the group's L, for the stuck rule (None: detour at once, next to a body or a wall)
+        big_l = None
+        if res.mode in ("run", "detour") and not self._near_obstacle(nb):
+            big_l = lyapunov(ab[0], gl[0], gl[1])
+        self._deadlock(res, now_ns, dt_actual, big_l)
         self.last_tick = res
         self.cmd = (res.v, res.omega)
         self.seq += 1
