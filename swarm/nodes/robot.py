@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -373,7 +374,7 @@ class RobotNode(Node):
         return False
 
     def _deadlock(self, res: TickResult, now_ns: int, dt_s: float,
-                  big_l: float | None) -> None:
+                  group_l: Callable[[], float | None]) -> None:
         """Tell a stuck robot, start and end its detours (docs/math.md section 5,
         "Deadlock").
 
@@ -418,6 +419,7 @@ class RobotNode(Node):
             self._detour_sides = []
             self._stuck_told = False
             return
+        big_l = group_l()
         if self.stuck_ns == 0:
             self._stuck_l = math.inf if big_l is None else big_l
         self.stuck_ns += round(dt_s * 1e9)
@@ -509,9 +511,9 @@ class RobotNode(Node):
                                self.qp, max(period * 1e-9, dt_actual), cfg.walls, self.detour,
                                hint)
         # the group's L, for the stuck rule (None: detour at once, next to a body or a wall)
-        big_l = None
-        if res.mode in ("run", "detour") and not self._near_obstacle(nb):
-            big_l = lyapunov(ab[0], gl[0], gl[1])
+        def big_l() -> float | None:  # asked only of a robot that is slow
+            return None if self._near_obstacle(nb) else lyapunov(ab[0], gl[0], gl[1])
+
         self._deadlock(res, now_ns, dt_actual, big_l)
         self.last_tick = res
         self.cmd = (res.v, res.omega)
