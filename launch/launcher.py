@@ -292,7 +292,7 @@ class _Monitor:
                     self.gone[m["robot"]] = fault_status(k)
             if self.stop_ns is not None and m["t_ns"] > self.stop_ns:
                 # (sent after the stop: the run's messages of that sender are all in)
-                self.after_stop.add(m["id"] if kind in ("robot_state", "estimate") else kind)
+                self.after_stop.add(m["id"] if kind == "robot_state" else kind)
                 return
             if self.builder is None:
                 if kind in ("goal", "event", "members"):
@@ -362,6 +362,10 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -
 MONITOR_NICE = 10
 
 
+#: The part of the key of a robot's estimate message (swarm.wire.keys.robot_estimate).
+ESTIMATE_PART = "/estimate"
+
+
 def _monitor(inbox, mon: _Monitor, halt: threading.Event,
              render: Callable[[], None] | None = None) -> None:
     """Drain the launcher's subscription into the monitor a few times a second, and
@@ -376,7 +380,9 @@ def _monitor(inbox, mon: _Monitor, halt: threading.Event,
     lower_priority(MONITOR_NICE)
     while True:
         try:
-            inbox.drain(mon.on_message, budget_s=0.5)
+            # the robots' estimate messages (consensus mode, 30 a second each) are for
+            # their neighbours: their states carry the same estimate for the summary
+            inbox.drain(mon.on_message, budget_s=0.5, skip=ESTIMATE_PART)
             if render is not None:
                 render()
         except Exception as exc:  # a bug in the bookkeeping: say so, keep monitoring

@@ -822,15 +822,19 @@ class Drained:
             yield sample
 
     def drain(self, callback: Callable[[str, dict, int], None], limit: int = 100000,
-              budget_s: float | None = None) -> int:
+              budget_s: float | None = None, skip: str | None = None) -> int:
         """Decode, validate and hand over the queued samples; returns how many.
 
         Stops after ``limit`` samples or ``budget_s`` seconds, so that a caller that
         cannot keep up still gets its loop back (the ring then drops the oldest).
+        ``skip``: samples whose key holds this part are passed over undecoded (the
+        launcher's monitor and the robots' estimate messages, which it does not use).
         """
         n = 0
         for sample in self._queued(limit, budget_s):
             n += 1
+            if skip is not None and skip in str(sample.key_expr):
+                continue
             got = self.bus._receive(sample, self.kind)
             if got is not None:
                 callback(got[0], got[1], self.bus.clock())
