@@ -21,7 +21,7 @@ from helpers_proc import (
     wait_until,
 )
 
-from launch.common import EXIT_INTERRUPTED
+from swarm.launch.common import EXIT_INTERRUPTED
 from swarm.net.sched import thread_names
 from swarm.net.zenoh_bus import free_port
 
