@@ -16,10 +16,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-import msgpack
-
 from swarm.wire import schema as _s
-from swarm.wire.schema import SCHEMA_VERSION, SPECS, WireError
+from swarm.wire.schema import SPECS, WireError
 
 __all__ = ["validate_compiled", "decode_compiled", "compiled_source"]
 
@@ -49,15 +47,7 @@ class _Gen:
     def value(self, t: Any, x: str, name: str, ind: int) -> None:
         cls = t.__class__
         if cls is _s.Num:
-            self.emit(ind, f"c = {x}.__class__")
-            self.emit(ind, "if c is float:")
-            self.emit(ind + 1, f"if not ({t.lo!r} <= {x} <= {t.hi!r}):")
-            self.raise_(ind + 2, f"{name}: non-finite or out of range")
-            self.emit(ind, "elif c is int:")
-            self.emit(ind + 1, f"if not ({t.lo!r} <= {x} <= {t.hi!r}):")
-            self.raise_(ind + 2, f"{name}: out of range")
-            self.emit(ind, "else:")
-            self.raise_(ind + 1, f"{name}: expected a number")
+            self.number(x, name, t.lo, t.hi, "a number", ind)
         elif cls is _s.Int:
             self.emit(ind, f"if {x}.__class__ is not int or not ({t.lo!r} <= {x} <= {t.hi!r}):")
             self.raise_(ind + 1, f"{name}: expected an integer in [{t.lo}, {t.hi}]")
@@ -110,15 +100,20 @@ class _Gen:
 
     def numbers_item(self, e: str, name: str, lim: float, ind: int) -> None:
         """One element of a list of numbers (swarm.wire.schema._numbers)."""
-        self.emit(ind, f"c = {e}.__class__")
+        self.number(e, name, -lim, lim, "numbers", ind)
+
+    def number(self, x: str, name: str, lo: float, hi: float, expected: str,
+               ind: int) -> None:
+        """A float or an int in [lo, hi] (a NaN fails the range too)."""
+        self.emit(ind, f"c = {x}.__class__")
         self.emit(ind, "if c is float:")
-        self.emit(ind + 1, f"if not ({-lim!r} <= {e} <= {lim!r}):")
+        self.emit(ind + 1, f"if not ({lo!r} <= {x} <= {hi!r}):")
         self.raise_(ind + 2, f"{name}: non-finite or out of range")
         self.emit(ind, "elif c is int:")
-        self.emit(ind + 1, f"if not ({-lim!r} <= {e} <= {lim!r}):")
+        self.emit(ind + 1, f"if not ({lo!r} <= {x} <= {hi!r}):")
         self.raise_(ind + 2, f"{name}: out of range")
         self.emit(ind, "else:")
-        self.raise_(ind + 1, f"{name}: expected numbers")
+        self.raise_(ind + 1, f"{name}: expected {expected}")
 
     def obj(self, t: Any, x: str, name: str, ind: int) -> None:
         self.emit(ind, f"if {x}.__class__ is not dict:")
@@ -164,37 +159,20 @@ _CHECKS: dict[str, Callable[[dict], None]] = {}
 
 def validate_compiled(m: Any, kind: str) -> dict:
     """:func:`swarm.wire.validate`, compiled: the same checks, the same result."""
-    if m.__class__ is not dict:
-        raise WireError("payload is not a map")
-    v = m.get("schema")
-    if v.__class__ is not int or v != SCHEMA_VERSION:
-        raise WireError(f"schema version {v!r} is not {SCHEMA_VERSION}")
+    _s.check_header(m)
     check = _CHECKS.get(kind)
     if check is None:
         if kind not in SPECS:
             raise WireError(f"unknown kind {kind!r}")
         check = _CHECKS[kind] = _compile(kind)
-    try:
-        check(m)
-        cross = _s._CROSS.get(kind)
-        if cross is not None:
-            cross(m)
-    except WireError:
-        raise
-    except Exception as exc:  # never let a hostile payload escape as another error type
-        raise WireError(f"invalid ({exc.__class__.__name__})") from None
-    return m
+    return _s.run_checks(m, kind, check)
 
 
 def decode_compiled(data: bytes, kind: str, key: str | None = None) -> dict:
     """:func:`swarm.wire.decode` with the compiled validation."""
-    from swarm.wire import check_key
+    from swarm.wire import check_key, unpack
 
-    try:
-        m = msgpack.unpackb(data, raw=False, strict_map_key=False)
-    except Exception as exc:  # msgpack raises several types on garbage
-        raise WireError(f"not msgpack ({exc.__class__.__name__})") from None
-    validate_compiled(m, kind)
+    m = validate_compiled(unpack(data), kind)
     if key is not None:
         check_key(m, kind, key)
     return m

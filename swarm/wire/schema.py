@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 __all__ = [
@@ -559,16 +560,27 @@ def validate(m: Any, kind: str) -> dict:
     The schema version, every field's type and range, and the checks across fields (the
     abstract state's conventions, docs/math.md section 1; a goal's positive shape).
     """
+    check_header(m)
+    spec = SPECS.get(kind)
+    if spec is None:
+        raise WireError(f"unknown kind {kind!r}")
+    return run_checks(m, kind, spec.body.check)
+
+
+def check_header(m: Any) -> None:
+    """WireError unless ``m`` is a map of this schema version (every kind's first check)."""
     if m.__class__ is not dict:
         raise WireError("payload is not a map")
     v = m.get("schema")
     if v.__class__ is not int or v != SCHEMA_VERSION:
         raise WireError(f"schema version {v!r} is not {SCHEMA_VERSION}")
-    spec = SPECS.get(kind)
-    if spec is None:
-        raise WireError(f"unknown kind {kind!r}")
+
+
+def run_checks(m: dict, kind: str, body_check: Callable[[dict], None]) -> dict:
+    """Run a kind's field checks, then its checks across fields; any other exception a
+    hostile payload raises comes out as a WireError.  Returns ``m``."""
     try:
-        spec.body.check(m)
+        body_check(m)
         cross = _CROSS.get(kind)
         if cross is not None:
             cross(m)
