@@ -14,12 +14,16 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from swarm.launch.common import UsageError
 
 __all__ = ["launch_record_path", "run_folder", "recorder_args", "wait_for_recorder",
            "tail_lines"]
+
+T = TypeVar("T")
 
 
 def launch_record_path(record: str | None, no_record: bool, scenario_name: str) -> str | None:
@@ -40,18 +44,26 @@ def launch_record_path(record: str | None, no_record: bool, scenario_name: str) 
             with open(p, "wb"):
                 pass
             return str(p)
-        Path("runs").mkdir(exist_ok=True)
-        stem = f"runs/{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}"
-        for k in range(1, 1000):
-            name = f"{stem}.mcap" if k == 1 else f"{stem}-{k}.mcap"
-            try:
-                with open(name, "xb"):  # exclusive: two launches never share a file
-                    return name
-            except FileExistsError:
-                continue
-        raise UsageError(f"cannot find a free file name like {stem}.mcap")
+        def create(stem: str) -> str:
+            with open(f"{stem}.mcap", "xb"):  # exclusive: two launches never share a file
+                return f"{stem}.mcap"
+
+        return _first_free(scenario_name, create, ".mcap")
     except OSError as exc:
         raise UsageError(f"cannot write {record or 'runs/'}: {exc.strerror}") from None
+
+
+def _first_free(scenario_name: str, create: Callable[[str], T], like: str) -> T:
+    """``create(stem)`` for the first stem ``runs/<scenario>-<time>[-k]`` it does not
+    find taken (it raises FileExistsError for a taken one)."""
+    Path("runs").mkdir(exist_ok=True)
+    stem = f"runs/{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    for k in range(1, 1000):
+        try:
+            return create(stem if k == 1 else f"{stem}-{k}")
+        except FileExistsError:
+            continue
+    raise UsageError(f"cannot find a free name like {stem}{like}")
 
 
 def run_folder(record: str | None, scenario_name: str) -> Path:
@@ -62,16 +74,11 @@ def run_folder(record: str | None, scenario_name: str) -> Path:
             folder = Path(record[:-5] if record.endswith(".mcap") else record + ".out")
             folder.mkdir(parents=True, exist_ok=True)
             return folder
-        Path("runs").mkdir(exist_ok=True)
-        stem = f"runs/{scenario_name}-{time.strftime('%Y%m%d-%H%M%S')}"
-        for k in range(1, 1000):
-            folder = Path(stem if k == 1 else f"{stem}-{k}")
-            try:
-                folder.mkdir()
-                return folder
-            except FileExistsError:
-                continue
-        raise UsageError(f"cannot find a free folder name like {stem}/")
+        def create(stem: str) -> Path:
+            Path(stem).mkdir()
+            return Path(stem)
+
+        return _first_free(scenario_name, create, "/")
     except OSError as exc:
         raise UsageError(f"cannot write {record or 'runs/'}: {exc.strerror}") from None
 

@@ -114,3 +114,14 @@ def test_error_text_names_units():
     txt = error_text([0.1, -0.2, 0.05, 1.5, -2.0])
     assert txt.startswith("error mu1 +0.100 m")
     assert "theta +0.050 rad" in txt and "s2 -2.000 m2" in txt
+
+
+def test_two_runs_in_one_second_get_their_own_log_and_folder(tmp_path, monkeypatch):
+    from swarm.launch.recording import launch_record_path, run_folder
+
+    monkeypatch.chdir(tmp_path)
+    logs = [launch_record_path(None, False, "s") for _ in range(3)]
+    folders = [run_folder(None, "s") for _ in range(3)]
+    assert len(set(logs)) == 3 and all((tmp_path / p).is_file() for p in logs)
+    assert len(set(folders)) == 3 and all(f.is_dir() for f in folders)
+    assert logs[1].endswith("-2.mcap") and str(folders[2]).endswith("-3")

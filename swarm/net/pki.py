@@ -36,19 +36,20 @@ def make_dir_private(path: Path) -> None:
 
 def write_private(path: Path, data: bytes) -> None:
     """Write a key file readable by its owner only (0600 from its creation on)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.fchmod(fd, 0o600)
-        os.write(fd, data)
-    finally:
-        os.close(fd)
+    _write_mode(path, data, 0o600)
 
 
 def write_public(path: Path, data: bytes) -> None:
     """Write a certificate (public: 0644)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    _write_mode(path, data, 0o644)
+
+
+def _write_mode(path: Path, data: bytes, mode: int) -> None:
+    """Write ``data`` to a file that has ``mode`` from its creation on (whatever the umask
+    or an older file's mode)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     try:
-        os.fchmod(fd, 0o644)
+        os.fchmod(fd, mode)
         os.write(fd, data)
     finally:
         os.close(fd)
