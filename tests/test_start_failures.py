@@ -117,9 +117,11 @@ def test_error_text_names_units():
 
 
 def test_two_runs_in_one_second_get_their_own_log_and_folder(tmp_path, monkeypatch):
+    import swarm.launch.recording as rec
     from swarm.launch.recording import launch_record_path, run_folder
 
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(rec.time, "strftime", lambda _fmt: "20261215-120000")  # one second
     logs = [launch_record_path(None, False, "s") for _ in range(3)]
     folders = [run_folder(None, "s") for _ in range(3)]
     assert len(set(logs)) == 3 and all((tmp_path / p).is_file() for p in logs)
