@@ -370,7 +370,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         detour=ct.get("detour", True),
         stuck_after_s=_positive(ct.get("stuck_after_s", 1.0), "control.stuck_after_s"),
         detour_max_s=_positive(ct.get("detour_max_s", 4.0), "control.detour_max_s"),
-        stuck_progress=_unit(ct.get("stuck_progress", 0.2), "control.stuck_progress"),
+        stuck_progress=_fraction(ct.get("stuck_progress", 0.2), "control.stuck_progress",
+                                 closed=True),
     )
     phase = rb.get("phase", "random")
     if phase not in ("random", "aligned"):
@@ -489,17 +490,12 @@ def _estimator_params(es: dict) -> EstimatorParams:
     return p
 
 
-def _unit(value: float, what: str) -> float:
+def _fraction(value: float, what: str, closed: bool = False) -> float:
+    """A number in (0, 1), or with ``closed`` in [0, 1]."""
     v = float(value)
-    if not 0.0 <= v <= 1.0:
-        raise ScenarioError(f"{what} must be in [0, 1] (got {value})")
-    return v
-
-
-def _fraction(value: float, what: str) -> float:
-    v = float(value)
-    if not 0.0 < v < 1.0:
-        raise ScenarioError(f"{what} must be in (0, 1) (got {value})")
+    if not (0.0 <= v <= 1.0 if closed else 0.0 < v < 1.0):
+        raise ScenarioError(f"{what} must be in {'[0, 1]' if closed else '(0, 1)'} "
+                            f"(got {value})")
     return v
 
 
