@@ -129,6 +129,7 @@ class RobotNode(Node):
         rate = cfg.estimator_params.rate_hz
         self._est_period_ns = round(1e9 / rate) if self.consensus and rate > 0 else 0
         self.next_est_ns = self.next_ns
+        self._est_cell_m = cfg.cell_m if cfg.scope == "cells" else None  # the cell rule
         # deadlock (docs/math.md section 5, "Deadlock"): how long this robot has been
         # stuck, the side of its detour (0: none) and until when, and its detours so far
         self.stuck_ns = 0
@@ -328,17 +329,14 @@ class RobotNode(Node):
         (consensus mode at [estimator] rate_hz; docs/consensus.md section 2)."""
         self.next_est_ns = max(self.next_est_ns + self._est_period_ns, now_ns + 1)
         self._last_seen_ns = now_ns
-        x, y, psi = self.pose_at(now_ns)
-        off = self.cfg.robot.offset_m
-        c, s = math.cos(psi), math.sin(psi)
-        q = (x + off * c, y + off * s)
-        v, om = self.cmd
-        u = (c * v - off * s * om, s * v + off * c * om)
-        est = self.est
         cfg = self.cfg
-        est.step(now_ns, q, self.group, cfg.cell_m if cfg.scope == "cells" else None)
-        key = keys.robot_estimate(cfg.prefix, cfg.rid,
-                                  cell_of(q, cfg.cell_m) if cfg.scope == "cells" else None)
+        since_s = 0.0 if self.last_ns is None else (now_ns - self.last_ns) * 1e-9
+        _, q, u = body_state_after(self.pose, self.cmd[0], self.cmd[1], cfg.robot.offset_m,
+                                   since_s)
+        est = self.est
+        est.step(now_ns, q, self.group, self._est_cell_m)
+        key = keys.robot_estimate(cfg.prefix, cfg.rid, None if self._est_cell_m is None
+                                  else cell_of(q, self._est_cell_m))
         return [Put(key, estimate_msg(cfg.rid, est.beats, now_ns, self.group, q, u,
                                       est.wire()), "estimate", brief=True)]
 
@@ -486,8 +484,7 @@ class RobotNode(Node):
         warm = False
         if self.est is not None:
             q_now = reference_point_of(self.pose, robot.offset_m)
-            x_est = self.est.step(now_ns, q_now, self.group,
-                                  cfg.cell_m if cfg.scope == "cells" else None)
+            x_est = self.est.step(now_ns, q_now, self.group, self._est_cell_m)
             ab = None if x_est is None else (x_est, self.est.n, now_ns)
             since = self._member_t if self._member_t >= 0 else \
                 self._first_goal_ns.get(self.group, now_ns)
