@@ -85,6 +85,10 @@ class Launcher:
         self.opts = opts
         self.port = opts.port or free_port()
         self.keys = None if opts.secure is None else KeyDir.load(opts.secure)
+        # the launcher's own session: its identity and the user's Zenoh settings
+        self.identity = None if self.keys is None else self.keys.identity("launcher")
+        self.zenoh_overrides = load_zenoh_config(opts.zenoh_config) if opts.zenoh_config \
+            else None
         self.endpoint = f"{'tls' if self.keys else 'tcp'}/127.0.0.1:{self.port}"
         self.security: dict = {"mode": "plain"}  # what the probe found (a secure launch)
         self.children: list[Child] = []
@@ -127,9 +131,8 @@ class Launcher:
         if self.keys is not None:  # before any other process: nobody else hears the probe
             from swarm.launch.probe import probe_rights
 
-            overrides = None if not o.zenoh_config else load_zenoh_config(o.zenoh_config)
-            self.security = probe_rights(self.endpoint, o.prefix,
-                                         self.keys.identity("launcher"), overrides=overrides)
+            self.security = probe_rights(self.endpoint, o.prefix, self.identity,
+                                         overrides=self.zenoh_overrides)
         if o.record or o.live:
             from swarm.launch.recording import recorder_args, wait_for_recorder
             rec = self.spawn("recorder", "0", recorder_args(o.record, o.scenario, o.prefix, common,
@@ -427,9 +430,8 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
         if opts.live is not None:
             console.print(f"live view: open ws://{opts.live[0]}:{opts.live[1]} in Foxglove or "
                           "Lichtblick", highlight=False)
-        identity = None if launcher.keys is None else launcher.keys.identity("launcher")
-        overrides = None if not opts.zenoh_config else load_zenoh_config(opts.zenoh_config)
-        bus, clock, sync = open_clocked(opts.prefix, [launcher.endpoint], identity, overrides)
+        bus, clock, sync = open_clocked(opts.prefix, [launcher.endpoint], launcher.identity,
+                                        launcher.zenoh_overrides)
         mon.clock = clock
         with contextlib.closing(bus):
             # the monitor drains its queue a few times a second: no wake-up per message
