@@ -195,7 +195,9 @@ def test_survivors_behind_dropped_robots_get_there_with_the_detour():
     sc = load_scenario(EXAMPLES_DIR / "paper-20-robots.toml").with_overrides(seed=1,
                                                                             duration_s=120.0)
     plan = parse_fault_args(sc.robots, sc.seed, drops=["random:4@5"])
-    off = run_twin(_detour(sc, False), faults=plan).summary
+    # without the detour the survivors stand still for good (60 s shows it)
+    off = run_twin(_detour(dataclasses.replace(sc, duration_s=60.0), False),
+                   faults=plan).summary
     assert not off["converged"] and off["stopped_because"] == "stalled"
     events: list[dict] = []
 
