@@ -95,6 +95,15 @@ class _Dense:
         status = self.solver.solve()
         return status, self.solver.result
 
+    def run_without_gap_test(self):
+        """The same problem again, without the duality-gap test (see :meth:`SafetyQP.solve`)."""
+        st = self.solver.settings
+        st.check_duality_gap = False
+        try:
+            return self.run(False)
+        finally:
+            st.check_duality_gap = True
+
 
 def _buckets(max_rows: int) -> tuple[int, ...]:
     """Row counts of the solvers: 2, 4, 8, ... below max_rows, and max_rows."""
@@ -221,6 +230,11 @@ class SafetyQP:
         hu[r] = box_half[0]
         hu[r + 1] = box_half[1]
         status, res = d.run(update_p)
+        if status != piqp.PIQP_SOLVED:
+            # at a degenerate optimum (several rows through it: a robot wedged between two
+            # bodies, u = 0 the only feasible point) the duality gap may not close to its
+            # tolerance within the iterations although the iterate is the optimum
+            status, res = d.run_without_gap_test()
         z = res.x
         z0, z1, z2, z3 = float(z[0]), float(z[1]), float(z[2]), float(z[3])
         if status == piqp.PIQP_SOLVED and (z2 > _SLACK_TOL or z3 > _SLACK_TOL):
