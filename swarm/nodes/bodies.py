@@ -30,6 +30,8 @@ class GoneTracker:
     def __init__(self, grace_s: float = BODY_GRACE_S) -> None:
         self.grace_s = grace_s
         self._gone: dict[int, float] = {}  # robot id -> when its token went
+        self._told: set[int] = set()  # robots others are sure are bodies (and whose token
+        # this process does not see either)
         self._hub_up_since: float | None = None
         self._lock = threading.Lock()
 
@@ -38,8 +40,18 @@ class GoneTracker:
         with self._lock:
             if up:
                 self._gone.pop(rid, None)
+                self._told.discard(rid)
             else:
                 self._gone.setdefault(rid, now)
+
+    def told(self, rid: int, now: float) -> None:
+        """Another process says the robot is a body, and its token is gone here too: a
+        body at once, without this process's grace (an observer that starts after a death,
+        asking the robots once the hub has been up for a second: every live robot's token
+        is back by then)."""
+        with self._lock:
+            self._gone.setdefault(rid, now)
+            self._told.add(rid)
 
     def hub(self, connected: bool, now: float) -> None:
         """Whether this process has the hub at ``now``."""
@@ -58,7 +70,8 @@ class GoneTracker:
 
     def bodies(self, now: float) -> list[int]:
         """Ids, sorted, of the robots sure to be bodies at ``now``."""
-        if self.hub_up_for(now) < self.grace_s:
-            return []
         with self._lock:
-            return sorted(r for r, t in self._gone.items() if now - t >= self.grace_s)
+            if self.hub_up_for(now) < self.grace_s:
+                return sorted(r for r in self._told if r in self._gone)
+            return sorted(r for r, t in self._gone.items()
+                          if now - t >= self.grace_s or r in self._told)
