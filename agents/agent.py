@@ -63,6 +63,6 @@ def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
         sync.stop()
         bus.close()
     _log.info("robot %d: stopped after %d ticks (%d missed, %d detours, %d invalid messages "
-              "dropped)", cfg.rid, node.seq, node.missed, node.detours, stats["invalid"])
+              "dropped)", cfg.rid, node.seq, node.missed, node.deadlock.detours, stats["invalid"])
     return {"ticks": node.seq, "missed": node.missed, "invalid": stats["invalid"],
-            "lost": stats["lost"], "detours": node.detours, "pose": list(node.pose)}
+            "lost": stats["lost"], "detours": node.deadlock.detours, "pose": list(node.pose)}

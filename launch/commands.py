@@ -156,6 +156,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
+    from swarm.nodes.from_scenario import observer_clearance
     from swarm.observer.observer import run_observer
 
     sc = resolve_scenario(args)
@@ -163,7 +164,7 @@ def cmd_observer(args: argparse.Namespace) -> int:
                          rate_hz=args.rate_hz or sc.observer_rate_hz,
                          noise_m=sc.observer_noise_m, seed=sc.seed, duration_s=args.duration,
                          identity=identity_of(args, "observer"),
-                         overrides=zenoh_overrides(args))
+                         overrides=zenoh_overrides(args), clearance=observer_clearance(sc))
     write_json(args.json, stats)
     return EXIT_OK
 

@@ -130,7 +130,8 @@ def test_the_supervisor_reads_the_median_estimate_mod_pi():
 
 
 def test_the_estimator_tail_round_trips_and_hostile_tails_are_refused():
-    est = {"z": [1.0, 2.0, 3.0, 4.0, 5.0], "eta": [0.1] * 5, "degree": 3, "n": 4,
+    est = {"z": [1.0, 2.0, 3.0, 4.0, 5.0, 0.3, -0.1, 0.2], "eta": [0.1] * 8, "degree": 3,
+           "n": 4,
            "heard": [0, 2, 7], "beats": [10, 11, 12], "x": [1.0, 2.0, 0.0, 1.0, 0.5]}
     msg = {"id": 2, "group": 0, "t_ns": 123, "p": [1.0, 2.0], "u": [0.1, 0.0], "est": est}
     f = brief_of(msg)
@@ -138,7 +139,8 @@ def test_the_estimator_tail_round_trips_and_hostile_tails_are_refused():
     got = unpack_brief(data, "swarm/robot/2/state")
     assert got[:7] == f[:7]
     z, eta, degree, ids, beats = got[7]
-    assert list(z) == est["z"] and degree == 3 and list(ids) == [0, 2, 7]
+    assert list(z) == est["z"] and list(eta) == est["eta"]
+    assert degree == 3 and list(ids) == [0, 2, 7]
     assert list(beats) == [10, 11, 12]
     with pytest.raises(WireError):
         unpack_brief(data[:-3])  # a tail cut short

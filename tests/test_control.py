@@ -29,7 +29,14 @@ from swarm.core.control import (
 from swarm.core.drive import drive_to_velocity, reference_point, speed_set
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
-from swarm.core.tick import NO_NEIGHBOURS, Neighbours, control_tick, safety_rows, stop_tick
+from swarm.core.tick import (
+    NO_NEIGHBOURS,
+    Neighbours,
+    barrier_rate,
+    control_tick,
+    safety_rows,
+    stop_tick,
+)
 
 PAPER_K = np.diag([1.0, 1.0, 0.8, 0.8, 0.8])
 PAPER_GOAL = np.array([3.0, 3.0, 0.5, 1.5, 1.0])
@@ -227,8 +234,9 @@ def test_nu_star_breaks_the_row_for_some_robots_in_random_trials(spread_configur
 # --- the control tick (swarm/tick.py) -----------------------------------------------------
 
 ROBOT = RobotParams()
-RECIPROCAL = ControlParams()
+RECIPROCAL = ControlParams(safety="reciprocal")
 PAPER_MODE = ControlParams(safety="paper")
+BARRIER = ControlParams()  # the default
 DT = 0.1
 
 
@@ -370,6 +378,56 @@ def test_safety_rows_activation_radius():
     # reciprocal: b = 0 outside 2 rho, the recovery term inside it
     assert bounds[0] == pytest.approx(RECIPROCAL.recovery_gain * (2 * ROBOT.rho - 0.3))
     assert np.all(bounds[1:] == 0.0)
+
+
+def test_barrier_rows_let_a_pair_close_down_to_epsilon_and_push_apart_inside():
+    assert BARRIER.safety == "barrier"
+    alpha = barrier_rate(BARRIER, DT)
+    assert alpha == BARRIER.barrier_rate == 4.0  # below 1 / (2 DT) = 5
+    assert barrier_rate(BARRIER, 0.2) == pytest.approx(2.5)  # a slow robot: 1 / (2 dt)
+    eps, top, apart = ROBOT.epsilon, ROBOT.top_speed_mps, ROBOT.offset_m * ROBOT.omega_max_radps
+    reach = eps + top / alpha  # where the barrier can bind: b > -v_top
+    q = np.zeros(2)
+    dists = np.array([0.45, 0.55, 0.58, eps, 0.62, 0.65, reach - 1e-9, reach + 1e-9])
+    pos = np.column_stack((dists, np.zeros_like(dists)))
+    nb = Neighbours(np.arange(dists.size), pos, np.zeros_like(pos), np.zeros(dists.size),
+                    np.zeros(dists.size, dtype=bool))
+    normals, bounds, sel = safety_rows(q, nb, ROBOT, BARRIER, DT)
+    assert list(sel) == list(range(dists.size - 1))  # nothing beyond the reach
+    assert np.allclose(normals, [[-1.0, 0.0]] * len(sel))
+    d = dists[:-1]
+    expected = np.minimum(alpha * (eps - d), apart)
+    inside = d < 2 * ROBOT.rho
+    expected[inside] = np.maximum(expected[inside],
+                                  BARRIER.recovery_gain * (2 * ROBOT.rho - d[inside]))
+    assert np.allclose(bounds, expected)
+    assert bounds[0] == bounds[1] == pytest.approx(apart)  # pushed apart, at l omega_max
+    assert bounds[2] == pytest.approx(alpha * (eps - 0.58))
+    assert bounds[3] == pytest.approx(0.0)  # at epsilon: no approach
+    assert -top - 1e-9 <= bounds[-1] < -top + 1e-6  # at the reach it cannot bind
+    # stale: the safety distance grows by what the neighbour may have moved unseen
+    stale = Neighbours([1], [(0.7, 0.0)], [(0.0, 0.0)], [0.1], [False])
+    _, b, _ = safety_rows(q, stale, ROBOT, BARRIER, DT)
+    assert b[0] == pytest.approx(alpha * (eps + top * 0.1 - 0.7))
+
+
+def test_a_barrier_tick_closes_on_a_pair_only_as_fast_as_the_barrier_lets_it(
+        spread_configuration):
+    n = 20
+    _, q, poses, x, goal = _group(3, n, spread_configuration)
+    qp = SafetyQP()
+    alpha = barrier_rate(BARRIER, DT)
+    for i in range(n):
+        free = control_tick(poses[i], x, n, goal, PAPER_K, NO_NEIGHBOURS, ROBOT, BARRIER, qp,
+                            DT)
+        direction = free.u_star / np.hypot(*free.u_star)
+        for dist in (0.58, 0.62, 0.66):
+            qj = q[i] + dist * direction
+            res = control_tick(poses[i], x, n, goal, PAPER_K, _neighbour(qj, (0.0, 0.0)),
+                               ROBOT, BARRIER, qp, DT)
+            closing = -((q[i] - qj) / dist) @ res.u
+            assert closing <= alpha * (dist - ROBOT.epsilon) + 1e-7
+            assert _in_limits(res)
 
 
 def test_safety_rows_paper_mode_uses_the_neighbour_velocity():

@@ -14,13 +14,13 @@ import pytest
 
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
-from swarm.core.tick import (
-    Neighbours,
+from swarm.core.deadlock import (
     blocking_direction,
-    control_tick,
     detour_side,
     detour_velocity,
+    escape_direction,
 )
+from swarm.core.tick import Neighbours, Steer, control_tick
 from swarm.mission.faults import parse_fault_args
 from swarm.mission.groups import StallWatch
 from swarm.mission.scenario import EXAMPLES_DIR, load_scenario, parse_scenario
@@ -41,7 +41,10 @@ def test_the_blocking_direction_is_where_the_pressed_rows_push_back_from():
     n = (1.0, 0.0)  # a body on the robot's -x side
     assert blocking_direction((-0.3, 0.0), [n], [0.0]) == pytest.approx(n)
     assert blocking_direction((0.3, 0.1), [n], [0.0]) is None  # u* leaves it
-    assert blocking_direction((-0.3, 0.0), [n], [-0.1]) is None  # a row that does not bind
+    # a barrier row lets the robot approach at 0.1 m/s: u* at 0.3 breaks it, at 0.05 not
+    assert blocking_direction((-0.3, 0.0), [n], [-0.1]) == pytest.approx(n)
+    assert blocking_direction((-0.05, 0.0), [n], [-0.1]) is None
+    assert blocking_direction((0.05, 0.0), [n], [0.1]) is None  # leaves, though slowly
     two = blocking_direction((-0.3, -0.3), [(1.0, 0.0), (0.0, 1.0)], [0.0, 0.0])
     assert two == pytest.approx((math.sqrt(0.5), math.sqrt(0.5)))
 
@@ -63,21 +66,59 @@ def test_a_detour_runs_along_the_tangent_on_the_side_nearer_u_star():
 def test_a_detouring_tick_slides_along_a_body_without_its_convergence_row():
     robot, control = RobotParams(), ControlParams()
     pose = np.array([0.0, 0.0, 0.0])  # P at (0.1, 0); a body 0.55 m straight ahead
-    body = Neighbours([7], [(0.65, 0.0)], [(0.0, 0.0)], [0.0], [True])
+    body = Neighbours([7], [(BODY_X, 0.0)], [(0.0, 0.0)], [0.0], [True])
     x = np.array([0.0, 0.0, 0.0, 1.0, 0.5])
     goal = np.array([3.0, 0.0, 0.0, 1.0, 0.5])  # the group must move +x: into the body
     k = np.diag([1.0, 1.0, 0.8, 0.8, 0.8])
     held = control_tick(pose, x, 5, goal, k, body, robot, control, SafetyQP(), 0.1)
     assert held.mode == "run" and np.hypot(*held.u) < 1e-6  # the deadlock
     assert held.blocked_from == pytest.approx((-1.0, 0.0))
-    d = control_tick(pose, x, 5, goal, k, body, robot, control, SafetyQP(), 0.1, detour=1)
+    d = control_tick(pose, x, 5, goal, k, body, robot, control, SafetyQP(), 0.1,
+                     steer=Steer(detour=1))
     assert d.mode == "detour"
     assert np.hypot(*d.u) > 0.05  # it moves ...
     assert d.u[0] <= 1e-9  # ... never toward the body (the safety row holds) ...
     assert abs(d.u[1]) > 0.9 * np.hypot(*d.u)  # ... along its tangent
 
 
+def test_an_escape_goes_round_the_cluster_of_bodies_on_the_side_nearer_the_wish():
+    r = RobotParams().epsilon + 0.05
+    # two bodies 0.9 m apart (no way between them) across the way up; the robot below,
+    # against body 2; body 1 is part of the cluster through the narrow gap
+    bodies = [(1, -0.45, 0.75), (2, 0.45, 0.75), (3, 5.0, 5.0)]
+    q, wish = (0.2, 0.0), (0.0, 0.3)
+    esc = escape_direction(q, wish, bodies, r)
+    assert esc is not None and esc.seeds == (2,)
+    # the cluster's right edge is nearer the wish than its left: round the right (-1)
+    assert esc.side == -1
+    right = math.atan2(0.75, 0.25) - math.asin(r / math.hypot(0.25, 0.75)) - 0.15
+    assert math.atan2(esc.direction[1], esc.direction[0]) == pytest.approx(right)
+    # the side is kept, wherever the wish turns, while the cluster blocks it
+    again = escape_direction(q, (-0.1, 0.3), bodies, r, esc.side, esc.seeds)
+    assert again.side == -1 and again.direction == pytest.approx(esc.direction)
+    # past the cluster's edge the way is clear: nothing left to escape
+    assert escape_direction((1.4, 0.3), wish, bodies, r, -1, esc.seeds) is None
+    # a wish that does not point into the cluster, no body near, or a ring all round
+    assert escape_direction(q, (0.3, -0.1), bodies, r) is None
+    assert escape_direction((3.0, -3.0), wish, bodies, r) is None
+    ring = [(k, 0.7 * math.cos(a), 0.7 * math.sin(a))
+            for k, a in enumerate(np.linspace(0, 2 * math.pi, 8, endpoint=False))]
+    assert escape_direction((0.0, 0.0), wish, ring, r) is None
+
+
+def test_bodies_with_a_gap_wider_than_two_radii_are_two_clusters():
+    r = RobotParams().epsilon + 0.05
+    bodies = [(1, -0.8, 0.7), (2, 0.8, 0.7)]  # 1.6 m apart: a way between them
+    esc = escape_direction((0.0, 0.0), (0.0, 0.3), bodies, r)
+    assert esc is None  # the wish goes up between them, clear of either
+    esc = escape_direction((-0.75, 0.0), (0.0, 0.3), bodies, r)
+    assert esc is not None and esc.seeds == (1,)
+
+
 # ------------------------------------------------------------------------ the robot node
+
+BODY_X = 0.1 + RobotParams().epsilon  # P starts at (0.1, 0)
+
 
 def _blocked_robot(detour: bool) -> RobotNode:
     cfg = RobotConfig(rid=0, pose=(0.0, 0.0, 0.0), period_s=0.1, phase=0.0,
@@ -85,10 +126,11 @@ def _blocked_robot(detour: bool) -> RobotNode:
     return RobotNode(cfg, start_ns=0)
 
 
-def _run(node: RobotNode, seconds: float, body: bool = True, mu1=lambda _t: 0.0) -> list:
+def _run(node: RobotNode, seconds: float, body: bool = True, mu1=lambda _t: 0.0,
+         at=((BODY_X, 0.0),)) -> list:
     """Tick the node with a fresh abstract state and goal pulling it into a body (or, with
     ``body`` False, into a live robot that does not move); ``mu1(t_s)``: the group's
-    centroid, to make its L fall."""
+    centroid, to make its L fall; ``at``: where the bodies are."""
     outs = []
     t = 0
     while t <= seconds * S:
@@ -96,12 +138,30 @@ def _run(node: RobotNode, seconds: float, body: bool = True, mu1=lambda _t: 0.0)
             0, 1, t, [mu1(t / S), 0, 0, 1.0, 0.5], [0, 1, 2, 3]), t)
         node.on_message("goal", "k", goal_msg(0, 1, t, [3, 0, 0, 1.0, 0.5], [1, 1, .8, .8, .8],
                                               0, True), t)
-        node.on_brief((7, 0, t, 0.65, 0.0, 0.0, 0.0), t)  # the body keeps saying where
+        # the bodies keep saying where they are (by default: epsilon ahead of P, where the
+        # barrier holds)
+        for k, (bx, by) in enumerate(at):
+            node.on_brief((7 + k, 0, t, bx, by, 0.0, 0.0), t)
         if body:
-            node.table.confirm_bodies([7])
+            node.table.confirm_bodies([7 + k for k in range(len(at))])
         outs += node.step(t, lambda t=t: t)
         t = node.next_step_ns()
     return outs
+
+
+def test_a_robot_against_two_bodies_with_no_way_between_goes_round_them():
+    wall = ((0.75, -0.45), (0.75, 0.45))  # 0.9 m apart: no way between them
+    node = _blocked_robot(detour=True)
+    outs = _run(node, 12.0, at=wall)
+    states = [o.msg for o in outs if o.kind == "robot_state"]
+    events = [validate(o.msg, "event") for o in outs if o.kind == "event"]
+    assert events[0]["kind"] == "stuck" and "escape round bodies" in events[0]["text"]
+    d = [min(math.hypot(m["p"][0] - bx, m["p"][1] - by) for bx, by in wall) for m in states]
+    assert min(d) >= 0.5  # never into a body
+    assert states[-1]["p"][0] > 1.0 and node.deadlock.detours <= 2  # round them, at once
+    # with the detour off the robot is held there
+    still = _run(_blocked_robot(detour=False), 12.0, at=wall)
+    assert [o.msg for o in still if o.kind == "robot_state"][-1]["p"][0] < 0.5
 
 
 def test_a_robot_behind_a_body_tells_it_is_stuck_and_with_the_detour_off_stays():
@@ -123,11 +183,11 @@ def test_a_robot_behind_a_body_detours_round_it_with_the_detour_on():
     events = [o.msg for o in outs if o.kind == "event"]
     assert events[0]["kind"] == "stuck" and events[0]["side"] == 1
     modes = [m["mode"] for m in states]
-    assert "detour" in modes and node.detours >= 1
+    assert "detour" in modes and node.deadlock.detours >= 1
     # it went round: never into the body, and past it
-    d = [math.hypot(m["p"][0] - 0.65, m["p"][1]) for m in states]
+    d = [math.hypot(m["p"][0] - BODY_X, m["p"][1]) for m in states]
     assert min(d) >= 0.5 - 1e-6
-    assert states[-1]["p"][0] > 0.65
+    assert states[-1]["p"][0] > BODY_X
 
 
 def _first_detour_s(outs: list) -> float | None:
@@ -178,7 +238,7 @@ def _paper4_with_a_block(seed: int, at=(1.0, 1.0), half: float = 0.15):
 
 @pytest.mark.slow
 def test_a_block_of_a_robots_size_on_the_way_stalls_the_group_without_the_detour():
-    sc = _paper4_with_a_block(seed=2)
+    sc = _paper4_with_a_block(seed=0, at=(1.5, 1.5))
     off = run_twin(_detour(sc, False)).summary
     assert not off["converged"] and off["stopped_because"] == "stalled"
     assert off["stalls"]["count"] >= 1 and not off["stalls"]["ended"]

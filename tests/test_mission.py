@@ -550,8 +550,6 @@ def test_twin_stochastic_split_is_each_robots_own_draw():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the merged group of 8 stalls 0.003 m^2 short of its tight final shape "
-                          "(the deadlock of safety-filtered control, resolved next)", strict=False)
 def test_twin_stochastic_split_into_a_tiny_subgroup_still_finishes():
     sc = _stochastic(load_scenario(SPLIT).with_overrides(seed=3))
     caps = half_capacities(sc.robots)

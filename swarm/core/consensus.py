@@ -23,10 +23,14 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["EstimatorParams", "phi", "extrapolated", "metropolis", "pi_ff_update",
-           "abstract_of_moments", "stable_gains", "MembershipFlood", "MOMENTS"]
+           "abstract_of_moments", "stable_gains", "MembershipFlood", "MOMENTS", "CHANNELS"]
 
 #: The number of averaged moments: x, y, x^2, x y, y^2.
 MOMENTS = 5
+#: The number of averaged values: the moments, then each robot's half of its pairs'
+#: clearance stress (Txx, Txy, Tyy), whose group sum is the stress T of docs/math.md
+#: section 6 ("Clearance").
+CHANNELS = MOMENTS + 3
 
 
 @dataclass(frozen=True)
@@ -80,10 +84,10 @@ def phi(x: float, y: float) -> list[float]:
 def extrapolated(z, q, u, age_s: float) -> list[float]:
     """A neighbour's estimate moved on by its age (docs/consensus.md section 2, step 3):
     ``z_j + phi(q_j + u_j age) - phi(q_j)``, exact for a constant velocity since it was
-    sent.
+    sent; the stress channels as sent.
 
     Args:
-        z: (5,) the neighbour's estimate as sent.
+        z: (CHANNELS,) the neighbour's estimate as sent.
         q, u: (2,) its reference point and velocity as sent.
         age_s: now minus its send time, s (>= 0).
     """
@@ -91,7 +95,7 @@ def extrapolated(z, q, u, age_s: float) -> list[float]:
     dx, dy = float(u[0]) * age_s, float(u[1]) * age_s
     nx, ny = x + dx, y + dy
     return [z[0] + dx, z[1] + dy, z[2] + nx * nx - x * x, z[3] + nx * ny - x * y,
-            z[4] + ny * ny - y * y]
+            z[4] + ny * ny - y * y, *z[MOMENTS:]]
 
 
 def metropolis(d_i: int, d_j: int) -> float:
@@ -105,28 +109,30 @@ def pi_ff_update(z, eta, phi_now, phi_prev, dt: float, neighbours, params: Estim
     """One estimator step of robot i (docs/consensus.md section 2, steps 2, 4 and 5).
 
     Args:
-        z, eta: (5,) the robot's estimate of the group's mean moments and its integrator.
-        phi_now, phi_prev: (5,) its own moments now and at its previous step.
+        z, eta: (CHANNELS,) the robot's estimate of the group's mean values (moments and
+            stress) and its integrator.
+        phi_now, phi_prev: (CHANNELS,) its own values now and at its previous step.
         dt: time since its previous step, s (clipped to ``params.dt_max`` here).
         neighbours: ``(w_ij, zhat_j, eta_j)`` for each neighbour in use: the Metropolis
-            weight, the extrapolated estimate and the integrator, each (5,).
+            weight, the extrapolated estimate and the integrator, each (CHANNELS,).
         params: the gains.
 
     Returns:
-        ``(z, eta)`` after the step, lists of 5 floats.
+        ``(z, eta)`` after the step, lists of CHANNELS floats.
     """
     dt = min(max(dt, 0.0), params.dt_max)
-    zf = [z[k] + phi_now[k] - phi_prev[k] for k in range(MOMENTS)]  # feed-forward
-    e = [0.0] * MOMENTS
-    g = [0.0] * MOMENTS
+    nch = len(z)
+    zf = [z[k] + phi_now[k] - phi_prev[k] for k in range(nch)]  # feed-forward
+    e = [0.0] * nch
+    g = [0.0] * nch
     for w, zh, ej in neighbours:
-        for k in range(MOMENTS):
+        for k in range(nch):
             e[k] += w * (zh[k] - zf[k])
             g[k] += w * (eta[k] - ej[k])
     kp, ki, gam = params.k_p, params.k_i, params.gamma
     z_new = [zf[k] + dt * (gam * (phi_now[k] - zf[k]) + kp * e[k] + ki * g[k])
-             for k in range(MOMENTS)]
-    eta_new = [eta[k] + dt * ki * e[k] for k in range(MOMENTS)]
+             for k in range(nch)]
+    eta_new = [eta[k] + dt * ki * e[k] for k in range(nch)]
     return z_new, eta_new
 
 

@@ -12,7 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RobotParams", "ControlParams", "PAPER_GAINS"]
+__all__ = ["RobotParams", "ControlParams", "PAPER_GAINS", "SAFETY_RULES", "clearance_reach"]
+
+#: The safety rules of the QP (docs/math.md section 6): ControlParams.safety.
+SAFETY_RULES = ("barrier", "reciprocal", "paper")
 
 #: Diagonal of the paper's gain matrix K.
 PAPER_GAINS = (1.0, 1.0, 0.8, 0.8, 0.8)
@@ -48,15 +51,26 @@ class RobotParams:
 class ControlParams:
     """Controller settings shared by the agents and the twin.
 
-    safety: "reciprocal" (each robot of a pair imposes (q_i - q_j).u_i >= 0, which
-    implies the paper's row (10) for the pair and always admits u = 0, docs/math.md
-    section 6 note (a)) or "paper" ((q_i - q_j).u_i >= (q_i - q_j).u_j with the
-    neighbour's broadcast velocity, eq. (15), which can be infeasible and lets two
-    reactive robots chatter toward each other).
+    safety (docs/math.md section 6): "barrier" (each robot of a pair lets the pair close
+    at most alpha (d - D) with D its safety distance epsilon, and pushes apart inside it:
+    a discrete-time barrier), "reciprocal" (each robot of a pair imposes
+    (q_i - q_j).u_i >= 0 within the activation radius, which implies the paper's row (10)
+    for the pair and always admits u = 0, note (a)) or "paper" ((q_i - q_j).u_i >=
+    (q_i - q_j).u_j with the neighbour's broadcast velocity, eq. (15), which can be
+    infeasible and lets two reactive robots chatter toward each other).
+
+    barrier_rate: alpha, 1/s (at most 1/(2 dt) for a robot of period dt).
+
+    clearance_gain, clearance_m (docs/math.md section 6, "Clearance"): robots of a group
+    closer than epsilon + clearance_m push each other apart at clearance_gain (1/s) times
+    the shortfall, in the null space of the abstraction map (0: no push).
     """
 
     gains: tuple[float, ...] = PAPER_GAINS
-    safety: str = "reciprocal"
+    safety: str = "barrier"
+    barrier_rate: float = 4.0
+    clearance_gain: float = 1.0
+    clearance_m: float = 0.2
     watchdog_s: float = 0.5
     max_neighbours: int = 16
     recovery_gain: float = 1.0
@@ -65,14 +79,21 @@ class ControlParams:
     # (|u*| >= stuck_min_speed) but moves at less than stuck_ratio |u*| with rows active
     # for stuck_after_s, while its group's L fell by less than stuck_progress of itself,
     # is stuck; it then detours (unless detour is off) for at most detour_max_s, or until
-    # nothing blocks u* any more
+    # nothing blocks u* any more; one stuck against bodies goes round them for at most
+    # escape_max_s
     detour: bool = True
     stuck_after_s: float = 1.0
     stuck_progress: float = 0.2
     stuck_ratio: float = 0.2
     stuck_min_speed: float = 0.03
     detour_max_s: float = 4.0
+    escape_max_s: float = 20.0
 
     def gain_matrix(self) -> np.ndarray:
         """K as a (5, 5) array."""
         return np.diag(np.asarray(self.gains, dtype=float))
+
+
+def clearance_reach(robot: RobotParams, control: ControlParams) -> float:
+    """d_c: robots of a group closer than this push apart (docs/math.md section 6)."""
+    return robot.epsilon + control.clearance_m

@@ -4,10 +4,12 @@
 parameters, solver) -> TickResult``.  The process around it only adds timing,
 I/O and state keeping (docs/architecture.md, "Nodes").
 
-Per tick (docs/architecture.md, "Processes"): minimum-energy velocity (docs/math.md section 3),
-convergence row (section 5), pairwise safety rows for neighbours within the
-activation radius (section 6, note (b)), the QP with the exact speed set U
-(section 8), and the map to (v, omega) with a last saturation guard.
+Per tick (docs/architecture.md, "Processes"): minimum-energy velocity (docs/math.md section 3)
+plus the clearance push in the null space of the abstraction map (section 6,
+"Clearance"), convergence row (section 5), pairwise safety rows for neighbours within
+the activation radius (section 6, "Barrier"), the QP with the exact speed set U
+(section 8), and the map to (v, omega) with a last saturation guard.  A stuck robot's
+detour or escape (section 5, "Deadlock") replaces the nominal for the QP.
 """
 
 from __future__ import annotations
@@ -18,13 +20,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarm.core.abstraction import in_guard_band
+from swarm.core.clearance import clearance_push, stress_zeta
 from swarm.core.control import commanded_zeta, convergence_matrix, nu_star_matrix
+from swarm.core.deadlock import blocking_direction, detour_velocity
 from swarm.core.drive import saturate, speed_set, velocity_to_drive
-from swarm.core.params import ControlParams, RobotParams
+from swarm.core.params import ControlParams, RobotParams, clearance_reach
 from swarm.core.qp import QPReport, SafetyQP
 
-__all__ = ["Neighbours", "TickResult", "control_tick", "stop_tick", "safety_rows", "NO_NEIGHBOURS",
-           "blocking_direction", "detour_velocity", "detour_side"]
+__all__ = ["Neighbours", "TickResult", "Steer", "FREE", "control_tick", "stop_tick",
+           "safety_rows", "wall_rows", "barrier_rate", "NO_NEIGHBOURS", "obstacle_edges",
+           "segment_distances"]
 
 
 @dataclass(slots=True)
@@ -34,7 +40,8 @@ class Neighbours:
     ids: (M,) robot ids; positions: (M, 2) reference points P as published;
     velocities: (M, 2) inertial velocities u as published; ages: (M,) seconds
     since each was sent; static: (M,) True for bodies that no longer move (a
-    dead or frozen robot, kept as an obstacle at its last known position).
+    dead or frozen robot, kept as an obstacle at its last known position);
+    groups: (M,) their groups, or None when all are of the robot's own group.
     Arrays or lists (a robot's table hands lists: the tick reads them one by one).
     """
 
@@ -43,6 +50,7 @@ class Neighbours:
     velocities: np.ndarray
     ages: np.ndarray
     static: np.ndarray
+    groups: np.ndarray | list | None = None
 
     @staticmethod
     def empty() -> Neighbours:
@@ -55,6 +63,27 @@ class Neighbours:
 NO_NEIGHBOURS = Neighbours.empty()
 
 
+@dataclass(frozen=True, slots=True)
+class Steer:
+    """How a stuck robot is steered this tick (docs/math.md section 5, "Deadlock"; decided
+    by :class:`swarm.nodes.deadlock.Deadlock`).
+
+    detour: 0, or the side (+1 left, -1 right) of a tangent detour along the rows that
+        block the robot; hint: the blocking direction to keep detouring along when no row
+        blocks u* now (a detour's first moments); escape: the direction round a cluster
+        of bodies (:func:`swarm.core.deadlock.escape_direction`).  In a detour or an
+        escape the convergence row is left out; the safety rows and the speed set stay
+        hard.
+    """
+
+    detour: int = 0
+    hint: tuple[float, float] | None = None
+    escape: tuple[float, float] | None = None
+
+
+FREE = Steer()
+
+
 @dataclass(slots=True)
 class TickResult:
     """The command of one tick and what the solver did (the agent's report)."""
@@ -62,17 +91,27 @@ class TickResult:
     v: float
     omega: float
     u: np.ndarray  # (2,) inertial velocity of P that (v, omega) produces
-    u_star: np.ndarray  # (2,) unconstrained optimum, inertial
+    u_star: np.ndarray  # (2,) the nominal: min-energy velocity plus clearance push, inertial
     nu: np.ndarray  # (2,) u in the group frame
-    nu_star: np.ndarray  # (2,) nu* in the group frame (paper's Fig. 4, 5)
+    nu_star: np.ndarray  # (2,) the nominal in the group frame (paper's Fig. 4, 5)
     report: QPReport
     neighbours_in_range: int
     neighbour_age_s: float  # median age of the neighbour states in range, -1 if none
     convergence_value: float  # a_i . u (>= 0 when the row held)
-    nu_star_violates: bool  # a_i . nu* < 0: Proposition 1 fails here (docs/math.md 5)
-    mode: str  # "run", "detour", or the reason for stopping
+    nu_star_violates: bool  # a_i . u* < 0: Proposition 1 fails here (docs/math.md 5)
+    mode: str  # "run", "detour", "rejoin", or the reason for stopping
     # the direction the safety rows block u* from (unit, inertial; None: nothing blocks it)
     blocked_from: tuple[float, float] | None = None
+    # this robot's half of its pairs' clearance stress (Txx, Txy, Tyy), m^2/s
+    # (docs/math.md section 6, "Clearance"): what it adds to its group's consensus
+    own_stress: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def barrier_rate(control: ControlParams, dt: float) -> float:
+    """The barrier's rate alpha for a robot of period dt: at most 1/(2 dt), so that one
+    robot's command closes at most half of what is left above the safety distance before
+    its next tick (docs/math.md section 6, "Barrier")."""
+    return min(control.barrier_rate, 0.5 / max(dt, 1e-9))
 
 
 def safety_rows(
@@ -85,12 +124,18 @@ def safety_rows(
     """Pairwise safety rows n_j . u >= b_j for neighbours in range (docs/math.md section 6).
 
     The neighbour's position is extrapolated by its age (q_j + u_j * age, age capped at
-    ``max_extrapolation_s``; static bodies are not extrapolated).  A row is active within
-    epsilon, plus the distance the pair can close in one tick (2 v_top dt, note (b)),
-    plus what the neighbour may have moved unseen (its top speed v_top times its age).
-    In "reciprocal" mode b_j = 0 (note (a)); in "paper" mode b_j = n_j . u_j.  Inside
-    the required separation 2 rho (grown by the age margin) a recovery term
-    k (2 rho + margin - d) pushes apart.
+    ``max_extrapolation_s``; static bodies are not extrapolated); m = v_top * age is what
+    it may have moved unseen.  By ``control.safety``:
+
+    - "barrier" (the default): b_j = -alpha (d - D) with D = max(epsilon, 2 rho +
+      2 v_top dt) + m: a pair may approach, ever more slowly, down to its safety
+      distance, and is pushed apart inside it, at most at l omega_max (alpha:
+      :func:`barrier_rate`).  Active within D + v_top / alpha, where it can bind;
+    - "reciprocal": b_j = 0 within epsilon + 2 v_top dt + m, the paper's (10) taken by
+      both robots of a pair (note (a)): no approach at all there;
+    - "paper": b_j = n_j . u_j there, eq. (15) with the neighbour's broadcast velocity.
+
+    Inside 2 rho + m a recovery term k (2 rho + m - d) pushes apart in every mode.
 
     On floats, one pass over the neighbours: a robot holds a few of them (its cells), and
     numpy's cost per call on such short arrays is most of the work.
@@ -113,7 +158,13 @@ def safety_rows(
     qx, qy = float(q[0]), float(q[1])
     cap = control.max_extrapolation_s
     top = robot.top_speed_mps
-    reach = robot.epsilon + 2.0 * top * dt
+    barrier = control.safety == "barrier"
+    if barrier:
+        alpha = barrier_rate(control, dt)
+        dist0 = max(robot.epsilon, 2.0 * robot.rho + 2.0 * top * dt)
+        reach = dist0 + top / alpha
+    else:
+        reach = robot.epsilon + 2.0 * top * dt
     hypot = math.hypot
     found = []
     for k in range(len(ids)):
@@ -133,13 +184,22 @@ def safety_rows(
         return [], [], []
     found.sort()
     gain, two_rho = control.recovery_gain, 2.0 * robot.rho
+    apart = robot.offset_m * robot.omega_max_radps
     paper = control.safety == "paper"
     normals, bounds, sel = [], [], []
     for d, k, dx, dy, margin in found:
         nx, ny = (dx / d, dy / d) if d >= 1e-9 else (1.0, 0.0)
-        b = gain * max(0.0, two_rho + margin - d)
-        if paper and not static[k]:
-            b += vel[k][0] * nx + vel[k][1] * ny
+        if barrier:
+            # inside D the pair is pushed apart, at most at the speed a robot has in every
+            # direction (l omega_max), so that a row alone is always feasible and the
+            # safety rows' shared slack is needed only when rows conflict
+            b = min(alpha * (dist0 + margin - d), apart)
+            if d < two_rho + margin:
+                b = max(b, gain * (two_rho + margin - d))
+        else:
+            b = gain * max(0.0, two_rho + margin - d)
+            if paper and not static[k]:
+                b += vel[k][0] * nx + vel[k][1] * ny
         normals.append((nx, ny))
         bounds.append(b)
         sel.append(k)
@@ -203,8 +263,10 @@ def control_tick(
     qp: SafetyQP,
     dt: float,
     walls: np.ndarray | None = None,
-    detour: int = 0,
-    detour_hint: tuple[float, float] | None = None,
+    steer: Steer = FREE,
+    group: int = 0,
+    stress=None,
+    seek=None,
 ) -> TickResult:
     """Compute one robot's command for one tick.
 
@@ -219,14 +281,14 @@ def control_tick(
         qp: this robot's solver (reused every tick).
         dt: own control period (s).
         walls: (E, 4) obstacle edges (:func:`obstacle_edges`), rows of their own.
-        detour_hint: the blocking direction to keep detouring along when no row blocks
-            u* now (a detour's first moments, before the robot is clear of what
-            blocked it: docs/math.md section 5, "Deadlock"); None to end the detour
-            as soon as nothing blocks.
-        detour: 0, or the side (+1 left, -1 right) of a detour around what blocks the
-            robot (docs/math.md section 5, "Deadlock"): the convergence row is left out
-            and the QP steers toward the tangent of the blocking rows on that side,
-            instead of toward u*.  The safety rows and the speed set stay hard.
+        steer: a detour or an escape of a stuck robot (docs/math.md section 5,
+            "Deadlock"); :data:`FREE` for none.
+        group: the robot's group: its neighbours of that group push it apart (clearance).
+        stress: (3,) the group's clearance stress T (docs/math.md section 6,
+            "Clearance"), from the observer or the robot's own estimate; None: no
+            clearance push this tick.
+        seek: (2,) a point to head for instead of steering the group (a robot cut off
+            from its group, docs/consensus.md): no convergence row.
 
     Returns:
         The TickResult; ``v``/``omega`` are within the speed limits.
@@ -234,98 +296,107 @@ def control_tick(
     # The per-robot path works on floats: numpy's call overhead on 2-vectors is most of a
     # tick's cost, and a robot wakes with cold caches every period.  The law's
     # coefficients come from the same functions as the vectorised forms.
-    x0, y0, psi = float(pose[0]), float(pose[1]), float(pose[2])
-    l_off = robot.offset_m
+    psi = float(pose[2])
     cpsi, spsi = math.cos(psi), math.sin(psi)
-    qx, qy = x0 + l_off * cpsi, y0 + l_off * spsi
-    mu1, mu2, theta = float(abstract[0]), float(abstract[1]), float(abstract[2])
-    c, s = math.cos(theta), math.sin(theta)
-    zeta = commanded_zeta(abstract, goal, gains)
-    dx, dy = qx - mu1, qy - mu2
-    px, py = c * dx + s * dy, -s * dx + c * dy  # body coordinates p_i
-    a11, a12, a22 = nu_star_matrix(abstract, zeta)
-    z0, z1 = float(zeta[0]), float(zeta[1])
-    nsx, nsy = z0 + a11 * px + a12 * py, z1 + a12 * px + a22 * py
-    b11, b12, b22, b1, b2 = convergence_matrix(abstract, zeta, n_group)
-    abx, aby = b1 + b11 * px + b12 * py, b2 + b12 * px + b22 * py
-    usx, usy = c * nsx - s * nsy, s * nsx + c * nsy  # to the inertial frame
-    aix, aiy = c * abx - s * aby, s * abx + c * aby
-    q = (qx, qy)
+    q = (float(pose[0]) + robot.offset_m * cpsi, float(pose[1]) + robot.offset_m * spsi)
+    law = _nominal(q, abstract, n_group, goal, gains, neighbours, robot, control, group,
+                   stress)
+    u_star, a_row = law.u_star, law.a
+    if seek is not None:
+        u_star, a_row = _seek_velocity(q, seek, robot.v_max_mps), None
     normals, bounds, sel = safety_rows(q, neighbours, robot, control, dt)
     n_rows = len(normals)
     if walls is not None and walls.shape[0]:
         wn, wb = wall_rows(q, walls, robot, control, dt)
         if wn:  # walls first: they are never dropped for lack of rows
             normals, bounds = wn + normals, wb + bounds
-    box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, l_off)
-    blocked = blocking_direction((usx, usy), normals, bounds)
-    if blocked is None and detour:
-        blocked = detour_hint
-    mode = "run"
-    if detour and blocked is not None:
+    box_rows, box_half = speed_set(psi, robot.v_max_mps, robot.omega_max_radps, robot.offset_m)
+    blocked = blocking_direction(u_star, normals, bounds)
+    if blocked is None and steer.detour:
+        blocked = steer.hint
+    if steer.escape is not None:
         mode = "detour"
-        target = detour_velocity((usx, usy), blocked, detour, robot.v_max_mps)
+        target = (robot.v_max_mps * steer.escape[0], robot.v_max_mps * steer.escape[1])
+        u_qp, report = qp.solve(target, None, normals, bounds, box_rows, box_half)
+    elif steer.detour and blocked is not None:
+        mode = "detour"
+        target = detour_velocity(u_star, blocked, steer.detour, robot.v_max_mps)
         u_qp, report = qp.solve(target, None, normals, bounds, box_rows, box_half)
     else:
-        u_qp, report = qp.solve((usx, usy), (aix, aiy), normals, bounds, box_rows, box_half)
-    v, omega = velocity_to_drive(u_qp, psi, l_off)
+        mode = "run" if seek is None else "rejoin"
+        u_qp, report = qp.solve(u_star, a_row, normals, bounds, box_rows, box_half)
+    if report.status == "fallback":
+        mode = "fallback"
+    v, omega = velocity_to_drive(u_qp, psi, robot.offset_m)
     v, omega = saturate(float(v), float(omega), robot.v_max_mps, robot.omega_max_radps)
-    ux, uy = cpsi * v - l_off * spsi * omega, spsi * v + l_off * cpsi * omega
+    ux = cpsi * v - robot.offset_m * spsi * omega
+    uy = spsi * v + robot.offset_m * cpsi * omega
+    c, s = law.c, law.s
+    ax, ay = law.a
+    usx, usy = u_star
     return TickResult(
         v, omega, np.array([ux, uy]), np.array([usx, usy]),
-        np.array([c * ux + s * uy, -s * ux + c * uy]), np.array([nsx, nsy]), report, n_rows,
-        _live_age(neighbours, sel),
-        aix * ux + aiy * uy, bool(aix * usx + aiy * usy < 0.0),
-        mode if report.status != "fallback" else "fallback", blocked,
+        np.array([c * ux + s * uy, -s * ux + c * uy]),
+        np.array([c * usx + s * usy, -s * usx + c * usy]), report, n_rows,
+        _live_age(neighbours, sel), ax * ux + ay * uy, bool(ax * usx + ay * usy < 0.0), mode,
+        blocked, law.own_stress,
     )
 
 
-def blocking_direction(u_star, normals, bounds) -> tuple[float, float] | None:
-    """Where the safety rows block u* from (docs/math.md section 5, "Deadlock").
+@dataclass(slots=True)
+class _Law:
+    """The nominal of one tick: u* and the convergence row a_i, inertial; the group frame's
+    (cos theta, sin theta); the robot's half of its pairs' clearance stress."""
 
-    The rows n_j . u >= b_j that u* breaks or would break as it pushes on (n_j . u* < 0,
-    and the row is binding: b_j >= 0) push back along n_j; their sum, normalised, is the
-    direction the blocking bodies are seen from.  None when no row opposes u*.
-
-    Args:
-        u_star: (2,) the unconstrained optimum.
-        normals, bounds: the safety rows (:func:`safety_rows`, :func:`wall_rows`).
-
-    Returns:
-        (2,) unit vector pointing from the blockers toward the robot, or None.
-    """
-    ux, uy = float(u_star[0]), float(u_star[1])
-    sx = sy = 0.0
-    for (nx, ny), b in zip(normals, bounds, strict=True):
-        if b >= 0.0 and nx * ux + ny * uy < 0.0:
-            sx += nx
-            sy += ny
-    r = math.hypot(sx, sy)
-    if r < 1e-9:
-        return None
-    return sx / r, sy / r
+    u_star: tuple[float, float]
+    a: tuple[float, float]
+    c: float
+    s: float
+    own_stress: tuple[float, float, float]
 
 
-def detour_velocity(u_star, blocked: tuple[float, float], side: int,
-                    v_max: float) -> tuple[float, float]:
-    """The nominal velocity of a detour (docs/math.md section 5, "Deadlock"): along the
-    tangent of the blockers on one side, at the speed of u* (at most v_max).
+def _nominal(q, abstract, n_group: int, goal, gains, neighbours: Neighbours,
+             robot: RobotParams, control: ControlParams, group: int, stress) -> _Law:
+    """u* = J_i^+ zeta + r_i - J_i^+ zeta_r and a_i (docs/math.md sections 3, 5 and 6):
+    the min-energy law for the commanded zeta, plus the clearance push r_i with its
+    abstract velocity zeta_r (from the group's stress) taken out."""
+    qx, qy = q
+    mu1, mu2, theta = float(abstract[0]), float(abstract[1]), float(abstract[2])
+    c, s = math.cos(theta), math.sin(theta)
+    zeta = commanded_zeta(abstract, goal, gains)
+    dx, dy = qx - mu1, qy - mu2
+    px, py = c * dx + s * dy, -s * dx + c * dy  # body coordinates p_i
+    groups = neighbours.groups
+    if groups is None:
+        groups = [group] * len(neighbours.ids)
+    rx, ry, own = clearance_push(qx, qy, _seq(neighbours.positions), _seq(groups),
+                                 _seq(neighbours.static), group, control.clearance_gain,
+                                 clearance_reach(robot, control))
+    # the min-energy law: nu* = xi12 + A p
+    a11, a12, a22 = nu_star_matrix(abstract, zeta)
+    nsx = float(zeta[0]) + a11 * px + a12 * py
+    nsy = float(zeta[1]) + a12 * px + a22 * py
+    if stress is not None and control.clearance_gain > 0.0:
+        # the push's part in the null space: r_i - J_i^+ zeta_r (zeta_r has no centroid
+        # part)
+        xi3, s1, s2 = stress_zeta(stress, abstract, n_group,
+                                  in_guard_band(float(abstract[3]), float(abstract[4])))
+        r11, r12, r22 = nu_star_matrix(abstract, (0.0, 0.0, xi3, s1, s2))
+        nsx += c * rx + s * ry - r11 * px - r12 * py
+        nsy += -s * rx + c * ry - r12 * px - r22 * py
+    b11, b12, b22, b1, b2 = convergence_matrix(abstract, zeta, n_group)
+    abx, aby = b1 + b11 * px + b12 * py, b2 + b12 * px + b22 * py
+    return _Law((c * nsx - s * nsy, s * nsx + c * nsy), (c * abx - s * aby, s * abx + c * aby),
+                c, s, own)
 
-    ``side`` +1 turns the blocking direction n by +90 degrees, -1 by -90 degrees; a robot
-    keeps its side for the whole detour, so that it goes round, not back and forth.
-    """
-    nx, ny = blocked
-    tx, ty = (-ny, nx) if side > 0 else (ny, -nx)
-    speed = min(math.hypot(float(u_star[0]), float(u_star[1])), v_max)
-    return speed * tx, speed * ty
 
-
-def detour_side(u_star, blocked: tuple[float, float]) -> int:
-    """The side of a detour that turns least away from u*: +1 if u* points left of the
-    blocking direction's inward normal, -1 if right, +1 (left, a fixed rule) if dead on."""
-    nx, ny = blocked
-    cross = nx * float(u_star[1]) - ny * float(u_star[0])
-    return -1 if cross < -1e-6 * math.hypot(float(u_star[0]), float(u_star[1])) else 1
+def _seek_velocity(q, target, v_max: float) -> tuple[float, float]:
+    """Toward a point at unit gain (1/s), at most v_max."""
+    ux, uy = float(target[0]) - q[0], float(target[1]) - q[1]
+    sp = math.hypot(ux, uy)
+    if sp > v_max:
+        ux, uy = ux * v_max / sp, uy * v_max / sp
+    return ux, uy
 
 
 def _live_age(neighbours: Neighbours, sel: list[int]) -> float:

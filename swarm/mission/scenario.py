@@ -17,7 +17,7 @@ import numpy as np
 
 from swarm.core.abstraction import normalize_goal
 from swarm.core.consensus import EstimatorParams, stable_gains
-from swarm.core.params import PAPER_GAINS, ControlParams, RobotParams
+from swarm.core.params import PAPER_GAINS, SAFETY_RULES, ControlParams, RobotParams
 
 __all__ = ["ScenarioError", "Scenario", "Goal", "GroupSpec", "PlanSpec", "SplitSpec",
            "MergeSpec", "load_scenario", "parse_scenario", "initial_poses", "robot_rates",
@@ -135,6 +135,11 @@ class Scenario:
     stall_fraction: float = 0.05  # ... by this fraction over the window
     estimator: str = "observer"  # "observer" or "consensus" (docs/consensus.md)
     estimator_params: EstimatorParams = field(default_factory=EstimatorParams)
+    # fixed start instead of draws from the seed: axle poses (N, 3), rates (N,) Hz and
+    # phases (N,) in [0, 1) (a case to reproduce, e.g. a jam kept as a test)
+    poses: tuple[tuple[float, float, float], ...] | None = None
+    rates: tuple[float, ...] | None = None
+    phases: tuple[float, ...] | None = None
 
     def group_specs(self) -> tuple[GroupSpec, ...]:
         """The initial groups: the [[groups]] of the file, or one group of every robot."""
@@ -191,9 +196,10 @@ class Scenario:
         if robots is not None:
             if robots < 3:
                 raise ScenarioError(f"--robots must be >= 3 (got {robots})")
-            if sc.groups and robots != sc.robots:
+            if (sc.groups or sc.poses or sc.rates or sc.phases) and robots != sc.robots:
                 raise ScenarioError(
-                    f"--robots: this scenario fixes its groups ({sc.robots} robots)")
+                    f"--robots: this scenario fixes its groups or its start "
+                    f"({sc.robots} robots)")
             sc = replace(sc, robots=int(robots))
         if seed is not None:
             if seed < 0:
@@ -227,12 +233,14 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     "robots": {
         "count": int, "radius_m": _NUM, "offset_m": _NUM, "safety_margin_m": _NUM,
         "v_max_mps": _NUM, "omega_max_radps": _NUM, "rate_hz": list, "phase": str,
-        "start_region": list, "start_spacing_m": _NUM,
+        "start_region": list, "start_spacing_m": _NUM, "poses": list, "rates_hz": list,
+        "phases": list,
     },
     "control": {
         "gains": list, "safety": str, "watchdog_s": _NUM, "max_neighbours": int,
-        "recovery_gain": _NUM, "detour": bool, "stuck_after_s": _NUM, "detour_max_s": _NUM,
-        "stuck_progress": _NUM,
+        "recovery_gain": _NUM, "barrier_rate": _NUM, "clearance_gain": _NUM,
+        "clearance_m": _NUM, "escape_max_s": _NUM, "detour": bool, "stuck_after_s": _NUM,
+        "detour_max_s": _NUM, "stuck_progress": _NUM,
     },
     "observer": {"rate_hz": _NUM, "mode": str, "noise_m": _NUM},
     "estimator": {"mode": str, "k_p": _NUM, "k_i": _NUM, "gamma": _NUM, "dt_max_s": _NUM,
@@ -355,9 +363,11 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     gains = _numbers(ct.get("gains", list(PAPER_GAINS)), 5, "control.gains")
     if any(g <= 0 for g in gains):
         raise ScenarioError(f"control.gains must all be > 0 (got {list(gains)})")
-    safety = ct.get("safety", "reciprocal")
-    if safety not in ("reciprocal", "paper"):
-        raise ScenarioError(f"control.safety must be 'reciprocal' or 'paper' (got {safety!r})")
+    dc = ControlParams()
+    safety = ct.get("safety", dc.safety)
+    if safety not in SAFETY_RULES:
+        raise ScenarioError(f"control.safety must be one of {', '.join(SAFETY_RULES)} "
+                            f"(got {safety!r})")
     max_nb = ct.get("max_neighbours", 16)
     if max_nb < 1:
         raise ScenarioError(f"control.max_neighbours must be >= 1 (got {max_nb})")
@@ -367,6 +377,12 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         watchdog_s=_positive(ct.get("watchdog_s", 0.5), "control.watchdog_s"),
         max_neighbours=max_nb,
         recovery_gain=_positive(ct.get("recovery_gain", 1.0), "control.recovery_gain", True),
+        barrier_rate=_positive(ct.get("barrier_rate", dc.barrier_rate), "control.barrier_rate"),
+        clearance_gain=_positive(ct.get("clearance_gain", dc.clearance_gain),
+                                 "control.clearance_gain", True),
+        clearance_m=_positive(ct.get("clearance_m", dc.clearance_m), "control.clearance_m",
+                              True),
+        escape_max_s=_positive(ct.get("escape_max_s", dc.escape_max_s), "control.escape_max_s"),
         detour=ct.get("detour", True),
         stuck_after_s=_positive(ct.get("stuck_after_s", 1.0), "control.stuck_after_s"),
         detour_max_s=_positive(ct.get("detour_max_s", 4.0), "control.detour_max_s"),
@@ -420,6 +436,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         goals = (Goal(plan.goal),)
     split = _parse_split(data["split"]) if "split" in data else None
     merge = _parse_merge(data["merge"]) if "merge" in data else None
+    poses, rates, phases = _fixed_start(rb, count)
     return Scenario(
         name=data.get("name", Path(source).stem),
         description=data.get("description", ""),
@@ -457,7 +474,34 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         estimator=_estimator_mode(data.get("estimator", {}).get("mode", "observer"),
                                   "estimator.mode"),
         estimator_params=_estimator_params(data.get("estimator", {})),
+        poses=poses,
+        rates=rates,
+        phases=phases,
     )
+
+
+def _fixed_start(rb: dict, count: int):
+    """robots.poses ([x, y, psi] of each axle), robots.rates_hz and robots.phases: a fixed
+    start instead of draws from the seed (each optional, each with one entry a robot)."""
+    out = []
+    for key, width in (("poses", 3), ("rates_hz", 1), ("phases", 1)):
+        raw = rb.get(key)
+        if raw is None:
+            out.append(None)
+            continue
+        if len(raw) != count:
+            raise ScenarioError(f"robots.{key} must have one entry for each of the {count} "
+                                f"robots (got {len(raw)})")
+        if width == 3:
+            out.append(tuple(_numbers(v, 3, f"robots.{key}[{i}]") for i, v in enumerate(raw)))
+            continue
+        vals = _numbers(raw, count, f"robots.{key}")
+        if key == "rates_hz" and any(v <= 0 for v in vals):
+            raise ScenarioError(f"robots.rates_hz must all be > 0 (got {list(vals)})")
+        if key == "phases" and any(not 0 <= v < 1 for v in vals):
+            raise ScenarioError(f"robots.phases must be in [0, 1) (got {list(vals)})")
+        out.append(vals)
+    return tuple(out)
 
 
 def _estimator_mode(mode: str, what: str) -> str:
@@ -646,6 +690,10 @@ def robot_rates(sc: Scenario, rng: np.random.Generator) -> tuple[np.ndarray, np.
     lo, hi = sc.rate_hz
     rates = rng.uniform(lo, hi, sc.robots)
     phases = rng.uniform(0.0, 1.0, sc.robots) if sc.phase == "random" else np.zeros(sc.robots)
+    if sc.rates is not None:
+        rates = np.array(sc.rates, dtype=float)
+    if sc.phases is not None:
+        phases = np.array(sc.phases, dtype=float)
     return rates, phases
 
 
@@ -656,7 +704,9 @@ def initial_poses(sc: Scenario, rng: np.random.Generator) -> np.ndarray:
     spacing, each group in its own region (one group of every robot by default).
     Without [[groups]] the region is scaled by sqrt(N / N_region) about its centre,
     so that the density stays that of the scenario when ``-n`` changes N.  Headings
-    are uniform.  Raises ScenarioError if a region is too crowded.
+    are uniform.  Raises ScenarioError if a region is too crowded.  A scenario with
+    robots.poses starts from those (the draws are made all the same, so that the rates
+    drawn from ``rng`` next do not change).
     """
     spacing = sc.start_spacing_m
     cell = spacing / math.sqrt(2)
@@ -687,5 +737,7 @@ def initial_poses(sc: Scenario, rng: np.random.Generator) -> np.ndarray:
                     pts[rid] = p
                     break
     psi = rng.uniform(-math.pi, math.pi, sc.robots)
+    if sc.poses is not None:
+        return np.array(sc.poses, dtype=float)
     axle = pts - sc.robot.offset_m * np.column_stack((np.cos(psi), np.sin(psi)))
     return np.column_stack((axle, psi))

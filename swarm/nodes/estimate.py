@@ -15,6 +15,8 @@ import math
 import numpy as np
 
 from swarm.core.consensus import (
+    CHANNELS,
+    MOMENTS,
     EstimatorParams,
     MembershipFlood,
     abstract_of_moments,
@@ -48,14 +50,17 @@ class GroupEstimate:
         # id -> (t_ns, group, px, py, ux, uy, Estimated): the newest of each neighbour
         self.inbox: dict[int, tuple] = {}
         self.beats = 0  # this robot's estimator steps: its heartbeat in the flood
+        # its half of its pairs' clearance stress, set by the robot after each control tick
+        # (docs/math.md section 6): what it adds to the group's stress estimate
+        self.own_stress: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.reset(q, t_ns)
 
     def reset(self, q, t_ns: int) -> None:
         """Start again from the robot's own moments (a new group: docs/consensus.md
         section 5).  The sum of the members' estimates is then their true sum at once;
         only the disagreement has to decay."""
-        self.z = phi(float(q[0]), float(q[1]))
-        self.eta = [0.0] * 5
+        self.z = phi(float(q[0]), float(q[1])) + list(self.own_stress)
+        self.eta = [0.0] * CHANNELS
         self.phi_prev = list(self.z)
         self.t_prev_ns = t_ns
         self.flood.reset()
@@ -119,15 +124,20 @@ class GroupEstimate:
             age = max(0.0, (now_ns - t_j) * 1e-9)
             nb.append((metropolis(d_i, dj), extrapolated(zj, (px, py), (ux, uy), age), ej))
             flood.merge(zip(ids, beats, strict=True), t_s)
-        ph = phi(float(q[0]), float(q[1]))
+        ph = phi(float(q[0]), float(q[1])) + list(self.own_stress)
         self.z, self.eta = pi_ff_update(self.z, self.eta, ph, self.phi_prev,
                                         (now_ns - self.t_prev_ns) * 1e-9, nb, p)
         self.phi_prev = ph
         self.t_prev_ns = now_ns
         self.degree = d_i
         self.n = flood.count(t_s, p.t_dead)
-        self.x = abstract_of_moments(self.z, self.n, p.s_min)
+        self.x = abstract_of_moments(self.z[:MOMENTS], self.n, p.s_min)
         return self.x
+
+    def stress(self) -> list[float]:
+        """The group's clearance stress T (docs/math.md section 6) as this robot estimates
+        it: N times the mean of the robots' halves."""
+        return [self.n * v for v in self.z[MOMENTS:]]
 
     def tail(self) -> Estimated:
         """What this robot publishes for its neighbours (the brief's estimator tail)."""

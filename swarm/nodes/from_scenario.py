@@ -10,6 +10,7 @@ import numpy as np
 
 from swarm.core.abstraction import abstract_state
 from swarm.core.drive import reference_point
+from swarm.core.params import clearance_reach
 from swarm.core.tick import obstacle_edges
 from swarm.mission.groups import planned_goals
 from swarm.mission.scenario import Goal, Scenario, initial_poses, robot_rates
@@ -17,7 +18,8 @@ from swarm.nodes.observer import ObserverNode
 from swarm.nodes.robot import RobotConfig
 from swarm.nodes.supervisor import SupervisorNode
 
-__all__ = ["robot_configs", "robot_config", "first_goals", "observer_node", "supervisor_node"]
+__all__ = ["robot_configs", "robot_config", "first_goals", "observer_node", "supervisor_node",
+           "observer_clearance"]
 
 
 def robot_configs(sc: Scenario, scope: str = "cells", cell_m: float = 1.0,
@@ -76,7 +78,12 @@ def first_goals(sc: Scenario) -> tuple[Goal, ...] | None:
 def observer_node(sc: Scenario, prefix: str = "swarm", start_ns: int = 0,
                   rate_hz: float | None = None) -> ObserverNode:
     return ObserverNode(prefix, rate_hz or sc.observer_rate_hz, sc.observer_noise_m, sc.seed,
-                        start_ns=start_ns)
+                        start_ns=start_ns, clearance=observer_clearance(sc))
+
+
+def observer_clearance(sc: Scenario) -> tuple[float, float]:
+    """(gain, reach) of the robots' clearance pushes, for the observer's stress."""
+    return sc.control.clearance_gain, clearance_reach(sc.robot, sc.control)
 
 
 def supervisor_node(sc: Scenario, prefix: str = "swarm", start_ns: int = 0,

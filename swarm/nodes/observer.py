@@ -4,6 +4,10 @@ It keeps the newest state of each live robot (one that holds a liveliness token)
 its own rate computes each group's abstract state from its live, fresh members (never
 from fewer than 3, docs/math.md section 1) and publishes it.
 
+With each abstract state it publishes the group's clearance stress (docs/math.md
+section 6, "Clearance"), computed from the same positions, so that the robots' pushes
+apart leave the abstract state alone.
+
 It also tells where the silent bodies are.  A robot that lost its token (killed, or
 frozen past its lease) stays where it stopped, an obstacle.  A robot that heard it keeps
 it as one; a robot that hears only the cells around it and comes near it later never
@@ -20,6 +24,7 @@ import statistics
 import numpy as np
 
 from swarm.core.abstraction import abstract_state
+from swarm.core.clearance import stress_tensor
 from swarm.nodes.base import Clock, Node, Put, Query, Subscription
 from swarm.nodes.bodies import BODY_GRACE_S, GoneTracker
 from swarm.wire import abstract_msg, bodies_msg, bodies_request, keys
@@ -41,15 +46,19 @@ class ObserverNode(Node):
         seed: seed of the noise.
         stale_s: a robot whose newest state is older than this is left out.
         start_ns: the time of its first step.
+        clearance: (gain 1/s, reach m) of the robots' clearance pushes
+            (:func:`swarm.core.params.clearance_reach`); a gain of 0: no stress published.
     """
 
     def __init__(self, prefix: str = "swarm", rate_hz: float = 20.0, noise_m: float = 0.0,
-                 seed: int = 0, stale_s: float = 1.0, start_ns: int = 0) -> None:
+                 seed: int = 0, stale_s: float = 1.0, start_ns: int = 0,
+                 clearance: tuple[float, float] = (0.0, 1.0)) -> None:
         super().__init__("observer", 0, prefix)
         self.watches = ("agent",)
         self.period_ns = max(1, round(1e9 / rate_hz))
         self.next_ns = start_ns
         self.noise_m = noise_m
+        self.clearance = clearance
         self.rng = np.random.default_rng([seed, 2])
         self.stale_ns = round(stale_s * 1e9)
         self.states: dict[int, tuple[float, float, int, int]] = {}  # id -> (x, y, group, t_ns)
@@ -104,12 +113,16 @@ class ObserverNode(Node):
                 if old is None or old[3] < t_ns:
                     self.states[rid] = (b["x"], b["y"], -1, t_ns)  # no group: never counted
                 if rid not in self.alive:
-                    # the robots are sure already: a body now, as far as we can tell
-                    self.tracker.token(rid, False, now - BODY_GRACE_S)
+                    # the robots hold it as a body (or its token gone), and we see no token
+                    # either, with the hub up for a second: a body now
+                    self.tracker.told(rid, now)
+                    self._next_bodies = now_ns  # tell the robots at the next step
 
     # -- the step ----------------------------------------------------------------------
-    def abstract_states(self, now_ns: int) -> dict[int, tuple[np.ndarray, list[int]]]:
-        """Each group's abstract state from its live, fresh members (3 or more)."""
+    def abstract_states(self, now_ns: int
+                        ) -> dict[int, tuple[np.ndarray, list[int], tuple | None]]:
+        """Each group's abstract state from its live, fresh members (3 or more), their ids
+        and the group's clearance stress (None without clearance)."""
         groups: dict[int, list[tuple[int, float, float]]] = {}
         alive, stale = self.alive, self.stale_ns
         for rid, (x, y, g, t_ns) in self.states.items():
@@ -126,7 +139,8 @@ class ObserverNode(Node):
             pts = np.array([(x, y) for _, x, y in members])
             if self.noise_m > 0:
                 pts = pts + self.rng.normal(0.0, self.noise_m, pts.shape)
-            out[g] = (abstract_state(pts), [rid for rid, _, _ in members])
+            stress = stress_tensor(pts, *self.clearance) if self.clearance[0] > 0 else None
+            out[g] = (abstract_state(pts), [rid for rid, _, _ in members], stress)
         return out
 
     def step(self, now_ns: int, clock: Clock) -> list[Put | Query]:
@@ -141,11 +155,12 @@ class ObserverNode(Node):
         lat = float(statistics.median(self._lat_in)) if self._lat_in else -1.0
         self._lat_in = []
         out: list[Put] = []
-        for g, (x, members) in self.abstract_states(now_ns).items():
+        for g, (x, members, stress) in self.abstract_states(now_ns).items():
             self.seqs[g] = self.seqs.get(g, 0) + 1
+            extra = {} if stress is None else {"stress": list(stress)}
             out.append(Put(keys.abstract(self.prefix, g),
                            abstract_msg(g, self.seqs[g], now_ns, x, members, lat_in_ms=lat,
-                                        invalid=self.link.invalid), "abstract"))
+                                        invalid=self.link.invalid, **extra), "abstract"))
             self.published += 1
         return out
 

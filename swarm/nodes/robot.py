@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,17 +25,11 @@ from swarm.core.control import lyapunov
 from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
-from swarm.core.tick import (
-    Neighbours,
-    TickResult,
-    control_tick,
-    detour_side,
-    segment_distances,
-    stop_tick,
-)
+from swarm.core.tick import Neighbours, TickResult, control_tick, segment_distances, stop_tick
 from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.nodes.base import Clock, Node, Put, Subscription
 from swarm.nodes.bodies import GoneTracker
+from swarm.nodes.deadlock import ESCAPE_MARGIN_M, Deadlock
 from swarm.nodes.estimate import GroupEstimate
 from swarm.nodes.table import NeighbourTable
 from swarm.wire import bid_reply, bodies_msg, estimate_msg, event_msg, keys, robot_state_msg
@@ -113,7 +106,8 @@ class RobotNode(Node):
         self.group = cfg.group
         self._member_t = -1  # t_ns of the membership we follow
         self.table = NeighbourTable(cfg.rid)
-        self.abstract: dict[int, tuple[np.ndarray, int, int]] = {}  # g -> (x, n, t_ns)
+        # g -> (x, n, t_ns, clearance stress or None): the observer's abstract states
+        self.abstract: dict[int, tuple[np.ndarray, int, int, list | None]] = {}
         self.goal: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}  # g -> (x, K, t_ns)
         self.bodies_told: list[tuple[int, float, float, int]] = []  # the observer's list
         self.gone = GoneTracker()
@@ -130,22 +124,10 @@ class RobotNode(Node):
         self._est_period_ns = round(1e9 / rate) if self.consensus and rate > 0 else 0
         self.next_est_ns = self.next_ns
         self._est_cell_m = cfg.cell_m if cfg.scope == "cells" else None  # the cell rule
-        # deadlock (docs/math.md section 5, "Deadlock"): how long this robot has been
-        # stuck, the side of its detour (0: none) and until when, and its detours so far
-        self.stuck_ns = 0
-        self.detour = 0
-        self._detour_until = 0
-        self._detour_sides: list[int] = []  # sides of the detours of this stuck spell
-        self._detour_hold = 0  # until then a detour goes on even where nothing blocks
-        self._detour_hint: tuple[float, float] | None = None  # the last blocking direction
-        self._detour_from: tuple[float, float] = (0.0, 0.0)  # where the detour began
-        self._detour_moved = False  # the last detour took the robot somewhere
-        self.detours = 0
+        # deadlock (docs/math.md section 5, "Deadlock"): stuck spells, detours, escapes
+        self.deadlock = Deadlock(cfg.rid, cfg.control, cfg.robot)
         self._events: list[dict] = []  # this robot's own events, sent with its next state
-        self._stuck_told = False
-        self._stuck_since = 0  # when the stuck spell that was told began
-        self._stuck_l = 0.0  # the group's L when this robot's slow spell began
-        self._slow_ns = 0  # how long its detour was put off while its group progressed
+        self._cut_off = False  # consensus: cut off from its group, heading for its goal
         self._lat_abstract: list[float] = []
         self._lat_neighbour: list[float] = []
         self._drain_ns = start_ns
@@ -248,7 +230,8 @@ class RobotNode(Node):
             g = m["group"]
             old = self.abstract.get(g)
             if old is None or m["t_ns"] > old[2]:
-                self.abstract[g] = (np.asarray(m["x"], dtype=float), m["n"], m["t_ns"])
+                self.abstract[g] = (np.asarray(m["x"], dtype=float), m["n"], m["t_ns"],
+                                    m.get("stress"))
             if self.cfg.latency_probe and len(self._lat_abstract) < 10000:
                 self._lat_abstract.append(max(0.0, (recv_ns - m["t_ns"]) * 1e-6))
         elif kind == "goal":
@@ -356,11 +339,12 @@ class RobotNode(Node):
         return unicycle_step(*self.pose, self.cmd[0], self.cmd[1], (t_ns - self.last_ns) * 1e-9)
 
     def _near_obstacle(self, nb: Neighbours) -> bool:
-        """A body (a dead or silent robot) or a wall within epsilon of this robot's P."""
+        """A body (a dead or silent robot) or a wall within epsilon (and the escape's
+        margin: the barrier holds a robot at epsilon from a body) of this robot's P."""
         q, robot = self.own_p, self.cfg.robot
         if q is None:
             return False
-        eps = robot.epsilon
+        eps = robot.epsilon + ESCAPE_MARGIN_M
         qx, qy = float(q[0]), float(q[1])
         for (px, py), still in zip(nb.positions, nb.static, strict=True):
             if still and math.hypot(px - qx, py - qy) <= eps:
@@ -371,95 +355,41 @@ class RobotNode(Node):
             return bool(dist.min() <= eps)
         return False
 
-    def _deadlock(self, res: TickResult, now_ns: int, dt_s: float,
-                  group_l: Callable[[], float | None]) -> None:
-        """Tell a stuck robot, start and end its detours (docs/math.md section 5,
-        "Deadlock").
-
-        Stuck: the robot wants to move (|u*| >= stuck_min_speed) but moves at less than
-        stuck_ratio |u*|, with rows active, for stuck_after_s.  Then it detours, on the
-        side that turns least away from u*, until nothing blocks u* or detour_max_s has
-        passed.  The k-th detour of one stuck spell goes on for at least k stuck_after_s
-        (at most detour_max_s) along the last blocking direction even where nothing
-        blocks any more, so that the robot clears what stopped it instead of turning
-        back into it the moment a row lets go (a pocket between two bodies).  A detour
-        that took the robot somewhere is followed, if it is stuck again, by one on the
-        same side (it goes on round, as a wall follower does); one that did not, by one
-        on the other side.
-        """
-        control = self.cfg.control
-        rid = self.cfg.rid
-        if self.detour:
-            if res.blocked_from is not None:
-                self._detour_hint = res.blocked_from
-            if res.mode != "detour" or now_ns >= self._detour_until:
-                # free of what blocked it, or given up: normal again
-                fx, fy = self._detour_from
-                q = self.own_p
-                self._detour_moved = q is not None and math.hypot(
-                    float(q[0]) - fx, float(q[1]) - fy) >= 2.0 * self.cfg.robot.rho
-                self.detour = 0
-                self._detour_hold = 0
-                self.stuck_ns = 0 if res.mode != "detour" else self.stuck_ns
-            return
-        us = math.hypot(float(res.u_star[0]), float(res.u_star[1]))
-        rep = res.report
-        stuck = (res.mode == "run" and us >= control.stuck_min_speed and
-                 math.hypot(float(res.u[0]), float(res.u[1])) < control.stuck_ratio * us and
-                 (rep.convergence_active or rep.safety_active > 0))
-        if not stuck:
-            if self._stuck_told:  # the end of a stuck spell
-                self._events.append(event_msg(
-                    now_ns, "free", f"robot {rid} free again after {len(self._detour_sides)} "
-                    f"detour(s)", robot=rid))
-            self.stuck_ns = 0
-            self._slow_ns = 0
-            self._detour_sides = []
-            self._stuck_told = False
-            return
-        big_l = group_l()
-        if self.stuck_ns == 0:
-            self._stuck_l = math.inf if big_l is None else big_l
-        self.stuck_ns += round(dt_s * 1e9)
-        if self.stuck_ns < control.stuck_after_s * 1e9:
-            return
-        if big_l is not None and big_l < (1.0 - control.stuck_progress) * self._stuck_l \
-                and self._slow_ns < control.detour_max_s * 1e9:
-            # slow, not stuck: in open space, its group still gets nearer its goal
-            # (robots that sort themselves out near it); watch the next stretch, for at
-            # most detour_max_s in all
-            self._slow_ns += self.stuck_ns
-            self.stuck_ns = 0
-            return
-        side = 0
-        if control.detour and res.blocked_from is not None:
-            side = detour_side(res.u_star, res.blocked_from)
-            if self._detour_sides:
-                last = self._detour_sides[-1]
-                # went somewhere and stuck again: on round that way; else the other side
-                side = last if self._detour_moved else -last
-        if not self._stuck_told:
-            self._stuck_told = True
-            self._stuck_since = now_ns - self.stuck_ns
-            how = f"detour to the {'left' if side > 0 else 'right'}" if side else "no detour"
-            self._events.append(event_msg(
-                now_ns, "stuck", f"robot {rid} stuck for {self.stuck_ns * 1e-9:.1f} s: {how}",
-                robot=rid, side=side, stuck_s=round(self.stuck_ns * 1e-9, 3)))
-        if side:
-            self._detour_sides.append(side)
-            self.detour = side
-            self.detours += 1
-            self._detour_until = now_ns + round(control.detour_max_s * 1e9)
-            hold = min(control.detour_max_s, control.stuck_after_s * len(self._detour_sides))
-            self._detour_hold = now_ns + round(hold * 1e9)
-            self._detour_hint = res.blocked_from
-            q = self.own_p
-            self._detour_from = (0.0, 0.0) if q is None else (float(q[0]), float(q[1]))
-
     def step(self, now_ns: int, clock: Clock) -> list[Put]:
         if self._est_period_ns and now_ns < self.next_ns:
             return self._estimate_only(now_ns)
+        dt_actual = self._advance(now_ns)
         cfg, control, robot = self.cfg, self.cfg.control, self.cfg.robot
+        gl = self.goal.get(self.group)
+        ab, age_abs, seek, why = self._group_view(now_ns, gl)
+        nb = self.table.snapshot(now_ns, cfg.stale_s)
+        if why is not None:
+            res = stop_tick(why)
+        else:
+            prev = self.last_tick
+            wish = prev.u_star if prev is not None else (0.0, 0.0)
+            steer = self.deadlock.steer(now_ns, self.own_p, wish, nb)
+            # the rows must cover the time until the next tick: a loop that runs late (an
+            # overloaded machine) drives its last command for longer than a period
+            res = control_tick(self.pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
+                               self.qp, max(self.period_ns * 1e-9, dt_actual), cfg.walls,
+                               steer, self.group, ab[3], seek)
+
+        # the group's L, for the stuck rule (None: detour at once, next to a body or a wall)
+        def big_l() -> float | None:  # asked only of a robot that is slow
+            return None if self._near_obstacle(nb) else lyapunov(ab[0], gl[0], gl[1])
+
+        self._events += self.deadlock.update(res, now_ns, dt_actual, self.own_p,
+                                             res.u_star, nb, big_l)
+        if self.est is not None:
+            self.est.own_stress = res.own_stress
+        self.last_tick = res
+        self.cmd = (res.v, res.omega)
+        self.seq += 1
+        return self._publish(now_ns, clock, res, dt_actual, age_abs)
+
+    def _advance(self, now_ns: int) -> float:
+        """The clock and the body to the tick; returns the time since the last tick."""
         period = self.period_ns
         late = now_ns - self.next_ns
         if late > period:  # skip ticks we are too late for (a late tick is worse)
@@ -480,41 +410,58 @@ class RobotNode(Node):
             if self._block:
                 self._prune(now_ns)
             self._bodies_at = now_ns + _RENEW_BODIES_NS
-        gl = self.goal.get(self.group)
-        warm = False
+        return dt_actual
+
+    def _group_view(self, now_ns: int, gl):
+        """What the tick steers by: ``(abstract, age_s, seek, why_stopped)``.
+
+        ``abstract`` is (x, n, t_ns, stress) of the robot's group: the observer's, or in
+        consensus mode its own estimate.  A robot of consensus mode whose estimate is
+        unusable after the warm-up (it counts fewer than 3 robots: cut off from its
+        group) heads for its goal's centroid, where the rest of its group goes
+        (``seek``; docs/consensus.md, "Graphs that split").  ``why_stopped`` is None, or
+        the reason the robot stands still this tick (the mode of its state).
+        """
+        cfg, control = self.cfg, self.cfg.control
+        goal_fresh = gl is not None and (now_ns - gl[2]) * 1e-9 <= max(
+            control.watchdog_s, GOAL_WATCHDOG_S)
         if self.est is not None:
-            q_now = reference_point_of(self.pose, robot.offset_m)
+            q_now = reference_point_of(self.pose, cfg.robot.offset_m)
             x_est = self.est.step(now_ns, q_now, self.group, self._est_cell_m)
-            ab = None if x_est is None else (x_est, self.est.n, now_ns)
+            ab = None if x_est is None else (x_est, self.est.n, now_ns, self.est.stress())
             since = self._member_t if self._member_t >= 0 else \
                 self._first_goal_ns.get(self.group, now_ns)
             warm = now_ns < since + cfg.estimator_params.warmup_s * 1e9
+            cut_off = gl is not None and not warm and ab is None and goal_fresh
+            self._tell_cut_off(cut_off, now_ns)
+            if cut_off:
+                return (gl[0], 3, now_ns, None), 0.0, gl[0][:2], None
+            if gl is not None and (warm or ab is None):
+                return ab, -1.0, None, "warmup"  # its own estimate settling, or unusable
         else:
             ab = self.abstract.get(self.group)
         age_abs = -1.0 if ab is None else (now_ns - ab[2]) * 1e-9
-        if gl is not None and (warm or ab is None) and self.est is not None:
-            res = stop_tick("warmup")  # its own estimate still settling, or unusable
-        elif ab is None or gl is None:
-            res = stop_tick("no-group")
-        elif age_abs > control.watchdog_s or (now_ns - gl[2]) * 1e-9 > max(
-                control.watchdog_s, GOAL_WATCHDOG_S):
-            res = stop_tick("watchdog")
-        else:
-            # the rows must cover the time until the next tick: a loop that runs late (an
-            # overloaded machine) drives its last command for longer than a period
-            nb = self.table.snapshot(now_ns, cfg.stale_s)
-            hint = self._detour_hint if now_ns < self._detour_hold else None
-            res = control_tick(self.pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
-                               self.qp, max(period * 1e-9, dt_actual), cfg.walls, self.detour,
-                               hint)
-        # the group's L, for the stuck rule (None: detour at once, next to a body or a wall)
-        def big_l() -> float | None:  # asked only of a robot that is slow
-            return None if self._near_obstacle(nb) else lyapunov(ab[0], gl[0], gl[1])
+        if ab is None or gl is None:
+            return ab, age_abs, None, "no-group"
+        if age_abs > control.watchdog_s or not goal_fresh:
+            return ab, age_abs, None, "watchdog"
+        return ab, age_abs, None, None
 
-        self._deadlock(res, now_ns, dt_actual, big_l)
-        self.last_tick = res
-        self.cmd = (res.v, res.omega)
-        self.seq += 1
+    def _tell_cut_off(self, cut_off: bool, now_ns: int) -> None:
+        """Events when the robot finds itself cut off from its group, and back in it."""
+        if cut_off == self._cut_off:
+            return
+        self._cut_off = cut_off
+        rid = self.cfg.rid
+        text = (f"robot {rid} counts {self.est.n} of its group: cut off, heading for its goal"
+                if cut_off else f"robot {rid} back in its group ({self.est.n} counted)")
+        self._events.append(event_msg(now_ns, "cut-off" if cut_off else "rejoined", text,
+                                      robot=rid, group=self.group))
+
+    def _publish(self, now_ns: int, clock: Clock, res: TickResult, dt_actual: float,
+                 age_abs: float) -> list[Put]:
+        """The tick's state message (and the robot's events)."""
+        cfg, robot = self.cfg, self.cfg.robot
         # the state is sent as of the moment of sending, not of the start of the tick: its
         # t_ns is the time of the state it carries, and receive minus t_ns is the
         # network's latency alone
@@ -525,8 +472,8 @@ class RobotNode(Node):
         la, ln = self._lat_abstract, self._lat_neighbour
         link = self.link
         extra = {"tick_ms": busy_s * 1e3,
-                 "stuck_s": (now_ns - self._stuck_since) * 1e-9 if self._stuck_told else 0.0,
-                 "detours": self.detours,
+                 "stuck_s": self.deadlock.stuck_for_s(now_ns),
+                 "detours": self.deadlock.detours,
                  "lat_abstract_ms": float(statistics.median(la)) if la else -1.0,
                  "lat_neighbour_ms": float(statistics.median(ln)) if ln else -1.0,
                  "missed": self.missed, "invalid": link.invalid, "lost": link.lost}
@@ -540,8 +487,8 @@ class RobotNode(Node):
         self._lat_abstract = []
         self._lat_neighbour = []
         msg = robot_state_msg(cfg.rid, self.seq, sent_ns, self.group, pose_s, q, res,
-                              period * 1e-9, dt_actual, age_abs, res.neighbour_age_s, u_s,
-                              extra)
+                              self.period_ns * 1e-9, dt_actual, age_abs, res.neighbour_age_s,
+                              u_s, extra)
         out = []
         if cfg.scope == "cells":
             c = cell_of(q, cfg.cell_m)

@@ -25,8 +25,8 @@ class NeighbourTable:
 
     def __init__(self, own_id: int) -> None:
         self.own_id = own_id
-        # id -> (px, py, ux, uy, t_ns, LIVE | GONE | BODY)
-        self._rows: dict[int, tuple[float, float, float, float, int, int]] = {}
+        # id -> (px, py, ux, uy, t_ns, LIVE | GONE | BODY, group)
+        self._rows: dict[int, tuple[float, float, float, float, int, int, int]] = {}
 
     @property
     def n(self) -> int:
@@ -35,7 +35,7 @@ class NeighbourTable:
     def __contains__(self, rid: int) -> bool:
         return rid in self._rows
 
-    def row(self, rid: int) -> tuple[float, float, float, float, int, int] | None:
+    def row(self, rid: int) -> tuple[float, float, float, float, int, int, int] | None:
         return self._rows.get(rid)
 
     def update(self, rid: int, p, u, t_ns: int) -> None:
@@ -43,14 +43,15 @@ class NeighbourTable:
 
     def update_fields(self, f: tuple) -> None:
         """Store a brief's fields ``(id, group, t_ns, px, py, ux, uy)``; a state older than
-        the stored one is ignored (out of order)."""
+        the stored one is ignored (out of order).  The group decides whose clearance
+        push counts (docs/math.md section 6)."""
         rid, t_ns = f[0], f[2]
         if rid == self.own_id:
             return
         old = self._rows.get(rid)
         if old is not None and t_ns <= old[4]:
             return
-        self._rows[rid] = (f[3], f[4], f[5], f[6], t_ns, 0)
+        self._rows[rid] = (f[3], f[4], f[5], f[6], t_ns, 0, f[1])
 
     def remove(self, rid: int) -> None:
         """Forget a robot (it left the cells this robot listens to)."""
@@ -85,27 +86,27 @@ class NeighbourTable:
             return
         old = self._rows.get(rid)
         if old is None or old[4] <= t_ns:
-            self._rows[rid] = (float(px), float(py), 0.0, 0.0, t_ns, self.BODY)
+            self._rows[rid] = (float(px), float(py), 0.0, 0.0, t_ns, self.BODY, -1)
 
     def mark_dead(self, rid: int) -> None:
         """Liveliness lost: the body stays where it stopped, as a static obstacle."""
         row = self._rows.get(rid)
         if row is not None and row[5] == self.LIVE:
-            self._rows[rid] = (*row[:5], self.GONE)
+            self._rows[rid] = (*row[:5], self.GONE, row[6])
 
     def mark_alive(self, rid: int) -> None:
         """Its token is back (after a hub restart every token goes and comes back): a
         robot whose token went is live again; a body stays one until it speaks."""
         row = self._rows.get(rid)
         if row is not None and row[5] == self.GONE:
-            self._rows[rid] = (*row[:5], self.LIVE)
+            self._rows[rid] = (*row[:5], self.LIVE, row[6])
 
     def confirm_bodies(self, ids: Iterable[int]) -> None:
         """Rows of these robots (sure to be bodies) become bodies."""
         for rid in ids:
             row = self._rows.get(rid)
             if row is not None and row[5] != self.BODY:
-                self._rows[rid] = (row[0], row[1], 0.0, 0.0, row[4], self.BODY)
+                self._rows[rid] = (row[0], row[1], 0.0, 0.0, row[4], self.BODY, row[6])
 
     def bodies(self, gone_too: bool = False) -> list[tuple[int, float, float, int]]:
         """``(id, x, y, t_ns)`` of the rows that are bodies, and with ``gone_too`` of the
@@ -123,4 +124,5 @@ class NeighbourTable:
         vals = rows.values()
         return Neighbours(list(rows), [(r[0], r[1]) for r in vals],
                           [(r[2], r[3]) for r in vals], [(now_ns - r[4]) * 1e-9 for r in vals],
-                          [r[5] != 0 or now_ns - r[4] > stale_ns for r in vals])
+                          [r[5] != 0 or now_ns - r[4] > stale_ns for r in vals],
+                          [r[6] for r in vals])

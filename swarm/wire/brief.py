@@ -3,8 +3,9 @@ observer reads (docs/wire.md).
 
 Little-endian: schema u8, id u32, group i32, t_ns i64, P x y f64, u x y f64; 49 bytes.
 With the consensus estimator (docs/consensus.md) an estimator tail follows: z and eta,
-5 f64 each, the degree u16 and the count m u16 of the flood's table, then m pairs
-(id u32, heartbeat u32); 84 + 8 m bytes more.  It repeats fields of the msgpack payload
+8 f64 each (the five moments and the three of the clearance stress), the degree u16 and
+the count m u16 of the flood's table, then m pairs (id u32, heartbeat u32); 132 + 8 m
+bytes more.  It repeats fields of the msgpack payload
 so that the many receivers of each state decode a few fixed fields instead of the whole
 map; a state without it is decoded from its payload.
 """
@@ -14,12 +15,13 @@ from __future__ import annotations
 import struct
 
 from swarm.wire.keys import id_of_key
+from swarm.wire.schema import EST_CHANNELS as CHANNELS
 from swarm.wire.schema import MAX_ABS, MAX_ID, SCHEMA_VERSION, WireError
 
 __all__ = ["BRIEF", "EST_TAIL", "Brief", "encode_brief", "unpack_brief", "brief_of"]
 
 BRIEF = struct.Struct("<BIiqdddd")
-EST_TAIL = struct.Struct("<10dHH")
+EST_TAIL = struct.Struct(f"<{2 * CHANNELS}dHH")
 _PAIR = struct.Struct("<II")
 #: The largest value z may hold: second moments of positions up to MAX_ABS.
 MAX_MOMENT = MAX_ABS * MAX_ABS
@@ -78,11 +80,11 @@ def unpack_brief(data: bytes, key: str | None = None) -> Brief:
     if n == BRIEF.size:
         return fields[1:]
     tail = EST_TAIL.unpack_from(data, BRIEF.size)
-    m = tail[11]
+    m = tail[2 * CHANNELS + 1]
     if n != BRIEF.size + EST_TAIL.size + m * _PAIR.size:
         raise WireError(f"brief: an estimator tail of {m} pairs must be "
                         f"{EST_TAIL.size + m * _PAIR.size} bytes")
-    vals = tail[:10]
+    vals = tail[:2 * CHANNELS]
     for v in vals:
         if not abs(v) <= MAX_MOMENT:  # NaN fails it too
             raise WireError("brief: estimator values non-finite or out of range")
@@ -90,5 +92,6 @@ def unpack_brief(data: bytes, key: str | None = None) -> Brief:
     ids = flat[0::2]
     if m and max(ids) > MAX_ID:
         raise WireError("brief: a heard id out of range")
-    return (*fields[1:], (vals[:5], vals[5:], tail[10], ids, flat[1::2]))
+    return (*fields[1:], (vals[:CHANNELS], vals[CHANNELS:], tail[2 * CHANNELS], ids,
+                          flat[1::2]))
 

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 __all__ = [
-    "SCHEMA_VERSION", "WireError", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES",
+    "SCHEMA_VERSION", "WireError", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES", "EST_CHANNELS",
     "QP_STATUSES", "KINDS", "FAULT_EVENTS", "ROBOT_EVENTS", "SPECS", "JSON_SCHEMAS",
     "validate", "DecodeCounter",
     "Num", "Int", "Bool", "Str", "Vec", "NumList", "Ids", "Obj", "ObjList", "Kind",
@@ -26,18 +26,24 @@ __all__ = [
 
 #: Version of the payloads; a receiver drops any other.  2: bodies as objects, typed
 #: event details, auction queries and replies validated like every other message.
-SCHEMA_VERSION = 2
+#: 3: the clearance stress (an abstract state's ``stress``, the estimator's eight
+#: channels), the mode "rejoin" and the events "cut-off" and "rejoined".
+SCHEMA_VERSION = 3
 MAX_ID = 1_000_000
 MAX_BODIES = 10_000  # silent bodies in one message
 MAX_ABS = 1e6  # positions, velocities: anything larger is hostile or broken
+#: Values a robot's estimate averages (swarm.core.consensus.CHANNELS): five moments, three
+#: of the clearance stress
+EST_CHANNELS = 8
 _MAX_LIST = 100_000
 
 #: A robot's mode (the ``mode`` of its state): "run" (the control law drove it),
 #: "watchdog" (its abstract state or goal was stale: it stopped), "no-group" (nothing to
 #: steer by yet), "fallback" (the QP failed: it stopped), "detour" (stuck behind a body or
 #: a neighbour, it leaves by the detour rule of docs/math.md section 5), "warmup" (its own
-#: estimate of the abstract state is still settling: it holds still).
-MODES = ("run", "watchdog", "no-group", "fallback", "detour", "warmup")
+#: estimate of the abstract state is still settling: it holds still), "rejoin" (consensus
+#: mode: cut off from its group, it heads for its goal's centroid, docs/consensus.md).
+MODES = ("run", "watchdog", "no-group", "fallback", "detour", "warmup", "rejoin")
 QP_STATUSES = ("solved", "relaxed", "fallback")
 
 
@@ -316,9 +322,11 @@ _QP = Obj(desc="what the tick's QP did", required={
 
 _EST = Obj(desc="the robot's own estimate of its group (consensus mode, docs/consensus.md)",
            required={
-               "z": Vec(5, MAX_ABS * MAX_ABS, "estimate of the group's mean moments "
-                                              "(x, y, x^2, x y, y^2), m and m^2"),
-               "eta": Vec(5, MAX_ABS * MAX_ABS, "the estimator's integral state"),
+               "z": Vec(EST_CHANNELS, MAX_ABS * MAX_ABS, "estimate of the group's mean moments "
+                                              "(x, y, x^2, x y, y^2), m and m^2, and of "
+                                              "its robots' mean clearance stress (Txx, "
+                                              "Txy, Tyy), m^2/s"),
+               "eta": Vec(EST_CHANNELS, MAX_ABS * MAX_ABS, "the estimator's integral state"),
                "degree": Int(0, MAX_ID, "neighbours the estimate used this tick"),
                "n": Int(0, MAX_ID, "the group's size as this robot counts it (the flood)"),
                "heard": Ids(desc="robots of its group heard of (directly or relayed)"),
@@ -390,6 +398,8 @@ ABSTRACT = Kind("abstract", "a group's abstract state, computed by the observer"
 }, {
     "lat_in_ms": Num(-1.0, 1e9, "median one-way latency of the robots' states to the "
                                 "observer since its previous step (-1: none)"),
+    "stress": Vec(3, desc="the group's clearance stress (Txx, Txy, Tyy), m^2/s, inertial "
+                          "(docs/math.md section 6)"),
     "invalid": Int(desc="malformed messages the observer dropped so far"),
 })
 
@@ -416,7 +426,7 @@ EVENT = Kind("event", "something that happened in the run", {
     "t_ns": _T_NS,
     "kind": Str(desc="start, stop, net-fault, drop, freeze, kill-observer, restart-observer, "
                      "kill-hub, restart-hub, split, split-rule, merge, stall, stall-end (a "
-                     "group), stuck, free (a robot)"),
+                     "group), stuck, free, cut-off, rejoined (a robot)"),
     "text": Str(maxlen=1000, desc="what happened, in words"),
 }, {
     "robot": Int(0, MAX_ID, "the robot concerned (a fault, a stall)"),
@@ -491,7 +501,7 @@ HUB_TIME = Kind("hub_time", "a hub's clock, the reply to a hub-time query (docs/
 FAULT_EVENTS = ("drop", "freeze", "kill-observer", "restart-observer", "kill-hub",
                 "restart-hub", "net-fault")
 #: The events a robot publishes under its own key ``{prefix}/robot/{id}/event``.
-ROBOT_EVENTS = ("stuck", "free")
+ROBOT_EVENTS = ("stuck", "free", "cut-off", "rejoined")
 
 _KINDS: tuple[Kind, ...] = (ROBOT_STATE, ESTIMATE, ABSTRACT, GOAL, MEMBERS, EVENT, CONTROL, BODIES,
                             BODIES_REQUEST, BID_REQUEST, BID_REPLY, HUB_TIME)
