@@ -12,14 +12,14 @@ import tomllib
 import numpy as np
 import pytest
 
-from swarm.core.params import ControlParams, RobotParams
-from swarm.core.qp import SafetyQP
 from swarm.core.deadlock import (
     blocking_direction,
     detour_side,
     detour_velocity,
     escape_direction,
 )
+from swarm.core.params import ControlParams, RobotParams
+from swarm.core.qp import SafetyQP
 from swarm.core.tick import Neighbours, Steer, control_tick
 from swarm.mission.faults import parse_fault_args
 from swarm.mission.groups import StallWatch

@@ -217,7 +217,7 @@ def _walk(mission: Mission, gid: int, t: float) -> None:
 
 
 def test_merge_after_goals_creates_one_group_with_the_union():
-    sc = _split_sc()
+    sc = dataclasses.replace(_split_sc(), split_timing="waypoints", merge_timing="waypoints")
     mission = Mission(sc)
     mission.apply_split(_split_now(mission), [[0, 1, 2, 3], [4, 5, 6, 7]])
     # subgroup 1 at its last goal, subgroup 2 not yet: no merge
@@ -241,6 +241,29 @@ def test_merge_after_goals_creates_one_group_with_the_union():
     assert mission.update(5.0, {3: mission.groups[3].seq.current})[1] == []
 
 
+def test_timed_split_gives_each_subgroup_its_own_trajectory_and_merges_at_their_ends():
+    sc = _split_sc()  # [split] and [merge] timing: min-time, the default
+    mission = Mission(sc)
+    mission.apply_split(_split_now(mission), [[0, 1, 2, 3], [4, 5, 6, 7]])
+    refs = {gid: mission.groups[gid].timed for gid in (1, 2)}
+    assert all(r is not None and not r.ready for r in refs.values())
+    starts = {1: np.array([-1.0, 0.5, 0.0, 1.0, 0.5]), 2: np.array([1.0, -0.5, 0.0, 1.0, 0.5])}
+    changed, _, _ = mission.update(1.0, starts)
+    assert sorted(changed) == [1, 2]  # made from each subgroup's own state
+    for gid, ref in refs.items():
+        np.testing.assert_allclose(ref.at(1.0)[0], starts[gid], atol=1e-9)
+        np.testing.assert_allclose(ref.traj.x[-1], sc.split.goals[gid - 1][-1].x, atol=1e-9)
+        assert ref.t0_s == 1.0 and not ref.final
+    # an end that is not reached merges nothing; both ends reached merge once
+    ends = {gid: 1.0 + r.traj.end for gid, r in refs.items()}
+    t_end = max(ends.values()) + 0.1
+    xs = {gid: r.at(t_end)[0] for gid, r in refs.items()}
+    assert mission.update(t_end, {1: xs[1], 2: _off(xs[2], 2.0)})[1] == []
+    members = mission.update(t_end + 0.1, xs)[1]
+    assert members == [(1, ()), (2, ()), (3, tuple(range(8)))]
+    assert mission.groups[3].timed is not None
+
+
 def test_merge_at_s_of_the_paper_merge_example():
     sc = load_scenario(MERGE)
     mission = Mission(sc)
@@ -254,6 +277,13 @@ def test_merge_at_s_of_the_paper_merge_example():
     assert members == [(0, ()), (1, ()), (2, tuple(range(7)))]
     assert changed == [2] and request is None
     assert mission.groups[2].seq.goals == sc.merge.goals
+    # the merged group's trajectory is made from its first state, final at its end
+    ref = mission.groups[2].timed
+    assert ref is not None and not mission.is_final(2)
+    x0 = np.array([0.0, 0.0, 0.0, 4.0, 0.5])
+    assert mission.update(8.1, {2: x0})[0] == [2]
+    assert not mission.is_final(2)
+    mission.update(8.1 + ref.traj.end, {2: ref.at(8.1 + ref.traj.end)[0]})
     assert mission.is_final(2)
 
 

@@ -218,11 +218,18 @@ def test_the_error_channel_is_the_goal_minus_the_abstract_state(run):
     _, view = run
     got = _messages(view)
     goals = got["/group/0/goal"]
+    # an error for every abstract state from the first goal on (none before it), at the
+    # same log time and with the same seq (a restarted observer counts from 0 again)
+    errors = {(seq, lt): e for _n, seq, lt, _p, e in got["/group/0/error"]}
+    abstracts = got["/group/0/abstract"]
+    first = goals[0][2]
+    assert {(a["seq"], lt) for _n, _s, lt, _p, a in abstracts if lt >= first} <= set(errors)
+    assert len(errors) <= len(abstracts)
     n = 0
-    for (_n, _s, lt, _p, a), (_n2, seq, lt2, _p2, e) in zip(got["/group/0/abstract"],
-                                                            got["/group/0/error"],
-                                                            strict=False):
-        assert seq == a["seq"] and lt == lt2
+    for _n, _s, lt, _p, a in abstracts:
+        if (a["seq"], lt) not in errors:
+            continue
+        e = errors[(a["seq"], lt)]
         goal = _state_at(goals, lt)[4]
         want = abstract_error(np.asarray(goal["x"]), np.asarray(a["x"]))
         assert [e[k] for k in ("mu1", "mu2", "theta", "s1", "s2")] == pytest.approx(want)

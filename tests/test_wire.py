@@ -54,6 +54,12 @@ VALID = {
     "goal": {"schema": SCHEMA_VERSION, "group": 1, "seq": 2, "t_ns": 5,
              "x": [3.0, 3.0, 0.5, 1.5, 1.0], "gains": [1.0, 1.0, 0.8, 0.8, 0.8], "index": 0,
              "final": True},
+    "trajectory": {"schema": SCHEMA_VERSION, "group": 0, "seq": 3, "t_ns": 10**18,
+                   "t0_ns": 10**18 - 5, "t": [0.0, 2.0, 5.0],
+                   "x": [0.0, 0.0, 0.0, 1.0, 0.5, 1.0, 0.5, 0.4, 1.5, 0.5,
+                         2.0, 1.0, 3.5, 2.0, 0.5],
+                   "m": [0.0] * 5 + [0.5, 0.25, 0.3, 0.1, 0.0] + [0.0] * 5,
+                   "gains": [1.0, 1.0, 0.8, 0.8, 0.8], "lead_s": 0.0},
     "members": {"schema": SCHEMA_VERSION, "group": 2, "seq": 1, "t_ns": 7, "members": [1, 2]},
     "event": {"schema": SCHEMA_VERSION, "t_ns": 9, "kind": "drop", "text": "robot 3 dropped"},
     "control": {"schema": SCHEMA_VERSION, "t_ns": 11, "command": "stop"},
@@ -169,6 +175,18 @@ BAD_FIELDS = [
     ("goal", ("gains",), [1.0, 1.0, 0.8, 0.8]),
     ("goal", ("final",), "yes"),
     ("goal", ("index",), -1),
+    ("trajectory", ("t",), [0.0]),  # one knot: nothing to interpolate
+    ("trajectory", ("t",), [0.0, 2.0, 2.0]),  # times must increase
+    ("trajectory", ("t",), [0.0, 5.0, 2.0]),
+    ("trajectory", ("t",), [0.0, 2.0, 5.0, 6.0]),  # x holds three knots
+    ("trajectory", ("x",), [0.0] * 14),
+    ("trajectory", ("m",), [0.0] * 10),
+    ("trajectory", ("x",), [0.0, 0.0, 0.0, 1.0, 0.5, 1.0, 0.5, 0.4, 0.0, 0.5,
+                            2.0, 1.0, 3.5, 2.0, 0.5]),  # s1 = 0
+    ("trajectory", ("x",), [0.0, 0.0, math.nan, 1.0, 0.5] + [1.0] * 10),
+    ("trajectory", ("gains",), [1.0, 1.0, 0.8, 0.8, 0.0]),
+    ("trajectory", ("lead_s",), -1.0),
+    ("trajectory", ("t0_ns",), -1),
     ("members", ("members",), None),
     ("event", ("text",), "x" * 5000),
     ("event", ("kind",), 7),
@@ -265,6 +283,7 @@ def test_keys_and_kinds():
     assert kind_of_key(keys.robot_state(p, 7)) == "robot_state"
     assert kind_of_key(keys.abstract(p, 0)) == "abstract"
     assert kind_of_key(keys.goal(p, 0)) == "goal"
+    assert kind_of_key(keys.trajectory(p, 0)) == "trajectory"
     assert kind_of_key(keys.members(p, 2)) == "members"
     assert kind_of_key(keys.event(p, "split")) == "event"
     assert kind_of_key(keys.control(p, "robot-3")) == "control"
@@ -398,7 +417,8 @@ def test_the_viewer_rules_reject_what_they_should():
     assert schema_errors({"type": "object", "properties": {"a": {"type": "object"}}})
 
 
-@pytest.mark.parametrize("kind", ["robot_state", "abstract", "goal", "members", "event",
+@pytest.mark.parametrize("kind", ["robot_state", "abstract", "goal", "trajectory", "members",
+                                  "event",
                                   "bodies", "control", "bodies_request", "bid_request",
                                   "bid_reply"])
 def test_every_builder_makes_a_message_its_kind_accepts(kind):
@@ -410,6 +430,9 @@ def test_every_builder_makes_a_message_its_kind_accepts(kind):
                                               lat_in_ms=0.5, invalid=0),
         "goal": lambda: wire.goal_msg(1, 2, 3, [1, 2, 0.1, 1.0, 0.4], [1, 1, 0.8, 0.8, 0.8],
                                       0, True, invalid=2),
+        "trajectory": lambda: wire.trajectory_msg(
+            1, 2, 3, 1, [0.0, 1.5], [[0, 0, 0, 1, 0.5], [1, 1, 0.2, 1.2, 0.5]],
+            np.zeros((2, 5)), [1, 1, 0.8, 0.8, 0.8], lead_s=0.5),
         "members": lambda: wire.members_msg(1, 2, 3, (4, 5)),
         "event": lambda: wire.event_msg(3, "split", "x", rule="auction", rounds=4, messages=9,
                                         time_s=0.01, out=[], unfinished=[], group=0),

@@ -22,6 +22,7 @@ from swarm.core.abstraction import (
 
 __all__ = [
     "commanded_zeta",
+    "feedforward_zeta",
     "min_energy_velocity_body",
     "min_energy_velocities",
     "convergence_rows",
@@ -37,13 +38,16 @@ __all__ = [
 S_FLOOR = 1e-6
 
 
-def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """Commanded body-frame abstract velocity zeta = Gamma^T K x~ (docs/math.md (11), section 5).
+def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray,
+                   xdot_des=None) -> np.ndarray:
+    """Commanded body-frame abstract velocity zeta = Gamma^T (xdot_d + K x~)
+    (docs/math.md (11), section 5; the feed-forward xdot_d of a trajectory, section 12).
 
     Args:
         x: (5,) current abstract state.
-        x_des: (5,) desired abstract state (normalised).
+        x_des: (5,) desired abstract state (normalised; a trajectory's x_d(t)).
         gains: (5, 5) symmetric positive-definite gain K.
+        xdot_des: (5,) the trajectory's velocity xdot_d(t), inertial; None for a set point.
 
     Returns:
         (5,) zeta = (xi1, xi2, xi3, sigma1, sigma2).  Inside the guard band near
@@ -59,9 +63,25 @@ def commanded_zeta(x: np.ndarray, x_des: np.ndarray, gains: np.ndarray) -> np.nd
     k = gains.tolist() if isinstance(gains, np.ndarray) else gains
     w = [k[i][0] * e[0] + k[i][1] * e[1] + k[i][2] * e[2] + k[i][3] * e[3] + k[i][4] * e[4]
          for i in range(5)]
+    if xdot_des is not None:
+        w = [w[i] + float(xdot_des[i]) for i in range(5)]
     c, s = math.cos(xs[2]), math.sin(xs[2])
     xi3 = 0.0 if guard else w[2]
     return np.array([c * w[0] + s * w[1], -s * w[0] + c * w[1], xi3, w[3], w[4]])
+
+
+def feedforward_zeta(x: np.ndarray, xdot_des) -> tuple[float, float, float, float, float]:
+    """Gamma^T xdot_d: a trajectory's velocity in the group frame (docs/math.md section
+    12), with xi3 = 0 in the guard band near s1 = s2, as in :func:`commanded_zeta`.
+
+    Args:
+        x: (5,) the group's abstract state (gives theta and the guard band).
+        xdot_des: (5,) the trajectory's velocity, inertial.
+    """
+    c, s = math.cos(float(x[2])), math.sin(float(x[2]))
+    v0, v1 = float(xdot_des[0]), float(xdot_des[1])
+    xi3 = 0.0 if in_guard_band(float(x[3]), float(x[4])) else float(xdot_des[2])
+    return c * v0 + s * v1, -s * v0 + c * v1, xi3, float(xdot_des[3]), float(xdot_des[4])
 
 
 def nu_star_matrix(x: np.ndarray, zeta: np.ndarray) -> tuple[float, float, float]:

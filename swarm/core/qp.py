@@ -1,7 +1,8 @@
 """The per-robot safety QP (paper eq. (15)) solved with PIQP, always feasible.
 
     minimise   |u - u*|^2 + w_c s_c + w_s s_s + (tiny) (s_c^2 + s_s^2)
-    subject to a . u + s_c >= 0                       (convergence row, docs/math.md section 5)
+    subject to a . u + s_c >= b_c                     (convergence row, docs/math.md section 5;
+                                                       b_c = 0 for a set point, section 12)
                n_j . u + s_s >= b_j     for each row j (safety rows, docs/math.md section 6)
                |e . u| <= v_max, |n . u| <= l omega_max (speed set U, hard; docs/math.md section 8)
                s_c, s_s >= 0
@@ -157,6 +158,7 @@ class SafetyQP:
         safety_bounds,
         box_rows: np.ndarray,
         box_half: np.ndarray,
+        a_bound: float = 0.0,
     ) -> tuple[np.ndarray, QPReport]:
         """Solve the QP of one tick.
 
@@ -169,6 +171,8 @@ class SafetyQP:
             safety_bounds: (M,) right-hand sides b_j of n_j . u >= b_j.
             box_rows: (2, 2) rows e and n of the speed set.
             box_half: (2,) half-widths (v_max, l omega_max).
+            a_bound: the convergence row is a . u >= a_bound (0 for a set point; a
+                trajectory's a . u_ff, docs/math.md section 12).
 
         Returns:
             (u (2,), report).  u is a copy; on fallback it is zero.
@@ -206,7 +210,7 @@ class SafetyQP:
             ca, sa = a0 / na, a1 / na
             G[0, 0] = ca
             G[0, 1] = sa
-            hl[0] = 0.0
+            hl[0] = float(a_bound) / na
         else:
             ca = sa = 0.0
             G[0, 0] = G[0, 1] = 0.0
@@ -258,7 +262,7 @@ class SafetyQP:
         s_s = max(z3, 0.0)
         conv_relaxed = s_c > _SLACK_TOL
         safe_relaxed = s_s > _SLACK_TOL
-        conv_active = na > 1e-12 and (ca * z0 + sa * z1 + s_c) <= _ACTIVE_TOL
+        conv_active = na > 1e-12 and (ca * z0 + sa * z1 + s_c - hl[0]) <= _ACTIVE_TOL
         n_active = 0
         for nx, ny, b in rows:
             if nx * z0 + ny * z1 + s_s - b <= _ACTIVE_TOL:

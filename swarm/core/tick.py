@@ -22,7 +22,12 @@ import numpy as np
 
 from swarm.core.abstraction import in_guard_band
 from swarm.core.clearance import clearance_push, stress_zeta
-from swarm.core.control import commanded_zeta, convergence_matrix, nu_star_matrix
+from swarm.core.control import (
+    commanded_zeta,
+    convergence_matrix,
+    feedforward_zeta,
+    nu_star_matrix,
+)
 from swarm.core.deadlock import blocking_direction, detour_velocity
 from swarm.core.drive import saturate, speed_set, velocity_to_drive
 from swarm.core.params import ControlParams, RobotParams, clearance_reach
@@ -267,6 +272,7 @@ def control_tick(
     group: int = 0,
     stress=None,
     seek=None,
+    goal_rate=None,
 ) -> TickResult:
     """Compute one robot's command for one tick.
 
@@ -289,6 +295,9 @@ def control_tick(
             clearance push this tick.
         seek: (2,) a point to head for instead of steering the group (a robot cut off
             from its group, docs/consensus.md): no convergence row.
+        goal_rate: (5,) the velocity xdot_d of a trajectory whose x_d(t) is ``goal``
+            (docs/math.md section 12): fed forward, and the convergence row becomes
+            a_i . u >= a_i . u_ff; None for a set point.
 
     Returns:
         The TickResult; ``v``/``omega`` are within the speed limits.
@@ -300,10 +309,10 @@ def control_tick(
     cpsi, spsi = math.cos(psi), math.sin(psi)
     q = (float(pose[0]) + robot.offset_m * cpsi, float(pose[1]) + robot.offset_m * spsi)
     law = _nominal(q, abstract, n_group, goal, gains, neighbours, robot, control, group,
-                   stress)
-    u_star, a_row = law.u_star, law.a
+                   stress, goal_rate)
+    u_star, a_row, a_bound = law.u_star, law.a, law.a_bound
     if seek is not None:
-        u_star, a_row = _seek_velocity(q, seek, robot.v_max_mps), None
+        u_star, a_row, a_bound = _seek_velocity(q, seek, robot.v_max_mps), None, 0.0
     normals, bounds, sel = safety_rows(q, neighbours, robot, control, dt)
     n_rows = len(normals)
     if walls is not None and walls.shape[0]:
@@ -324,7 +333,7 @@ def control_tick(
         u_qp, report = qp.solve(target, None, normals, bounds, box_rows, box_half)
     else:
         mode = "run" if seek is None else "rejoin"
-        u_qp, report = qp.solve(u_star, a_row, normals, bounds, box_rows, box_half)
+        u_qp, report = qp.solve(u_star, a_row, normals, bounds, box_rows, box_half, a_bound)
     if report.status == "fallback":
         mode = "fallback"
     v, omega = velocity_to_drive(u_qp, psi, robot.offset_m)
@@ -338,32 +347,39 @@ def control_tick(
         v, omega, np.array([ux, uy]), np.array([usx, usy]),
         np.array([c * ux + s * uy, -s * ux + c * uy]),
         np.array([c * usx + s * usy, -s * usx + c * usy]), report, n_rows,
-        _live_age(neighbours, sel), ax * ux + ay * uy, bool(ax * usx + ay * usy < 0.0), mode,
+        _live_age(neighbours, sel), ax * ux + ay * uy - law.a_bound,
+        bool(ax * usx + ay * usy < law.a_bound), mode,
         blocked, law.own_stress,
     )
 
 
 @dataclass(slots=True)
 class _Law:
-    """The nominal of one tick: u* and the convergence row a_i, inertial; the group frame's
-    (cos theta, sin theta); the robot's half of its pairs' clearance stress."""
+    """The nominal of one tick: u* and the convergence row a_i . u >= a_bound, inertial;
+    the group frame's (cos theta, sin theta); the robot's half of its pairs' clearance
+    stress."""
 
     u_star: tuple[float, float]
     a: tuple[float, float]
     c: float
     s: float
     own_stress: tuple[float, float, float]
+    a_bound: float = 0.0
 
 
 def _nominal(q, abstract, n_group: int, goal, gains, neighbours: Neighbours,
-             robot: RobotParams, control: ControlParams, group: int, stress) -> _Law:
+             robot: RobotParams, control: ControlParams, group: int, stress,
+             goal_rate=None) -> _Law:
     """u* = J_i^+ zeta + r_i - J_i^+ zeta_r and a_i (docs/math.md sections 3, 5 and 6):
     the min-energy law for the commanded zeta, plus the clearance push r_i with its
     abstract velocity zeta_r (from the group's stress) taken out."""
     qx, qy = q
     mu1, mu2, theta = float(abstract[0]), float(abstract[1]), float(abstract[2])
     c, s = math.cos(theta), math.sin(theta)
-    zeta = commanded_zeta(abstract, goal, gains)
+    zeta_e = commanded_zeta(abstract, goal, gains)  # the feedback part: the row's
+    zeta = zeta_e
+    if goal_rate is not None:
+        zeta = zeta_e + np.asarray(feedforward_zeta(abstract, goal_rate))
     dx, dy = qx - mu1, qy - mu2
     px, py = c * dx + s * dy, -s * dx + c * dy  # body coordinates p_i
     groups = neighbours.groups
@@ -384,10 +400,16 @@ def _nominal(q, abstract, n_group: int, goal, gains, neighbours: Neighbours,
         r11, r12, r22 = nu_star_matrix(abstract, (0.0, 0.0, xi3, s1, s2))
         nsx += c * rx + s * ry - r11 * px - r12 * py
         nsy += -s * rx + c * ry - r12 * px - r22 * py
-    b11, b12, b22, b1, b2 = convergence_matrix(abstract, zeta, n_group)
+    b11, b12, b22, b1, b2 = convergence_matrix(abstract, zeta_e, n_group)
     abx, aby = b1 + b11 * px + b12 * py, b2 + b12 * px + b22 * py
+    a_bound = 0.0
+    if goal_rate is not None:
+        # a_i . nu >= a_i . nu_ff: summed over the robots, x~^T K (xdot - xdot_d) >= 0
+        f = feedforward_zeta(abstract, goal_rate)
+        f11, f12, f22 = nu_star_matrix(abstract, f)
+        a_bound = abx * (f[0] + f11 * px + f12 * py) + aby * (f[1] + f12 * px + f22 * py)
     return _Law((c * nsx - s * nsy, s * nsx + c * nsy), (c * abx - s * aby, s * abx + c * aby),
-                c, s, own)
+                c, s, own, a_bound)
 
 
 def _seek_velocity(q, target, v_max: float) -> tuple[float, float]:

@@ -16,8 +16,8 @@ import numpy as np
 from swarm.core.abstraction import abstract_error, error_within
 from swarm.mission.scenario import Goal, Scenario
 
-__all__ = ["GoalSequencer", "Mission", "GroupState", "SplitRequest", "split_potential",
-           "planned_goals", "StallWatch"]
+__all__ = ["GoalSequencer", "TimedReference", "Mission", "GroupState", "SplitRequest",
+           "split_potential", "planned_goals", "StallWatch"]
 
 #: Constants of the potential (17) used for the split test V(s) > V_max.
 SPLIT_BETA = 1.0
@@ -74,6 +74,75 @@ class GoalSequencer:
         return changed
 
 
+class TimedReference:
+    """A group's goal that is a trajectory x_d(t) (docs/math.md section 12), with the
+    interface of :class:`GoalSequencer`: ``current`` is x_d at the time of the last
+    :meth:`update`, ``final`` once the trajectory has ended.
+
+    The trajectory is made at the first update that knows the group's state, from that
+    state: min-time through ``goals`` (``times`` None), or through knots at the given
+    ``times`` (s from the mission's start) after a min-time lead-in from the state to the
+    first knot.
+
+    Args:
+        goals: the states to pass; the last one is final.
+        tolerance: (position m, angle rad, shape m^2).
+        make: (start (5,), goals, times or None, reach or None) -> (trajectory, lead_s):
+            the timing, with the scenario's robots, limits and obstacles (reach: how far
+            out the group's farthest robot is, standard deviations).
+        times: the knots' times, or None.
+    """
+
+    def __init__(self, goals: tuple[Goal, ...], tolerance: tuple[float, float, float],
+                 make, times: tuple[float, ...] | None = None) -> None:
+        self.goals = goals
+        self.tolerance = tolerance
+        self._make = make
+        self._times = times
+        self.traj = None  # swarm.core.trajectory.Trajectory, once made
+        self.t0_s = 0.0  # its time origin, s from the mission's start
+        self.lead_s = 0.0  # its lead-in from the group's state to the first given knot
+        self.version = 0  # a new trajectory (made again: a restart of the supervisor)
+        self.index = 0
+        self._now_s = 0.0
+
+    @property
+    def ready(self) -> bool:
+        return self.traj is not None
+
+    @property
+    def current(self) -> np.ndarray:
+        if self.traj is None:
+            return np.array(self.goals[-1].x)
+        return self.at(self._now_s)[0]
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x_d, xdot_d) at mission time t_s."""
+        x, xdot = self.traj.at(t_s - self.t0_s)
+        x = np.array(x)
+        x[2] = (x[2] + np.pi / 2) % np.pi - np.pi / 2  # the goal message's convention
+        return x, xdot
+
+    @property
+    def final(self) -> bool:
+        return self.traj is not None and self._now_s >= self.t0_s + self.traj.end
+
+    def reached(self, x: np.ndarray | None) -> bool:
+        return self.final and x is not None and error_within(
+            abstract_error(self.current, x), self.tolerance)
+
+    def update(self, t_s: float, x: np.ndarray | None, reach: float | None = None) -> bool:
+        """Advance the clock; make the trajectory if it is due.  True when it was made."""
+        self._now_s = t_s
+        if self.traj is not None or x is None:
+            return False
+        self.traj, self.lead_s = self._make(np.asarray(x, dtype=float), self.goals,
+                                            self._times, reach)
+        self.t0_s = t_s
+        self.version += 1
+        return True
+
+
 def split_potential(x: np.ndarray, n: int, eps: float) -> float:
     """V(s) of eq. (17) with r0 = N eps / 2 (docs/math.md section 9), beta = 1, gamma = 2.
 
@@ -112,8 +181,13 @@ def planned_goals(sc: Scenario, start: np.ndarray):
 class GroupState:
     gid: int
     members: tuple[int, ...]
-    seq: GoalSequencer
+    seq: GoalSequencer | TimedReference
     retired: bool = False
+
+    @property
+    def timed(self) -> TimedReference | None:
+        """The group's trajectory, if it follows one."""
+        return self.seq if isinstance(self.seq, TimedReference) else None
 
 
 @dataclass
@@ -150,10 +224,25 @@ class Mission:
         sc = self.sc
         for gid, spec in enumerate(sc.group_specs()):
             goals = self.goals0 if gid == 0 and self.goals0 is not None else spec.goals
-            self.groups[gid] = GroupState(gid, spec.robots, self._sequencer(goals))
+            if gid == 0 and sc.trajectory.knots:
+                kn = sc.trajectory.knots
+                times = tuple(t for t, _ in kn) if sc.trajectory.timing == "given" else None
+                seq = self._timed(tuple(Goal(x) for _, x in kn), times)
+            elif gid == 0 and sc.plan is not None and sc.plan_timing == "min-time":
+                seq = self._timed(goals)
+            else:
+                seq = self._sequencer(goals)
+            self.groups[gid] = GroupState(gid, spec.robots, seq)
 
     def _sequencer(self, goals: tuple[Goal, ...]) -> GoalSequencer:
         return GoalSequencer(goals, self.sc.tolerance, self.sc.waypoint_scale)
+
+    def _timed(self, goals: tuple[Goal, ...], times=None, n: int | None = None
+               ) -> TimedReference:
+        from swarm.mission.timing import trajectory_maker
+
+        return TimedReference(goals, self.sc.tolerance,
+                              trajectory_maker(self.sc, n or self.sc.robots), times)
 
     @property
     def active(self) -> list[GroupState]:
@@ -174,12 +263,15 @@ class Mission:
     def _new_gid(self) -> int:
         return max(self.groups) + 1
 
-    def update(self, t_s: float, abstracts: dict[int, np.ndarray]):
+    def update(self, t_s: float, abstracts: dict[int, np.ndarray],
+               reaches: dict[int, float] | None = None):
         """Advance the mission.
 
         Args:
             t_s: time since the start.
             abstracts: latest abstract state (5,) of each group that has one.
+            reaches: how far out each group's farthest robot is (standard deviations),
+                for the timing of its trajectory.
 
         Returns:
             (changed goal group ids, membership changes [(gid, members)], split request
@@ -188,7 +280,10 @@ class Mission:
         changed: list[int] = []
         members: list[tuple[int, tuple[int, ...]]] = []
         for g in self.active:
-            if g.seq.update(t_s, abstracts.get(g.gid)):
+            x = abstracts.get(g.gid)
+            made = g.seq.update(t_s, x, (reaches or {}).get(g.gid)) if g.timed is not None \
+                else g.seq.update(t_s, x)
+            if made:
                 changed.append(g.gid)
         request = None
         sp = self.sc.split
@@ -240,7 +335,9 @@ class Mission:
                 continue
             gid = base + k
             goals = sp.goals[k] if k < len(sp.goals) else old.seq.goals
-            self.groups[gid] = GroupState(gid, tuple(sorted(part)), self._sequencer(goals))
+            seq = self._timed(goals, n=len(part)) if self.sc.split_timing == "min-time" \
+                else self._sequencer(goals)
+            self.groups[gid] = GroupState(gid, tuple(sorted(part)), seq)
             out.append((gid, tuple(sorted(part))))
         self.split_done = True
         self.split_pending = False
@@ -259,7 +356,9 @@ class Mission:
             out.append((g.gid, ()))
         gid = self._new_gid()
         goals = mg.goals or act[-1].seq.goals[-1:]
-        self.groups[gid] = GroupState(gid, union, self._sequencer(goals))
+        seq = self._timed(goals, n=len(union)) if self.sc.merge_timing == "min-time" \
+            else self._sequencer(goals)
+        self.groups[gid] = GroupState(gid, union, seq)
         out.append((gid, union))
         self.merge_done = True
         self.merges += 1

@@ -103,6 +103,27 @@ class MergeSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class TrajectorySpec:
+    """[trajectory]: a timed reference x_d(t) for the first group instead of set points
+    (docs/math.md section 12), and how every trajectory of the scenario is timed.
+
+    knots: (t or None, x) each; t in s from the start of the mission (all given, or
+    none: ``timing`` "min-time" then chooses them).  margin: the share of v_max and
+    omega_max a min-time trajectory may ask of the farthest robot; far_sigmas: how far
+    out, in standard deviations, the farthest robot is taken to be."""
+
+    knots: tuple[tuple[float | None, tuple[float, float, float, float, float]], ...] = ()
+    timing: str = "given"
+    margin: float = 0.95
+    far_sigmas: float = 2.0
+
+
+#: How plans, splits and merges pass their goals: "min-time" (a trajectory timed as
+#: fast as the robots can follow) or "waypoints" (set points, one after another).
+TIMINGS = ("min-time", "waypoints")
+
+
+@dataclass(frozen=True, slots=True)
 class Scenario:
     name: str
     description: str
@@ -140,6 +161,11 @@ class Scenario:
     poses: tuple[tuple[float, float, float], ...] | None = None
     rates: tuple[float, ...] | None = None
     phases: tuple[float, ...] | None = None
+    trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)
+    # how a plan, a split and a merge pass their goals (TIMINGS)
+    plan_timing: str = "min-time"
+    split_timing: str = "min-time"
+    merge_timing: str = "min-time"
 
     def group_specs(self) -> tuple[GroupSpec, ...]:
         """The initial groups: the [[groups]] of the file, or one group of every robot."""
@@ -228,7 +254,7 @@ _SCHEMA: dict[str, dict[str, Any]] = {
         "name": str, "description": str, "seed": int, "duration_s": _NUM, "dt_s": _NUM,
         "robots": dict, "control": dict, "observer": dict, "goals": list, "convergence": dict,
         "obstacles": list, "groups": list, "plan": dict, "split": dict, "merge": dict,
-        "estimator": dict,
+        "estimator": dict, "trajectory": dict,
     },
     "robots": {
         "count": int, "radius_m": _NUM, "offset_m": _NUM, "safety_margin_m": _NUM,
@@ -253,10 +279,13 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     "groups": {"count": int, "start_region": list, "goals": list},
     "plan": {"goal": list, "start": list, "mu1": list, "mu2": list, "step": _NUM,
              "n_theta": int, "s1": list, "s2": list, "alpha": _NUM, "beta": _NUM,
-             "gamma": _NUM, "r0": _NUM, "k_sigma": _NUM, "potential": str, "bounds": list},
+             "gamma": _NUM, "r0": _NUM, "k_sigma": _NUM, "potential": str, "bounds": list,
+             "timing": str},
     "split": {"rule": str, "v_max": _NUM, "at_s": _NUM, "eps": _NUM, "round_timeout_s": _NUM,
-              "goals": list},
-    "merge": {"at_s": _NUM, "after_goals": bool, "goals": list},
+              "goals": list, "timing": str},
+    "merge": {"at_s": _NUM, "after_goals": bool, "goals": list, "timing": str},
+    "trajectory": {"knots": list, "timing": str, "margin": _NUM, "far_sigmas": _NUM},
+    "knots": {"t": _NUM, "x": list},
 }
 
 
@@ -401,9 +430,16 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
 
     groups_raw = data.get("groups", [])
     goals_raw = data.get("goals")
-    if not goals_raw and not groups_raw and "plan" not in data:
-        raise ScenarioError("the scenario needs at least one [[goals]] entry with x = [5 numbers]")
+    trajectory = _parse_trajectory(data.get("trajectory", {}))
+    if not goals_raw and not groups_raw and "plan" not in data and not trajectory.knots:
+        raise ScenarioError("the scenario needs at least one [[goals]] entry with x = [5 numbers]"
+                            " (or [trajectory] knots)")
     goals = _parse_goals(goals_raw, "goals") if goals_raw else ()
+    if trajectory.knots:
+        if goals_raw or groups_raw or "plan" in data:
+            raise ScenarioError("[trajectory] knots are the first group's goals: leave out "
+                                "[[goals]], [[groups]] and [plan]")
+        goals = (Goal(trajectory.knots[-1][1]),)
 
     spacing = rb.get("start_spacing_m", robot.epsilon)
     obstacles = tuple(_parse_obstacle(o, k) for k, o in enumerate(data.get("obstacles", [])))
@@ -477,7 +513,57 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         poses=poses,
         rates=rates,
         phases=phases,
+        trajectory=trajectory,
+        plan_timing=_timing(data.get("plan", {}), "plan"),
+        split_timing=_timing(data.get("split", {}), "split"),
+        merge_timing=_timing(data.get("merge", {}), "merge"),
     )
+
+
+def _timing(table: dict, where: str) -> str:
+    t = table.get("timing", "min-time") if isinstance(table, dict) else "min-time"
+    if t not in TIMINGS:
+        raise ScenarioError(f"{where}.timing must be one of {', '.join(TIMINGS)} (got {t!r})")
+    return t
+
+
+def _parse_trajectory(tr: dict) -> TrajectorySpec:
+    """[trajectory]: knots = [{t = s, x = [mu1, mu2, theta, s1, s2]}, ...] (every t given,
+    increasing), or knots without t and timing = "min-time"; margin, far_sigmas."""
+    _check_table(tr, "trajectory")
+    dflt = TrajectorySpec()
+    margin = _positive(tr.get("margin", dflt.margin), "trajectory.margin")
+    if margin > 1.0:
+        raise ScenarioError(f"trajectory.margin must be in (0, 1] (got {margin})")
+    far = _positive(tr.get("far_sigmas", dflt.far_sigmas), "trajectory.far_sigmas")
+    raw = tr.get("knots", [])
+    if not isinstance(raw, list):
+        raise ScenarioError("trajectory.knots must be a list of {t = s, x = [5 numbers]}")
+    knots = []
+    for k, kn in enumerate(raw):
+        where = f"trajectory.knots[{k}]"
+        if not isinstance(kn, dict) or "x" not in kn:
+            raise ScenarioError(f"{where} must be a table with x = [mu1, mu2, theta, s1, s2]")
+        _check_table(kn, "knots")
+        t = kn.get("t")
+        knots.append((None if t is None else float(_positive(t, f"{where}.t", True)),
+                      _check_goal(kn["x"], f"{where}.x")))
+    given = [t is not None for t, _ in knots]
+    timing = tr.get("timing", "given" if all(given) else "min-time")
+    if timing not in ("given", "min-time"):
+        raise ScenarioError(f"trajectory.timing must be 'given' or 'min-time' (got {timing!r})")
+    if knots and len(knots) < 2:
+        raise ScenarioError("trajectory.knots needs at least 2 knots")
+    if knots and timing == "given":
+        if not all(given):
+            raise ScenarioError("trajectory.knots: every knot needs t (or set timing = "
+                                "\"min-time\" and give none)")
+        ts = [t for t, _ in knots]
+        if any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
+            raise ScenarioError(f"trajectory.knots: the times must increase (got {ts})")
+    if timing == "min-time" and any(given):
+        raise ScenarioError("trajectory.knots: with timing = \"min-time\" give no t")
+    return TrajectorySpec(tuple(knots), timing, margin, far)
 
 
 def _fixed_start(rb: dict, count: int):

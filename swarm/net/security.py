@@ -184,7 +184,7 @@ def role_rights(prefix: str, role: str, ident: int | str = 0) -> Rights:
             read=[every_state, keys.alive_of(p, "agent")])
     if role == "supervisor":
         return Rights(
-            publish=[keys.goals(p), keys.all_members(p),
+            publish=[keys.goals(p), keys.trajectories(p), keys.all_members(p),
                      *(keys.event(p, k) for k in SUPERVISOR_EVENTS)],
             tokens=[keys.alive(p, "supervisor", "*")],
             ask=[keys.robot_bids(p)],

@@ -23,8 +23,9 @@ import statistics
 
 import numpy as np
 
-from swarm.core.abstraction import abstract_state
+from swarm.core.abstraction import abstract_state, body_coordinates
 from swarm.core.clearance import stress_tensor
+from swarm.core.trajectory import reach_sigmas
 from swarm.nodes.base import Clock, Node, Put, Query, Subscription
 from swarm.nodes.bodies import BODY_GRACE_S, GoneTracker
 from swarm.wire import abstract_msg, bodies_msg, bodies_request, keys
@@ -120,9 +121,10 @@ class ObserverNode(Node):
 
     # -- the step ----------------------------------------------------------------------
     def abstract_states(self, now_ns: int
-                        ) -> dict[int, tuple[np.ndarray, list[int], tuple | None]]:
-        """Each group's abstract state from its live, fresh members (3 or more), their ids
-        and the group's clearance stress (None without clearance)."""
+                        ) -> dict[int, tuple[np.ndarray, list[int], tuple | None, float]]:
+        """Each group's abstract state from its live, fresh members (3 or more), their ids,
+        the group's clearance stress (None without clearance) and how far out its
+        farthest robot is, in standard deviations (:func:`reach_sigmas`)."""
         groups: dict[int, list[tuple[int, float, float]]] = {}
         alive, stale = self.alive, self.stale_ns
         for rid, (x, y, g, t_ns) in self.states.items():
@@ -140,7 +142,9 @@ class ObserverNode(Node):
             if self.noise_m > 0:
                 pts = pts + self.rng.normal(0.0, self.noise_m, pts.shape)
             stress = stress_tensor(pts, *self.clearance) if self.clearance[0] > 0 else None
-            out[g] = (abstract_state(pts), [rid for rid, _, _ in members], stress)
+            x = abstract_state(pts)
+            out[g] = (x, [rid for rid, _, _ in members], stress,
+                      reach_sigmas(body_coordinates(pts, x), x))
         return out
 
     def step(self, now_ns: int, clock: Clock) -> list[Put | Query]:
@@ -155,9 +159,10 @@ class ObserverNode(Node):
         lat = float(statistics.median(self._lat_in)) if self._lat_in else -1.0
         self._lat_in = []
         out: list[Put] = []
-        for g, (x, members, stress) in self.abstract_states(now_ns).items():
+        for g, (x, members, stress, reach) in self.abstract_states(now_ns).items():
             self.seqs[g] = self.seqs.get(g, 0) + 1
-            extra = {} if stress is None else {"stress": list(stress)}
+            extra = {"reach": reach} if stress is None else {"stress": list(stress),
+                                                              "reach": reach}
             out.append(Put(keys.abstract(self.prefix, g),
                            abstract_msg(g, self.seqs[g], now_ns, x, members, lat_in_ms=lat,
                                         invalid=self.link.invalid, **extra), "abstract"))

@@ -26,6 +26,7 @@ from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.core.params import ControlParams, RobotParams
 from swarm.core.qp import SafetyQP
 from swarm.core.tick import Neighbours, TickResult, control_tick, segment_distances, stop_tick
+from swarm.core.trajectory import Trajectory
 from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
 from swarm.nodes.base import Clock, Node, Put, Subscription
 from swarm.nodes.bodies import GoneTracker
@@ -109,6 +110,8 @@ class RobotNode(Node):
         # g -> (x, n, t_ns, clearance stress or None): the observer's abstract states
         self.abstract: dict[int, tuple[np.ndarray, int, int, list | None]] = {}
         self.goal: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}  # g -> (x, K, t_ns)
+        # g -> (t0_ns, Trajectory, seq): a group's timed reference (docs/math.md section 12)
+        self.traj: dict[int, tuple[int, Trajectory, int]] = {}
         self.bodies_told: list[tuple[int, float, float, int]] = []  # the observer's list
         self.gone = GoneTracker()
         self._bodies_at = start_ns
@@ -141,10 +144,12 @@ class RobotNode(Node):
         if self.consensus:  # never the observer's abstract states
             group_subs: tuple[Subscription, ...] = (
                 Subscription(keys.goals(p), "goal", capacity=64),
+                Subscription(keys.trajectories(p), "trajectory", capacity=8),
                 Subscription(keys.all_members(p), "members", capacity=64))
         elif cfg.latency_probe:
             group_subs = (
                 Subscription(keys.goals(p), "goal", capacity=64),
+                Subscription(keys.trajectories(p), "trajectory", capacity=8),
                 Subscription(keys.all_members(p), "members", capacity=64),
                 Subscription(keys.abstracts(p), "abstract_brief", on_arrival=True,
                              capacity=16))
@@ -241,6 +246,11 @@ class RobotNode(Node):
                 self.goal[g] = (np.asarray(m["x"], dtype=float),
                                 np.diag(np.asarray(m["gains"], dtype=float)), m["t_ns"])
             self._first_goal_ns.setdefault(g, m["t_ns"])
+        elif kind == "trajectory":
+            g = m["group"]
+            old_t = self.traj.get(g)
+            if old_t is None or m["seq"] > old_t[2]:
+                self.traj[g] = (m["t0_ns"], Trajectory.of_message(m), m["seq"])
         elif kind == "members":
             if self.cfg.rid in m["members"] and m["t_ns"] >= self._member_t:
                 self._join(m["group"], m["t_ns"])
@@ -371,9 +381,10 @@ class RobotNode(Node):
             steer = self.deadlock.steer(now_ns, self.own_p, wish, nb)
             # the rows must cover the time until the next tick: a loop that runs late (an
             # overloaded machine) drives its last command for longer than a period
-            res = control_tick(self.pose, ab[0], ab[1], gl[0], gl[1], nb, robot, control,
+            goal, rate = self._reference(now_ns, gl)
+            res = control_tick(self.pose, ab[0], ab[1], goal, gl[1], nb, robot, control,
                                self.qp, max(self.period_ns * 1e-9, dt_actual), cfg.walls,
-                               steer, self.group, ab[3], seek)
+                               steer, self.group, ab[3], seek, rate)
 
         # the group's L, for the stuck rule (None: detour at once, next to a body or a wall)
         def big_l() -> float | None:  # asked only of a robot that is slow
@@ -387,6 +398,20 @@ class RobotNode(Node):
         self.cmd = (res.v, res.omega)
         self.seq += 1
         return self._publish(now_ns, clock, res, dt_actual, age_abs)
+
+    def _reference(self, now_ns: int, gl) -> tuple[np.ndarray, np.ndarray | None]:
+        """The goal of this tick and its velocity: the group's trajectory x_d, xdot_d at
+        this tick's time on the swarm's clock, while it runs (docs/math.md section 12);
+        else the goal message's set point (a trajectory not heard yet: the reference of the
+        moment the supervisor sent, five times a second)."""
+        tr = self.traj.get(self.group)
+        if tr is None:
+            return gl[0], None
+        t0_ns, traj, _ = tr
+        t_s = (now_ns - t0_ns) * 1e-9
+        if t_s >= traj.end:
+            return gl[0], None
+        return traj.at(t_s)
 
     def _advance(self, now_ns: int) -> float:
         """The clock and the body to the tick; returns the time since the last tick."""

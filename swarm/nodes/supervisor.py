@@ -17,19 +17,24 @@ import math
 
 import numpy as np
 
-from swarm.core.abstraction import wrap_angle
+from swarm.core.abstraction import body_coordinates, wrap_angle
 from swarm.core.consensus import abstract_of_moments
 from swarm.core.control import lyapunov
+from swarm.core.trajectory import reach_sigmas
 from swarm.mission.auction import AuctionRounds, stochastic_choice
 from swarm.mission.groups import Mission, SplitRequest, StallWatch
 from swarm.mission.scenario import Goal, Scenario
 from swarm.nodes.base import Clock, Node, Put, Query, Subscription
-from swarm.wire import bid_request, event_msg, goal_msg, keys, members_msg
+from swarm.wire import bid_request, event_msg, goal_msg, keys, members_msg, trajectory_msg
 
-__all__ = ["SupervisorNode", "GOAL_PERIOD_S", "WAIT_PERIOD_S", "group_of_estimates"]
+__all__ = ["SupervisorNode", "GOAL_PERIOD_S", "WAIT_PERIOD_S", "TRAJECTORY_PERIOD_S",
+           "group_of_estimates"]
 
 #: How often the goals are published once the mission runs.
 GOAL_PERIOD_S = 0.2
+#: A trajectory is sent again this often (a robot that starts late, or lost it, has it
+#: within this long; until then it steers by the goals, the reference of the moment).
+TRAJECTORY_PERIOD_S = 1.0
 #: How often the robots' tokens are counted before the start.
 WAIT_PERIOD_S = 0.05
 #: With the consensus estimator, a robot's estimate older than this is not counted.
@@ -93,6 +98,11 @@ class SupervisorNode(Node):
                                    capacity=1024),) if self.consensus else \
             (Subscription(keys.abstracts(prefix), "abstract", capacity=256),)
         self._watch: dict[int, StallWatch] = {}  # group -> is it stuck? (deadlock)
+        self._traj_sent: dict[int, tuple[int, int]] = {}  # group -> (version, t_ns) sent
+        # group -> how far out its farthest robot is (observer mode: the observer's word;
+        # consensus mode: from the robots' positions and their group's state)
+        self.reach: dict[int, float] = {}
+        self._where: dict[int, tuple[int, int, float, float]] = {}  # rid -> (g, t, x, y)
         self._gains = sc.control.gain_matrix()
 
     @property
@@ -114,12 +124,15 @@ class SupervisorNode(Node):
         g = self.mission.groups.get(m["group"])
         if kind == "abstract" and g is not None and not g.retired:
             self.latest_x[m["group"]] = np.asarray(m["x"], dtype=float)
+            if "reach" in m:
+                self.reach[m["group"]] = m["reach"]
 
     def on_brief(self, f: tuple, recv_ns: int) -> None:
         """A robot's state as its brief: with an estimator tail, its own estimate of its
         group, ``(z, n)`` turned into x as the robot does."""
         if len(f) < 8 or f[7] is None:
             return
+        self._where[f[0]] = (f[1], f[2], f[3], f[4])
         z, _eta, _d, ids, _beats = f[7]
         x = abstract_of_moments(z, len(ids), self.sc.estimator_params.s_min)
         old = self.estimates.get(f[0])
@@ -137,7 +150,11 @@ class SupervisorNode(Node):
         for g in self.mission.active:
             xs = by_group.get(g.gid)
             if xs:
-                self.latest_x[g.gid] = group_of_estimates(xs)
+                x = self.latest_x[g.gid] = group_of_estimates(xs)
+                pts = [(px, py) for gg, t, px, py in self._where.values()
+                       if gg == g.gid and t >= stale]
+                if len(pts) >= 3:
+                    self.reach[g.gid] = reach_sigmas(body_coordinates(np.array(pts), x), x)
 
     def on_replies(self, qid: int, replies: list[dict], now_ns: int) -> None:
         if self._auction is None or qid != self._waiting_qid:
@@ -152,16 +169,38 @@ class SupervisorNode(Node):
                    "event")
 
     def _goals(self, now_ns: int, gids) -> list[Put]:
+        """The goal of each group (a trajectory's reference now, and the trajectory
+        itself when it is new or once a TRAJECTORY_PERIOD_S, docs/math.md section 12);
+        none for a group whose trajectory waits for its first state."""
         out = []
         for gid in gids:
             g = self.mission.groups[gid]
             if g.retired:
                 continue
+            timed = g.timed
+            if timed is not None and not timed.ready:
+                continue
+            if timed is not None:
+                out += self._trajectory(now_ns, gid, timed)
             self.seq += 1
             out.append(Put(keys.goal(self.prefix, gid), goal_msg(
                 gid, self.seq, now_ns, g.seq.current, self.sc.control.gains, g.seq.index,
                 self.mission.is_final(gid), invalid=self.link.invalid), "goal"))
         return out
+
+    def _trajectory(self, now_ns: int, gid: int, timed) -> list[Put]:
+        sent = self._traj_sent.get(gid)
+        if sent is not None and sent[0] == timed.version and \
+                now_ns - sent[1] < TRAJECTORY_PERIOD_S * 1e9:
+            return []
+        self._traj_sent[gid] = (timed.version, now_ns)
+        self.seq += 1
+        tr = timed.traj
+        t0_ns = self.t0_ns + round(timed.t0_s * 1e9)
+        return [Put(keys.trajectory(self.prefix, gid), trajectory_msg(
+            gid, self.seq, now_ns, t0_ns, tr.t, tr.x, tr.m, self.sc.control.gains,
+            timed.lead_s),
+            "trajectory")]
 
     def _members(self, now_ns: int, changes) -> list[Put]:
         out = []
@@ -196,7 +235,8 @@ class SupervisorNode(Node):
         t_s = (now_ns - self.t0_ns) * 1e-9
         if self.consensus:
             self._from_estimates(now_ns)
-        changed, mchanges, request = self.mission.update(t_s, dict(self.latest_x))
+        changed, mchanges, request = self.mission.update(t_s, dict(self.latest_x),
+                                                         dict(self.reach))
         out += self._stalls(now_ns, t_s, set(changed) | {gid for gid, _ in mchanges})
         if mchanges:
             out.append(self._event(now_ns, "merge", "groups merged", groups=len(mchanges) - 1))
@@ -223,9 +263,9 @@ class SupervisorNode(Node):
             w = self._watch.get(g.gid)
             if w is None:
                 w = self._watch[g.gid] = StallWatch(sc.stall_window_s, sc.stall_fraction)
-            if g.gid in changed:
-                w.reset()
-            if x is None:
+            if g.gid in changed or (g.timed is not None and not g.seq.final):
+                w.reset()  # (a trajectory under way: its L tracks, it need not fall)
+            if x is None or (g.timed is not None and not g.seq.final):
                 continue
             big_l = lyapunov(x, g.seq.current, self._gains)
             if w.update(t_s, big_l, g.seq.reached(x)):

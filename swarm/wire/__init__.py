@@ -27,6 +27,7 @@ from swarm.wire.messages import (
     hub_time_msg,
     members_msg,
     robot_state_msg,
+    trajectory_msg,
 )
 from swarm.wire.schema import (
     FAULT_EVENTS,
@@ -49,7 +50,8 @@ __all__ = [
     "kind_of_key", "prefix_of_key", "id_of_key", "key_matches", "validate", "JSON_SCHEMAS",
     "DecodeCounter", "encode_brief", "decode_brief", "unpack_brief", "brief_of", "BRIEF",
     "Brief", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES", "QP_STATUSES",
-    "robot_state_msg", "estimate_msg", "abstract_msg", "goal_msg", "members_msg", "event_msg",
+    "robot_state_msg", "estimate_msg", "abstract_msg", "goal_msg", "trajectory_msg",
+    "members_msg", "event_msg",
     "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply", "hub_time_msg",
     "FAULT_EVENTS",
 ]
@@ -57,7 +59,7 @@ __all__ = [
 #: Kinds whose payload names a robot, and the kinds that name a group: the id in the key
 #: must be the payload's (a spoofed or misrouted message is dropped).
 _ROBOT_KEYED = ("robot_state", "robot_state_brief", "estimate", "bid_reply")
-_GROUP_KEYED = ("abstract", "abstract_brief", "goal", "members")
+_GROUP_KEYED = ("abstract", "abstract_brief", "goal", "members", "trajectory")
 
 
 def encode(msg: dict) -> bytes:

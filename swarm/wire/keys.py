@@ -115,8 +115,17 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{prefix}/group/*/members"
 
     @staticmethod
+    def trajectory(prefix: str, group: int | str) -> str:
+        """A group's timed reference x_d(t) (docs/math.md section 12)."""
+        return f"{prefix}/group/{group}/trajectory"
+
+    @staticmethod
+    def trajectories(prefix: str) -> str:
+        return f"{prefix}/group/*/trajectory"
+
+    @staticmethod
     def groups(prefix: str) -> str:
-        """Every group's abstract state, goal and membership."""
+        """Every group's abstract state, goal, trajectory and membership."""
         return f"{prefix}/group/**"
 
     # -- the rest -----------------------------------------------------------------------
@@ -184,7 +193,8 @@ def kind_of_key(key: str) -> str | None:
         return "robot_state"
     if n >= 4 and parts[-3] == "robot" and parts[-1] == "estimate":
         return "estimate"
-    if n >= 4 and parts[-3] == "group" and parts[-1] in ("abstract", "goal", "members"):
+    if n >= 4 and parts[-3] == "group" and parts[-1] in ("abstract", "goal", "members",
+                                                          "trajectory"):
         return parts[-1]
     if n >= 3 and parts[-2] == "event":
         return "event"
@@ -198,7 +208,7 @@ def kind_of_key(key: str) -> str | None:
 
 
 _LEVELS = {"robot_state": 3, "estimate": 3, "abstract": 3, "goal": 3, "members": 3,
-           "bodies": 1}
+           "trajectory": 3, "bodies": 1}
 
 
 def prefix_of_key(key: str) -> str | None:

@@ -12,7 +12,8 @@ from typing import Any
 
 from swarm.wire.schema import SCHEMA_VERSION
 
-__all__ = ["robot_state_msg", "estimate_msg", "abstract_msg", "goal_msg", "members_msg",
+__all__ = ["robot_state_msg", "estimate_msg", "abstract_msg", "goal_msg", "trajectory_msg",
+           "members_msg",
            "event_msg", "control_msg", "bodies_msg", "bodies_request", "bid_request", "bid_reply",
            "hub_time_msg"]
 
@@ -87,6 +88,17 @@ def goal_msg(group: int, seq: int, t_ns: int, x, gains, index: int, final: bool,
     return {"schema": _V, "group": group, "seq": seq, "t_ns": t_ns,
             "x": [float(v) for v in x], "gains": [float(v) for v in gains],
             "index": int(index), "final": bool(final), **optional}
+
+
+def trajectory_msg(group: int, seq: int, t_ns: int, t0_ns: int, t, x, m, gains,
+                   lead_s: float = 0.0) -> dict:
+    """A group's timed reference: knot times ``t`` (K,) in s from ``t0_ns``, knots ``x``
+    (K, 5) and the spline's derivatives there ``m`` (K, 5), sent flat (docs/math.md
+    section 12)."""
+    return {"schema": _V, "group": group, "seq": seq, "t_ns": t_ns, "t0_ns": int(t0_ns),
+            "t": [float(v) for v in t], "x": [float(v) for row in x for v in row],
+            "m": [float(v) for row in m for v in row],
+            "gains": [float(v) for v in gains], "lead_s": float(lead_s)}
 
 
 def members_msg(group: int, seq: int, t_ns: int, members: Iterable[int]) -> dict:

@@ -19,6 +19,7 @@ from typing import Any
 
 __all__ = [
     "SCHEMA_VERSION", "WireError", "MAX_ID", "MAX_ABS", "MAX_BODIES", "MODES", "EST_CHANNELS",
+    "MAX_KNOTS",
     "QP_STATUSES", "KINDS", "FAULT_EVENTS", "ROBOT_EVENTS", "SPECS", "JSON_SCHEMAS",
     "validate", "DecodeCounter",
     "Num", "Int", "Bool", "Str", "Vec", "NumList", "Ids", "Obj", "ObjList", "Kind",
@@ -27,7 +28,7 @@ __all__ = [
 #: Version of the payloads; a receiver drops any other.  2: bodies as objects, typed
 #: event details, auction queries and replies validated like every other message.
 #: 3: the clearance stress (an abstract state's ``stress``, the estimator's eight
-#: channels), the mode "rejoin" and the events "cut-off" and "rejoined".
+#: channels), the mode "rejoin", the events "cut-off" and "rejoined", the trajectory.
 SCHEMA_VERSION = 3
 MAX_ID = 1_000_000
 MAX_BODIES = 10_000  # silent bodies in one message
@@ -400,6 +401,8 @@ ABSTRACT = Kind("abstract", "a group's abstract state, computed by the observer"
                                 "observer since its previous step (-1: none)"),
     "stress": Vec(3, desc="the group's clearance stress (Txx, Txy, Tyy), m^2/s, inertial "
                           "(docs/math.md section 6)"),
+    "reach": Num(0.0, 1e6, "how far out its farthest robot is: max sqrt(x_i^2/s1 + "
+                           "y_i^2/s2), standard deviations (docs/math.md section 12)"),
     "invalid": Int(desc="malformed messages the observer dropped so far"),
 })
 
@@ -413,6 +416,25 @@ GOAL = Kind("goal", "a group's desired abstract state, from the supervisor", {
     "final": Bool(desc="the last goal of the mission"),
 }, {
     "invalid": Int(desc="malformed messages the supervisor dropped so far"),
+})
+
+#: The most knots a trajectory message may hold.
+MAX_KNOTS = 20_000
+
+TRAJECTORY = Kind("trajectory", "a group's timed reference x_d(t), from the supervisor "
+                                "(docs/math.md section 12)", {
+    "group": _GROUP,
+    "seq": _SEQ,
+    "t_ns": _T_NS,
+    "t0_ns": Int(0, 2**63 - 1, "the trajectory's time origin on the swarm's clock, ns"),
+    "t": NumList(MAX_KNOTS, desc="knot times, s from t0_ns, increasing"),
+    "x": NumList(5 * MAX_KNOTS, desc="the knots, flat [mu1, mu2, theta, s1, s2, ...] "
+                                     "(theta unwrapped mod pi along the knots)"),
+    "m": NumList(5 * MAX_KNOTS, desc="the cubic Hermite spline's derivatives at the knots, "
+                                     "flat like x, per s"),
+    "gains": Vec(5, desc="diagonal of K, 1/s"),
+    "lead_s": Num(0.0, 1e9, "the lead-in from the group's state to the first given knot "
+                            "(its tracking error is not counted)"),
 })
 
 MEMBERS = Kind("members", "a group's members (empty: the group is retired)", {
@@ -503,11 +525,11 @@ FAULT_EVENTS = ("drop", "freeze", "kill-observer", "restart-observer", "kill-hub
 #: The events a robot publishes under its own key ``{prefix}/robot/{id}/event``.
 ROBOT_EVENTS = ("stuck", "free", "cut-off", "rejoined")
 
-_KINDS: tuple[Kind, ...] = (ROBOT_STATE, ESTIMATE, ABSTRACT, GOAL, MEMBERS, EVENT, CONTROL, BODIES,
-                            BODIES_REQUEST, BID_REQUEST, BID_REPLY, HUB_TIME)
+_KINDS: tuple[Kind, ...] = (ROBOT_STATE, ESTIMATE, ABSTRACT, GOAL, TRAJECTORY, MEMBERS, EVENT,
+                            CONTROL, BODIES, BODIES_REQUEST, BID_REQUEST, BID_REPLY, HUB_TIME)
 #: The kinds published (each has keys, :mod:`swarm.wire.keys`), and the query kinds.
-KINDS = ("robot_state", "estimate", "abstract", "goal", "members", "event", "control",
-         "bodies")
+KINDS = ("robot_state", "estimate", "abstract", "goal", "trajectory", "members", "event",
+         "control", "bodies")
 
 #: What a receiver that reads only a few fields checks (a robot reads a neighbour's id,
 #: time, group, P and u; the abstract state without its member list).
@@ -544,6 +566,18 @@ def _goal_ranges(m: dict) -> None:
         raise WireError("gains: must be > 0")
 
 
+def _trajectory_knots(m: dict) -> None:
+    t, x = m["t"], m["x"]
+    if len(t) < 2 or len(x) != 5 * len(t) or len(m["m"]) != len(x):
+        raise WireError("t, x, m: at least 2 knots, five numbers each in x and in m")
+    if any(b <= a for a, b in zip(t, t[1:], strict=False)):
+        raise WireError("t: the knot times must increase")
+    if not all(x[5 * k + 3] > 0.0 and x[5 * k + 4] > 0.0 for k in range(len(t))):
+        raise WireError("x: s1, s2 must be > 0 at every knot")
+    if not all(v > 0 for v in m["gains"]):
+        raise WireError("gains: must be > 0")
+
+
 def _bid_shapes(m: dict) -> None:
     c, sg, pr = m["centres"], m["slot_group"], m["prices"]
     if len(c) % 2 or not c:
@@ -560,7 +594,8 @@ def _state_estimate(m: dict) -> None:
 
 #: Checks across fields, after the fields themselves.
 _CROSS = {"abstract": _abstract_members, "abstract_brief": _abstract_ranges,
-          "goal": _goal_ranges, "bid_request": _bid_shapes, "robot_state": _state_estimate,
+          "goal": _goal_ranges, "trajectory": _trajectory_knots, "bid_request": _bid_shapes,
+          "robot_state": _state_estimate,
           "estimate": _state_estimate}
 
 
