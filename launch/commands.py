@@ -252,10 +252,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from swarm.core.abstraction import abstract_state
+    from swarm.core.abstraction import abstract_state, body_coordinates
     from swarm.core.drive import reference_point
+    from swarm.core.trajectory import reach_sigmas
     from swarm.mission.groups import planned_goals
     from swarm.mission.planning import plot_plan
+    from swarm.mission.timing import plan_timing
     from swarm.mission.scenario import initial_poses, load_scenario
 
     sc = load_scenario(args.scenario)
@@ -264,11 +266,14 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.r0 is not None:
         sc = dataclasses.replace(sc, plan=dataclasses.replace(sc.plan, r0=args.r0))
     poses = initial_poses(sc, np.random.default_rng(sc.seed))
+    pts = reference_point(poses, sc.robot.offset_m)
+    x0 = abstract_state(pts)
     try:
-        _, res = planned_goals(sc, abstract_state(reference_point(poses, sc.robot.offset_m)))
+        goals, res = planned_goals(sc, x0)
     except ValueError as exc:
         print(f"swarm plan: {exc}", file=sys.stderr)
         return EXIT_FAIL
+    timing = plan_timing(sc, x0, goals, reach_sigmas(body_coordinates(pts, x0), x0))
     console = Console()
     table = Table(title=f"plan for {sc.name}: {len(res.waypoints)} waypoints, cost "
                         f"{res.cost:.3f}, {res.nodes_expanded} nodes expanded, search "
@@ -279,10 +284,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
     for k, w in enumerate(res.waypoints):
         table.add_row(str(k), *(f"{v:.3f}" for v in w))
     console.print(table)
+    if "duration_s" in timing:
+        console.print(f"timing min-time: {timing['duration_s']:.1f} s along a "
+                      f"{timing['path_m']:.2f} m centroid path (its limit at v_max "
+                      f"{timing['limit_s']:.1f} s: {timing['ratio']:.2f}x), "
+                      f"{len(timing['knots'])} knots")
+    else:
+        console.print(f"timing waypoints: one set point after another, a {timing['path_m']:.2f}"
+                      f" m centroid path (its limit at v_max {timing['limit_s']:.1f} s)")
     out = {"scenario": sc.name, "r0": sc.plan.r0, "found": res.found, "cost": res.cost,
            "nodes_expanded": res.nodes_expanded, "nodes_admissible": res.nodes_admissible,
            "search_time_s": res.search_time_s, "setup_time_s": res.setup_time_s,
-           "waypoints": res.waypoints.tolist()}
+           "waypoints": res.waypoints.tolist(), "timing": timing}
     write_json(args.json, out)
     if args.plot:
         p = sc.plan.bounds

@@ -217,7 +217,8 @@ def _walk(mission: Mission, gid: int, t: float) -> None:
 
 
 def test_merge_after_goals_creates_one_group_with_the_union():
-    sc = dataclasses.replace(_split_sc(), split_timing="waypoints", merge_timing="waypoints")
+    sc = _split_sc()  # [split] and [merge] timing: waypoints, the default
+    assert (sc.split_timing, sc.merge_timing) == ("waypoints", "waypoints")
     mission = Mission(sc)
     mission.apply_split(_split_now(mission), [[0, 1, 2, 3], [4, 5, 6, 7]])
     # subgroup 1 at its last goal, subgroup 2 not yet: no merge
@@ -242,7 +243,7 @@ def test_merge_after_goals_creates_one_group_with_the_union():
 
 
 def test_timed_split_gives_each_subgroup_its_own_trajectory_and_merges_at_their_ends():
-    sc = _split_sc()  # [split] and [merge] timing: min-time, the default
+    sc = dataclasses.replace(_split_sc(), split_timing="min-time", merge_timing="min-time")
     mission = Mission(sc)
     mission.apply_split(_split_now(mission), [[0, 1, 2, 3], [4, 5, 6, 7]])
     refs = {gid: mission.groups[gid].timed for gid in (1, 2)}
@@ -277,13 +278,6 @@ def test_merge_at_s_of_the_paper_merge_example():
     assert members == [(0, ()), (1, ()), (2, tuple(range(7)))]
     assert changed == [2] and request is None
     assert mission.groups[2].seq.goals == sc.merge.goals
-    # the merged group's trajectory is made from its first state, final at its end
-    ref = mission.groups[2].timed
-    assert ref is not None and not mission.is_final(2)
-    x0 = np.array([0.0, 0.0, 0.0, 4.0, 0.5])
-    assert mission.update(8.1, {2: x0})[0] == [2]
-    assert not mission.is_final(2)
-    mission.update(8.1 + ref.traj.end, {2: ref.at(8.1 + ref.traj.end)[0]})
     assert mission.is_final(2)
 
 

@@ -312,13 +312,21 @@ def test_group_ellipses_now_and_desired(run):
         assert p["x"] ** 2 / s1 + p["y"] ** 2 / s2 == pytest.approx(1.0, abs=0.01)
     assert g["cylinders"][0]["size"]["x"] == pytest.approx(2 * math.sqrt(s1), abs=1e-3)
     desired = _entity(scene, "group/0/goal")
-    xd = goal["x"]
+    # the plan is timed (a trajectory): the desired ellipse is x_d at the state's time,
+    # which the goal messages (x_d at 5 Hz) follow
+    from swarm.core.trajectory import Trajectory
+
+    tm = _state_at(got["/group/0/trajectory"], t)[4]
+    xd = Trajectory.of_message(tm).at((ab["t_ns"] - tm["t0_ns"]) * 1e-9)[0]
+    assert goal["x"][:2] == pytest.approx(xd[:2], abs=0.1)
     c, s = math.cos(xd[2]), math.sin(xd[2])
     for p in desired["lines"][0]["points"]:  # dashed, in the world
         dx, dy = p["x"] - xd[0], p["y"] - xd[1]
         u, v = c * dx + s * dy, -s * dx + c * dy
         assert u * u / xd[3] + v * v / xd[4] == pytest.approx(1.0, abs=0.01)
     assert desired["lines"][0]["type"] == 2  # LINE_LIST: every other segment, dashed
+    ahead = desired["lines"][1]["points"]  # the centroid's path ahead, from x_d on
+    assert (ahead[0]["x"], ahead[0]["y"]) == pytest.approx(tuple(xd[:2]), abs=1e-3)
 
 
 def test_the_map_has_the_obstacles_and_the_plans_waypoints(run):

@@ -28,7 +28,7 @@ from swarm.log.summary import SummaryBuilder, truth_of
 __all__ = ["analyze", "Traces", "RobotTrace", "run_parameters", "FEED_KINDS",
            "DEFAULT_TOLERANCE"]
 
-FEED_KINDS = ("robot_state", "abstract", "goal", "event", "members")
+FEED_KINDS = ("robot_state", "abstract", "goal", "trajectory", "event", "members")
 DEFAULT_TOLERANCE = (0.05, 0.05, 0.05)
 DEFAULT_HOLD_S = 1.0
 _GRID_S = 0.1  # resampling step of the closest-approach curve
@@ -78,6 +78,7 @@ class Traces:
                  states: dict[int, list[dict]] | None = None,
                  abstracts: dict[int, list[dict]] | None = None,
                  goals: dict[int, list[dict]] | None = None,
+                 trajectories: dict[int, list[dict]] | None = None,
                  error_traces: dict[int, list] | None = None,
                  recv_lat_ms: np.ndarray | None = None,
                  members: dict[int, list[tuple[int, list[int]]]] | None = None,
@@ -92,6 +93,7 @@ class Traces:
         self._states = states or {}
         self._abstracts = abstracts or {}
         self._goals = goals or {}
+        self._trajectories = trajectories or {}
         self._errors = error_traces or {}
         self._members = members or {}
         #: the robots' own estimates against the truth (consensus mode): (t (k,) s,
@@ -125,6 +127,31 @@ class Traces:
         """Per group: t (s), x (n, 5) of each goal message."""
         return {g: {"t": self._t(ms), "x": np.asarray([m["x"] for m in ms], dtype=float)}
                 for g, ms in self._goals.items()}
+
+    @cached_property
+    def references(self) -> dict[int, dict[str, np.ndarray]]:
+        """Per group that followed a trajectory (docs/math.md section 12): t (s) and
+        x_d (n, 5) at the times of its abstract states, from the newest trajectory
+        message at each time (theta unwrapped along it)."""
+        from swarm.core.trajectory import Trajectory
+
+        out = {}
+        for g, ms in self._trajectories.items():
+            ab = self._abstracts.get(g, [])
+            if not ab:
+                continue
+            t_ab = np.fromiter((m["t_ns"] for m in ab), np.int64, len(ab))
+            sent = np.fromiter((m["t_ns"] for m in ms), np.int64, len(ms))
+            which = np.searchsorted(sent, t_ab, side="right") - 1
+            keep = which >= 0
+            cache: dict[int, Trajectory] = {}
+            xd = []
+            for t_ns, k in zip(t_ab[keep], which[keep], strict=True):
+                tr = cache.get(k) or cache.setdefault(k, Trajectory.of_message(ms[k]))
+                xd.append(tr.at((t_ns - ms[k]["t0_ns"]) * 1e-9)[0])
+            if xd:
+                out[g] = {"t": (t_ab[keep] - self.t0_ns) * 1e-9, "x_d": np.asarray(xd)}
+        return out
 
     @cached_property
     def error(self) -> dict[int, dict[str, np.ndarray]]:
@@ -364,6 +391,7 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
     by_robot: dict[int, list[dict]] = defaultdict(list)
     abstracts: dict[int, list[dict]] = defaultdict(list)
     goals: dict[int, list[dict]] = defaultdict(list)
+    trajectories: dict[int, list[dict]] = defaultdict(list)
     members: dict[int, list[tuple[int, list[int]]]] = defaultdict(list)
     # Decoding keeps every message alive (for the traces): the cyclic collector would
     # walk the growing heap again and again (a quarter of the time); nothing here
@@ -385,6 +413,8 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
                 abstracts[m["group"]].append(m)
             elif kind == "goal":
                 goals[m["group"]].append(m)
+            elif kind == "trajectory":
+                trajectories[m["group"]].append(m)
             elif kind == "members":
                 members[m["group"]].append((t, list(m["members"])))
     finally:
@@ -406,7 +436,7 @@ def analyze(path: str | os.PathLike, progress: Progress | None = None,
     traces = Traces(
         path=str(path), t0_ns=t0, rho=rho, tolerance=tol, metadata=info,
         events=builder.events, states=dict(by_robot), abstracts=dict(abstracts),
-        goals=dict(goals),
+        goals=dict(goals), trajectories=dict(trajectories),
         error_traces={g: grp.error_trace for g, grp in builder.groups.items()},
         recv_lat_ms=recv if recv.size and np.any(recv != 0) else np.zeros(0),
         members=dict(members),

@@ -24,14 +24,16 @@ import numpy as np
 from swarm.log.analysis import Traces
 
 __all__ = ["draw_figures", "trajectory_frames", "error_series", "fault_marks",
-           "latency_series", "estimate_error_series", "Frame", "FIGURES", "FORMATS", "DPI",
-           "CONSENSUS_FIGURES"]
+           "latency_series", "estimate_error_series", "tracking_series", "Frame", "FIGURES",
+           "FORMATS", "DPI", "CONSENSUS_FIGURES", "TRAJECTORY_FIGURES"]
 
 #: The stems of the files draw_figures writes (when the log has the data for them).
 FIGURES = ("error", "u_vs_ustar", "v_omega", "trajectories", "closest_approach",
            "qp_relaxations", "loop_period", "latency")
 #: ... and those of a run in consensus mode (the robots' own estimates).
 CONSENSUS_FIGURES = ("estimate_error",)
+#: ... and of a run whose groups followed trajectories (x(t) against x_d(t)).
+TRAJECTORY_FIGURES = ("tracking",)
 FORMATS = ("png", "svg", "pdf")
 DPI = 150
 
@@ -110,6 +112,26 @@ def error_series(traces: Traces) -> dict[int, dict[str, np.ndarray]]:
         if ee.shape[0] > 1:
             ee[:, 2] = np.unwrap(ee[:, 2], period=math.pi)
         out[g] = {"t": e["t"], "e": ee}
+    return out
+
+
+def tracking_series(traces: Traces) -> dict[int, dict[str, np.ndarray]]:
+    """Per group that followed a trajectory: t (s), x (n, 5) its abstract state and x_d
+    (n, 5) its reference at the same times, theta of both unwrapped (period pi) and x's
+    brought within pi/2 of x_d's, so that the two curves lie on each other."""
+    out = {}
+    for g, ref in traces.references.items():
+        ab = traces.abstract.get(g)
+        if ab is None:
+            continue
+        keep = np.isin(ab["t"], ref["t"])
+        x = ab["x"][keep].copy()
+        xd = ref["x_d"].copy()
+        if x.shape != xd.shape or not len(x):
+            continue
+        xd[:, 2] = np.unwrap(xd[:, 2], period=math.pi)
+        x[:, 2] = xd[:, 2] + (x[:, 2] - xd[:, 2] + math.pi / 2) % math.pi - math.pi / 2
+        out[g] = {"t": ref["t"], "x": x, "x_d": xd}
     return out
 
 
@@ -447,6 +469,27 @@ def _fig_estimate_error(traces: Traces, out: Path) -> Path | None:
     return _save(fig, out)
 
 
+def _fig_tracking(traces: Traces, out: Path) -> Path | None:
+    series = tracking_series(traces)
+    if not series:
+        return None
+    fig = _new_figure(8, 7.5)
+    axes = fig.subplots(5, 1, sharex=True)
+    for n, (g, s) in enumerate(sorted(series.items())):
+        for k, ax in enumerate(axes):
+            ax.plot(s["t"], s["x_d"][:, k], color=f"C{n}", lw=1.0, ls="--",
+                    label=rf"group {g} $x_d$")
+            ax.plot(s["t"], s["x"][:, k], color=f"C{n}", lw=1.4, alpha=0.7,
+                    label=f"group {g} $x$")
+    for k, ax in enumerate(axes):
+        ax.set_ylabel(_ERR_LABELS[k])
+    axes[2].set_ylabel(r"$\theta$ (rad, unwrapped)")
+    axes[0].legend(loc="upper right", fontsize="small", ncol=2)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title(r"abstract state $x(t)$ against its trajectory $x_d(t)$ (dashed)")
+    return _save(fig, out)
+
+
 def draw_figures(traces: Traces, outdir: str | os.PathLike, robot: int | None = None,
                  fmt: str = "png") -> list[Path]:
     """Draw the figures into ``outdir`` (created); returns the files written.
@@ -476,5 +519,6 @@ def draw_figures(traces: Traces, outdir: str | os.PathLike, robot: int | None = 
         _fig_periods(traces, f("loop_period")),
         _fig_latency(traces, f("latency")),
         _fig_estimate_error(traces, f("estimate_error")),
+        _fig_tracking(traces, f("tracking")),
     ]
     return [p for p in files if p is not None]

@@ -24,13 +24,14 @@ import numpy as np
 
 from swarm.core.abstraction import abstract_error, abstract_state, error_within
 from swarm.core.tick import segment_distances
+from swarm.core.trajectory import Trajectory
 
 __all__ = ["SummaryBuilder", "RecentSeqs", "error_within", "SUMMARY_KEYS", "FAULT_KINDS",
            "truth_of"]
 
 SUMMARY_KEYS = (
     "robots", "converged", "time_to_converge_s", "final_error", "min_separation_m",
-    "collisions", "qp", "duration_s",
+    "collisions", "qp", "duration_s", "tracking_error",
 )
 
 #: Event kinds that announce an injected fault (their text says which).
@@ -88,6 +89,8 @@ class _Group:
     streak_start_ns: int | None = None
     converged_at_ns: int | None = None
     error_trace: list = field(default_factory=list)
+    # its trajectory (docs/math.md section 12): (the spline, t0 ns, lead-in s), or None
+    traj: tuple[Trajectory, int, float] | None = None
 
 
 def _stats(v: list[float], scale: float = 1.0, maximum: bool = True) -> dict | None:
@@ -176,6 +179,8 @@ class SummaryBuilder:
         self.group_stalls: list[tuple[int, int, int | None]] = []  # (group, start, end)
         self.detour_ticks = 0
         self.detours: dict[int, int] = {}
+        # |x_d(t) - x(t)| (5,) of every group state while its trajectory runs
+        self.tracking: list[np.ndarray] = []
 
     # -- feeding --------------------------------------------------------------------
     def feed(self, kind: str | None, m: dict) -> bool:
@@ -188,6 +193,8 @@ class SummaryBuilder:
             self.abstract(m)
         elif kind == "goal":
             self.goal(m)
+        elif kind == "trajectory":
+            self.trajectory(m)
         elif kind == "event":
             self.event(m)
         elif kind == "members":
@@ -351,6 +358,17 @@ class SummaryBuilder:
         if inv is not None:
             self.component_invalid["supervisor"] = inv
 
+    def trajectory(self, m: dict) -> None:
+        """A group's timed reference: from now on its states count in tracking_error,
+        from the end of its lead-in to the end of the trajectory."""
+        if m["group"] in self._retired:
+            return
+        g = self.groups.get(m["group"])
+        if g is None:
+            g = self.groups[m["group"]] = _Group()
+        if g.traj is None or g.traj[1] != m["t0_ns"]:
+            g.traj = (Trajectory.of_message(m), int(m["t0_ns"]), float(m["lead_s"]))
+
     def abstract(self, m: dict) -> None:
         t_ns = m["t_ns"]
         for rid, t_drop in list(self._drop_pending.items()):
@@ -381,6 +399,8 @@ class SummaryBuilder:
         g.t_ns = t_ns
         g.n = n
         g.members = members
+        if g.traj is not None:
+            self._track(g, x, t_ns)
         if g.goal is None:
             return
         err = abstract_error(g.goal, g.x)
@@ -393,6 +413,13 @@ class SummaryBuilder:
         else:
             g.streak_start_ns = None
             g.converged_at_ns = None
+
+    def _track(self, g: _Group, x: np.ndarray, t_ns: int) -> None:
+        traj, t0_ns, lead_s = g.traj
+        t = (t_ns - t0_ns) * 1e-9
+        if traj.start + lead_s <= t <= traj.end:
+            x_d = traj.at(t)[0]
+            self.tracking.append(np.abs(abstract_error(x_d, x)))
 
     def members(self, m: dict) -> None:
         """An empty membership retires a group (split or merged away)."""
@@ -497,7 +524,20 @@ class SummaryBuilder:
             "drop_detected_s": {str(k): v for k, v in sorted(self.drop_detected_s.items())},
             **self._stall_summary(),
             "estimate_error": self._estimate_summary(),
+            "tracking_error": self._tracking_summary(),
         }
+
+    def _tracking_summary(self) -> dict | None:
+        """How closely the groups followed their trajectories (docs/math.md section 12):
+        per component, the median, p95 and max of |x_d(t) - x(t)| over every group state
+        from the end of a trajectory's lead-in to its end; None without a trajectory."""
+        if not self.tracking:
+            return None
+        e = np.asarray(self.tracking)
+        stats = {"median": np.median(e, axis=0), "p95": np.percentile(e, 95, axis=0),
+                 "max": e.max(axis=0)}
+        return {name: {k: round(float(v[i]), 4) for k, v in stats.items()}
+                for i, name in enumerate(_X_NAMES)}
 
     def _estimate_summary(self) -> dict | None:
         """The robots' own estimates against the true state (consensus mode, None

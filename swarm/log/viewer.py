@@ -17,7 +17,9 @@ The channels (topic: schema):
   disc of radius rho at its reference point P with a heading arrow and its id, coloured
   by group; robots that are silent (no state for :data:`STALE_S`), that a fault event
   dropped or froze, or that the observer lists as bodies, in grey; each group's 1-sigma
-  ellipse (filled, with its outline) and its desired one (dashed);
+  ellipse (filled, with its outline) and its desired one (dashed): the goal, or, for a
+  group that follows a trajectory, its reference x_d at the time of the group's state
+  (docs/math.md section 12), with the reference's centroid path ahead of it;
 - ``/scene/map`` (``foxglove.SceneUpdate``, once a second): the obstacles and, when the
   scenario plans, the plan's waypoints;
 - ``/tf`` (``foxglove.FrameTransforms``, with the scene): ``world`` -> ``robot/{id}`` (the
@@ -28,7 +30,8 @@ The channels (topic: schema):
 - ``/robot/{id}/state`` (``swarm.robot_state``): one topic per robot, each state once
   (the copy a robot sends to its old cell is dropped: :class:`RecentSeqs`), whatever
   key it came on, so that a plot addresses ``/robot/3/state.v_mps``;
-- ``/group/{g}/abstract``, ``/group/{g}/goal`` (the wire kinds) and ``/group/{g}/error``
+- ``/group/{g}/abstract``, ``/group/{g}/goal``, ``/group/{g}/trajectory`` (the wire
+  kinds) and ``/group/{g}/error``
   (``swarm.group_error``: x_des - x, angle wrapped, per component, and its norm).
 
 Every message is JSON with a JSON Schema that the viewers' parsers take (tests check
@@ -58,6 +61,7 @@ import numpy as np
 import orjson
 
 from swarm.core.abstraction import abstract_error
+from swarm.core.trajectory import Trajectory
 from swarm.log.summary import FAULT_KINDS, RecentSeqs
 from swarm.wire import JSON_SCHEMAS, WireError, kind_of_key
 from swarm.wire.compiled import decode_compiled
@@ -77,6 +81,8 @@ SCENE_HZ = 20.0
 MAP_HZ = 1.0
 #: A robot with no state for this long is drawn grey (the observer's freshness, 1 s).
 STALE_S = 1.0
+#: How far ahead the scene draws a trajectory's centroid path, s.
+REFERENCE_AHEAD_S = 10.0
 
 TOPIC_SCENE = "/scene"
 TOPIC_MAP = "/scene/map"
@@ -145,7 +151,7 @@ def schema_of_topic(topic: str) -> tuple[str, dict]:
     last = topic.rsplit("/", 1)[-1]
     if topic.startswith("/robot/") and last == "state":
         return "swarm.robot_state", JSON_SCHEMAS["robot_state"]
-    if topic.startswith("/group/") and last in ("abstract", "goal"):
+    if topic.startswith("/group/") and last in ("abstract", "goal", "trajectory"):
         return f"swarm.{last}", JSON_SCHEMAS[last]
     if topic.startswith("/group/") and last == "error":
         return "swarm.group_error", ERROR_SCHEMA
@@ -393,6 +399,8 @@ class Viewer:
         self.robots: dict[int, _Robot] = {}
         self.groups: dict[int, dict] = {}  # abstract messages
         self.goals: dict[int, dict] = {}
+        # each group's trajectory: (the spline, its t0 on the swarm's clock, ns)
+        self.trajectories: dict[int, tuple[Trajectory, int]] = {}
         self.bodies: set[int] = set()
         self.stopped: set[int] = set()  # dropped or frozen by a fault
         self.retired: set[int] = set()  # groups an empty membership retired
@@ -447,12 +455,20 @@ class Viewer:
             self.goals[g] = msg
             outs.append(Out(group_topic(g, "goal"), log_ns, msg["t_ns"], msg["seq"],
                             _dumps(msg)))
+        elif kind == "trajectory":
+            g = msg["group"]
+            old = self.trajectories.get(g)
+            if old is None or old[1] != msg["t0_ns"]:
+                self.trajectories[g] = (Trajectory.of_message(msg), int(msg["t0_ns"]))
+            outs.append(Out(group_topic(g, "trajectory"), log_ns, msg["t_ns"], msg["seq"],
+                            _dumps(msg)))
         elif kind == "members":
             g = msg["group"]
             if not msg["members"]:  # the group is retired: it leaves the picture
                 self.retired.add(g)
                 self.groups.pop(g, None)
                 self.goals.pop(g, None)
+                self.trajectories.pop(g, None)
             else:
                 self.retired.discard(g)
         elif kind == "bodies":
@@ -608,6 +624,9 @@ class Viewer:
         ents = _entity(ts, f"group/{g}", (("group", str(g)), ("n", str(m["n"]))),
                        frame=f"group/{g}", cylinders=fill, lines=f"[{outline}]",
                        spheres=centre, texts=text)
+        traj = self.trajectories.get(g)
+        if traj is not None:
+            return ents + "," + self._reference_entity(ts, g, m["t_ns"], *traj)
         goal = self.goals.get(g)
         if goal is not None:
             gkey = (g, goal["index"], *goal["x"])
@@ -616,6 +635,21 @@ class Viewer:
                 desired = self._goal_cache[g] = (gkey, self._goal_entity(ts, g, goal))
             ents += "," + desired[1]
         return ents
+
+    def _reference_entity(self, ts: str, g: int, t_ns: int, traj: Trajectory,
+                          t0_ns: int) -> str:
+        """A trajectory's reference ellipse x_d(t) (dashed) at the group state's time
+        ``t_ns``, and the centroid's path over the next REFERENCE_AHEAD_S (dotted)."""
+        t = (t_ns - t0_ns) * 1e-9
+        xd = traj.at(t)[0]
+        r, gg, b = group_color(g)
+        dashed = _line(2, _ellipse_points(xd, 0.012), 0.025, _color(r, gg, b, 0.8))
+        ahead = [tuple(traj.at(t + k * REFERENCE_AHEAD_S / 20)[0][:2]) for k in range(21)]
+        path = _line(0, _points(ahead, 0.012), 0.02, _color(1, 1, 1, 0.5))
+        centre = (f'[{{"pose":{_pose(xd[0], xd[1], 0.02, 0.0)},"size":{{"x":0.08,"y":0.08,'
+                  f'"z":0.08}},"color":{_color(1, 1, 1, 0.8)}}}]')
+        return _entity(ts, f"group/{g}/goal", (("group", str(g)), ("reference", f"{t:.2f}")),
+                       lines=f"[{dashed},{path}]", spheres=centre)
 
     def _goal_entity(self, ts: str, g: int, goal: dict) -> str:
         xd = goal["x"]

@@ -114,7 +114,7 @@ class TrajectorySpec:
 
     knots: tuple[tuple[float | None, tuple[float, float, float, float, float]], ...] = ()
     timing: str = "given"
-    margin: float = 0.95
+    margin: float = 1.0
     far_sigmas: float = 2.0
 
 
@@ -163,9 +163,12 @@ class Scenario:
     phases: tuple[float, ...] | None = None
     trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)
     # how a plan, a split and a merge pass their goals (TIMINGS)
+    # (a split's and a merge's default is set points: each robot then runs at its own top
+    # speed, where a trajectory moves them all in proportion, at the farthest one's pace;
+    # docs/math.md section 12)
     plan_timing: str = "min-time"
-    split_timing: str = "min-time"
-    merge_timing: str = "min-time"
+    split_timing: str = "waypoints"
+    merge_timing: str = "waypoints"
 
     def group_specs(self) -> tuple[GroupSpec, ...]:
         """The initial groups: the [[groups]] of the file, or one group of every robot."""
@@ -514,14 +517,14 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         rates=rates,
         phases=phases,
         trajectory=trajectory,
-        plan_timing=_timing(data.get("plan", {}), "plan"),
-        split_timing=_timing(data.get("split", {}), "split"),
-        merge_timing=_timing(data.get("merge", {}), "merge"),
+        plan_timing=_timing(data.get("plan", {}), "plan", "min-time"),
+        split_timing=_timing(data.get("split", {}), "split", "waypoints"),
+        merge_timing=_timing(data.get("merge", {}), "merge", "waypoints"),
     )
 
 
-def _timing(table: dict, where: str) -> str:
-    t = table.get("timing", "min-time") if isinstance(table, dict) else "min-time"
+def _timing(table: dict, where: str, default: str) -> str:
+    t = table.get("timing", default) if isinstance(table, dict) else default
     if t not in TIMINGS:
         raise ScenarioError(f"{where}.timing must be one of {', '.join(TIMINGS)} (got {t!r})")
     return t

@@ -205,9 +205,45 @@ def trajectory_maker(sc, n: int):
         if times is None:
             plan = timed_knots(start, xs, n, v_max, w_max, clear, spec.margin, far, roomy)
             return plan.trajectory(), 0.0
+        # the lead-in reaches the first knot at its time, or as soon as it can after it:
+        # the knots' times then count from there
         lead = timed_knots(start, xs[:1], n, v_max, w_max, clear, spec.margin, far, roomy)
-        t = np.concatenate((lead.t, lead.duration_s + np.asarray(times[1:]) - times[0]))
+        at = max(lead.duration_s, float(times[0]))
+        t_lead = lead.t * (at / lead.duration_s) if lead.duration_s > 0 else lead.t
+        t = np.concatenate((t_lead, at + np.asarray(times[1:]) - times[0]))
         x = np.concatenate((lead.x, np.array(xs[1:]).reshape(-1, 5)))
-        return Trajectory.through(t, unwrap_knots(x), rest_ends=False), lead.duration_s
+        return Trajectory.through(t, unwrap_knots(x), rest_ends=False), at
 
     return make
+
+
+def centroid_path_m(x: np.ndarray) -> float:
+    """The length of the centroid's polyline through states x (K, 5), m."""
+    d = np.diff(np.asarray(x, dtype=float)[:, :2], axis=0)
+    return float(np.hypot(d[:, 0], d[:, 1]).sum())
+
+
+def plan_timing(sc, start: np.ndarray, goals, reach: float | None) -> dict:
+    """What ``swarm plan --json`` says of a plan's timing: the trajectory its group
+    would get (the scenario's [plan] timing), its duration and the centroid path's
+    limit at v_max (the planned waypoints' polyline; ``ratio`` = duration / limit).
+
+    Args:
+        sc: the scenario.
+        start: (5,) the group's state at the start.
+        goals: the planned goals (swarm.mission.scenario.Goal).
+        reach: how far out its farthest robot is (standard deviations), or None.
+    """
+    path = centroid_path_m(np.array([start] + [g.x for g in goals]))
+    limit = path / sc.robot.v_max_mps
+    out = {"timing": sc.plan_timing, "path_m": round(path, 3), "limit_s": round(limit, 3)}
+    if sc.plan_timing != "min-time":
+        return out
+    traj, _ = trajectory_maker(sc, sc.robots)(np.asarray(start, dtype=float), goals, None,
+                                              reach)
+    out.update(duration_s=round(traj.end, 3),
+               ratio=round(traj.end / limit, 3) if limit > 0 else None,
+               margin=sc.trajectory.margin, reach_sigmas=reach,
+               knots=[{"t": round(float(t), 4), "x": [round(float(v), 5) for v in x]}
+                      for t, x in zip(traj.t, traj.x, strict=True)])
+    return out
