@@ -309,3 +309,48 @@ def test_the_supervisor_merges_when_it_is_time():
     last = [o.msg for o in merged][-3:]
     assert [m["members"] for m in last] == [[], [], list(range(7))]
     assert len(sup.mission.active) == 1 and sup.mission.merges == 1
+
+
+def test_a_robot_steers_by_the_trajectory_at_its_own_tick_time_not_the_goal_message():
+    """x_d and xdot_d come from the trajectory the robot holds, at its tick time: a goal
+    message seconds old does not matter, and the law carries the feed-forward."""
+    from swarm.core.trajectory import Trajectory
+    from swarm.wire import trajectory_msg
+
+    knots = np.array([X, [3.0, 0.0, 0.3, 1.0, 0.5]])
+    traj = Trajectory.through([0.0, 10.0], knots)  # +x at 0.3 m/s all along
+    r = _robot()
+    _steer(r, 0, goal=X)  # the goal message: the start (x_d at t = 0)
+    _tell(r, "trajectory", trajectory_msg(0, 1, 0, 0, traj.t, traj.x, traj.m, GAINS), 0)
+    t = 5 * S  # half way: x_d = (1.5, 0, ...), xdot_d = (0.3, 0, ...)
+    _tell(r, "abstract_brief", abstract_msg(0, 2, t, [1.5, 0.0, 0.3, 1.0, 0.5], [0, 1, 2]), t)
+    x_d, xdot_d = r._reference(t, r.goal[0])
+    np.testing.assert_allclose(x_d, traj.at(5.0)[0])
+    np.testing.assert_allclose(xdot_d, [0.3, 0, 0, 0, 0], atol=1e-12)
+    _tell(r, "goal", goal_msg(0, 2, t, X, GAINS, 0, False), t)  # stale goal x, fresh msg
+    [m] = _states(r.step(t, lambda: t))
+    # on the reference, no error: the robot moves with the group's translation (+x)
+    assert m["mode"] == "run"
+    assert m["u_star"][0] == pytest.approx(0.3, abs=0.02)
+    assert abs(m["u_star"][1]) < 0.02
+    # after its end, the last knot is the set point
+    x_end, rate = r._reference(11 * S, r.goal[0])
+    assert rate is None
+
+
+def test_the_supervisor_publishes_a_trajectory_once_it_knows_the_groups_state():
+    sup = _sup("trajectory-circle")
+    for r in range(20):
+        sup.on_alive("agent", str(r), True, 0)
+    t = sup.next_step_ns()
+    out = sup.step(t, lambda: t)
+    assert "trajectory" not in [o.kind for o in out]  # no state yet: nothing to start from
+    x0 = [0.1, -0.1, 0.2, 1.4, 1.1]
+    sup.on_message("abstract", "k", abstract_msg(0, 1, t, x0, list(range(20)), reach=1.6), t)
+    t2 = sup.next_step_ns()
+    out = sup.step(t2, lambda: t2)
+    [tm] = [o.msg for o in out if o.kind == "trajectory"]
+    validate(tm, "trajectory")
+    assert tm["t0_ns"] == t2 and tm["lead_s"] > 0
+    [gm] = [o.msg for o in out if o.kind == "goal"]
+    np.testing.assert_allclose(gm["x"], x0, atol=1e-6)  # x_d(now): the group's own state

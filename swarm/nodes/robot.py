@@ -110,7 +110,8 @@ class RobotNode(Node):
         # g -> (x, n, t_ns, clearance stress or None): the observer's abstract states
         self.abstract: dict[int, tuple[np.ndarray, int, int, list | None]] = {}
         self.goal: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}  # g -> (x, K, t_ns)
-        # g -> (t0_ns, Trajectory, seq): a group's timed reference (docs/math.md section 12)
+        # g -> (t0_ns, Trajectory, t_ns of its newest message): a group's timed reference
+        # (docs/math.md section 12)
         self.traj: dict[int, tuple[int, Trajectory, int]] = {}
         self.bodies_told: list[tuple[int, float, float, int]] = []  # the observer's list
         self.gone = GoneTracker()
@@ -249,8 +250,11 @@ class RobotNode(Node):
         elif kind == "trajectory":
             g = m["group"]
             old_t = self.traj.get(g)
-            if old_t is None or m["seq"] > old_t[2]:
-                self.traj[g] = (m["t0_ns"], Trajectory.of_message(m), m["seq"])
+            # the newest by the swarm's clock (a restarted supervisor counts seq from 0)
+            if old_t is None or m["t_ns"] > old_t[2]:
+                same = old_t is not None and old_t[0] == m["t0_ns"]
+                self.traj[g] = (m["t0_ns"], old_t[1] if same else Trajectory.of_message(m),
+                                m["t_ns"])
         elif kind == "members":
             if self.cfg.rid in m["members"] and m["t_ns"] >= self._member_t:
                 self._join(m["group"], m["t_ns"])
