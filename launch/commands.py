@@ -257,8 +257,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from swarm.core.trajectory import reach_sigmas
     from swarm.mission.groups import planned_goals
     from swarm.mission.planning import plot_plan
-    from swarm.mission.timing import plan_timing
     from swarm.mission.scenario import initial_poses, load_scenario
+    from swarm.mission.timing import plan_timing
 
     sc = load_scenario(args.scenario)
     if sc.plan is None:
