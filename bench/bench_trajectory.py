@@ -10,7 +10,10 @@ Two tables:
    timed min-time, the default) and, for comparison, the same plans passed as set points
    (``plan.timing = "waypoints"``).  For each seed: the time to converge over the limit of
    its own planned centroid path at v_max (what ``swarm plan`` prints as ``limit_s``).
-   Target: at most 1.10.
+   Target: at most 1.10.  Beside it, ``chords s``: the plan's knots' chords each at the
+   robots' own pace (the speed bound of docs/math.md section 12 with the group's reach),
+   shape changes and turns included: the least an abstract motion through those
+   shapes needs, and the run's time over it (``/chords``).
 2. **Tracking.** ``trajectory-circle`` in observer mode, in consensus mode and with
    ``--latency 50:20 --loss 0.05``: the p95 of each component's tracking error (the
    summary's ``tracking_error``), the worst seed's.  Targets: at most 0.10 m, 0.10 rad,
@@ -23,6 +26,7 @@ parallel over the machine's cores; each is a pure function of its scenario and s
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -42,18 +46,24 @@ CIRCLE = "trajectory-circle"
 FAULTS = "--latency 50:20 --loss 0.05"
 
 
-def plan_limit(sc) -> float:
-    """The planned centroid path's length at v_max, from the run's own start."""
-    from swarm.core.abstraction import abstract_state
+def plan_limits(sc) -> tuple[float, float]:
+    """The planned centroid path's length at v_max, and its knots' chords each at the
+    robots' pace (shape changes and turns included), from the run's own start: what
+    ``swarm plan`` prints as ``limit_s`` and ``chords_s``."""
+    from swarm.core.abstraction import abstract_state, body_coordinates
     from swarm.core.drive import reference_point
+    from swarm.core.trajectory import reach_sigmas
     from swarm.mission.groups import planned_goals
     from swarm.mission.scenario import initial_poses
-    from swarm.mission.timing import centroid_path_m
+    from swarm.mission.timing import plan_timing
 
     poses = initial_poses(sc, np.random.default_rng(sc.seed))
-    x0 = abstract_state(reference_point(poses, sc.robot.offset_m))
+    pts = reference_point(poses, sc.robot.offset_m)
+    x0 = abstract_state(pts)
     goals, _ = planned_goals(sc, x0)
-    return centroid_path_m(np.array([x0] + [g.x for g in goals])) / sc.robot.v_max_mps
+    timed = dataclasses.replace(sc, plan_timing="min-time")
+    t = plan_timing(timed, x0, goals, reach_sigmas(body_coordinates(pts, x0), x0))
+    return t["limit_s"], t["chords_s"]
 
 
 def run_job(job: tuple) -> dict:
@@ -66,7 +76,7 @@ def run_job(job: tuple) -> dict:
     out = {"seed": seed, "converged": bool(s["converged"]), "t": s["time_to_converge_s"],
            "collisions": s["collisions_true"], "tracking": s["tracking_error"]}
     if sc.plan is not None:
-        out["limit_s"] = plan_limit(sc)
+        out["limit_s"], out["chords_s"] = plan_limits(sc)
     return out
 
 
@@ -87,16 +97,17 @@ def _p95(runs: list[dict]) -> dict[str, float] | None:
 
 def print_plans(rows: list[tuple[str, str, list[dict]]]) -> None:
     print(f"{'plan':18} {'timing':10} {'conv':>5} {'median s':>9} {'limit s':>8} "
-          f"{'ratio med':>9} {'ratio max':>9} {'coll':>5}")
+          f"{'ratio med':>9} {'ratio max':>9} {'chords s':>9} {'/chords':>8} {'coll':>5}")
     for name, timing, runs in rows:
         ok = [r for r in runs if r["converged"]]
         ratios = [r["t"] / r["limit_s"] for r in ok]
         med = np.median([r["t"] for r in ok]) if ok else float("nan")
         lim = np.median([r["limit_s"] for r in runs])
+        chords = np.median([r["chords_s"] for r in runs])
         print(f"{name:18} {timing:10} {len(ok):>2}/{len(runs):<2} {med:9.2f} {lim:8.2f} "
               f"{np.median(ratios) if ratios else float('nan'):9.3f} "
-              f"{max(ratios) if ratios else float('nan'):9.3f} "
-              f"{sum(r['collisions'] for r in runs):5d}")
+              f"{max(ratios) if ratios else float('nan'):9.3f} {chords:9.2f} "
+              f"{med / chords:8.3f} {sum(r['collisions'] for r in runs):5d}")
 
 
 def print_tracking(rows: list[tuple[str, list[dict]]]) -> None:

@@ -287,8 +287,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if "duration_s" in timing:
         console.print(f"timing min-time: {timing['duration_s']:.1f} s along a "
                       f"{timing['path_m']:.2f} m centroid path (its limit at v_max "
-                      f"{timing['limit_s']:.1f} s: {timing['ratio']:.2f}x), "
-                      f"{len(timing['knots'])} knots")
+                      f"{timing['limit_s']:.1f} s: {timing['ratio']:.2f}x; every chord at "
+                      f"the robots' pace, shape changes and turns included: "
+                      f"{timing['chords_s']:.1f} s), {len(timing['knots'])} knots")
     else:
         console.print(f"timing waypoints: one set point after another, a {timing['path_m']:.2f}"
                       f" m centroid path (its limit at v_max {timing['limit_s']:.1f} s)")

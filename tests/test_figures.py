@@ -114,6 +114,37 @@ def test_retired_groups_leave_the_figure(split):
     assert [label for _, label in fault_marks(split)][:1] == ["split"]
 
 
+def test_the_error_figure_has_every_group_over_its_own_life(split, tmp_path, monkeypatch):
+    """The parent before the split, both subgroups between the split and the merge, the
+    merged group after it: each group's error from its first goal to its retirement."""
+    series = error_series(split)
+    t_split, merged = split.retired[0], max(series)
+    assert {0, merged} < set(series) and len(series) == 4  # 0, two subgroups, the union
+    e0 = series[0]["t"]
+    assert e0[0] < 1.0 and e0[-1] <= t_split + 0.1  # from the start up to the split
+    subs = [g for g in series if g not in (0, merged)]
+    for g in subs:  # each subgroup from the split to the merge
+        assert series[g]["t"][0] >= t_split - 0.1
+        assert series[g]["t"][-1] <= split.retired[g] + 0.1
+    assert series[merged]["t"][0] >= max(split.retired[g] for g in subs) - 0.1
+    # drawn in the trajectory figure's colour of each group, from t = 0
+    from swarm.log.figures import _fig_error
+
+    captured = {}
+
+    def save(fig, out):
+        captured["fig"] = fig
+        return out
+
+    monkeypatch.setattr("swarm.log.figures._save", save)
+    _fig_error(split, tmp_path / "e.png")
+    ax = captured["fig"].axes[0]
+    colours = {line.get_label(): line.get_color() for line in ax.get_lines()
+               if line.get_label().startswith("group")}
+    assert colours == {f"group {g}": f"C{g % 10}" for g in series}
+    assert ax.get_xlim()[0] == 0.0
+
+
 def test_theta_error_is_unwrapped():
     t = np.arange(0, 2.0, 0.1)
     theta = np.linspace(-1.2, -2.0, t.size)  # passes -pi/2

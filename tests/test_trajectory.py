@@ -178,6 +178,8 @@ def test_plan_timing_reports_the_duration_against_the_centroid_limit():
     assert out["duration_s"] == pytest.approx(out["knots"][-1]["t"], abs=1e-3)
     assert out["limit_s"] == pytest.approx(out["path_m"] / sc.robot.v_max_mps, abs=1e-2)
     assert 1.0 < out["ratio"] < 1.6
+    # every chord at the robots' pace: more than the centroid alone, less than the spline
+    assert out["limit_s"] < out["chords_s"] <= out["duration_s"]
     way = plan_timing(dataclasses.replace(sc, plan_timing="waypoints"), x0, goals, 1.5)
     assert "duration_s" not in way and way["limit_s"] == out["limit_s"]
 

@@ -233,9 +233,9 @@ def _fig_error(traces: Traces, out: Path) -> Path | None:
     axes = fig.subplots(5, 1, sharex=True)
     tol = traces.tolerance
     bands = (tol[0], tol[0], tol[1], tol[2], tol[2])
-    for g, e in sorted(series.items()):
+    for g, e in sorted(series.items()):  # each group over its own life, in its colour
         for k, ax in enumerate(axes):
-            ax.plot(e["t"], e["e"][:, k], lw=1.2, label=f"group {g}")
+            ax.plot(e["t"], e["e"][:, k], lw=1.2, color=f"C{g % 10}", label=f"group {g}")
     for k, ax in enumerate(axes):
         ax.axhspan(-bands[k], bands[k], color="0.9", zorder=0)
         ax.axhline(0.0, color="0.5", lw=0.6)
@@ -250,6 +250,7 @@ def _fig_error(traces: Traces, out: Path) -> Path | None:
                          rotation=90, va="top", ha="right", fontsize="x-small", color="0.3")
     if len(series) > 1:
         axes[0].legend(loc="upper right", fontsize="small")
+    axes[-1].set_xlim(left=0.0)
     axes[-1].set_xlabel("time (s)")
     axes[0].set_title(r"error $x_{des} - x$ against time, tolerance shaded "
                       "(paper Fig. 3b, 6)")

@@ -172,6 +172,7 @@ class SummaryBuilder:
         self._drop_pending: dict[int, int] = {}  # robot -> t_ns of its drop or freeze
         self.drop_detected_s: dict[int, float] = {}
         self._retired: set[int] = set()
+        self.retired_traces: dict[int, list] = {}  # group -> its error trace, once retired
         # deadlock (docs/math.md section 5): robots' stuck spells, groups' stalls
         self._stuck_open: dict[int, int] = {}  # robot -> when its spell began (ns)
         self.stuck_spells: list[tuple[int, int, int | None]] = []  # (robot, start, end)
@@ -422,9 +423,12 @@ class SummaryBuilder:
             self.tracking.append(np.abs(abstract_error(x_d, x)))
 
     def members(self, m: dict) -> None:
-        """An empty membership retires a group (split or merged away)."""
+        """An empty membership retires a group (split or merged away); its error trace
+        is kept (``retired_traces``), for the figures of every group's life."""
         if not m["members"]:
-            self.groups.pop(m["group"], None)
+            g = self.groups.pop(m["group"], None)
+            if g is not None and g.error_trace:
+                self.retired_traces[m["group"]] = g.error_trace
             self._retired.add(m["group"])
 
     def event(self, m: dict) -> None:

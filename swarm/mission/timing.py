@@ -226,7 +226,9 @@ def centroid_path_m(x: np.ndarray) -> float:
 def plan_timing(sc, start: np.ndarray, goals, reach: float | None) -> dict:
     """What ``swarm plan --json`` says of a plan's timing: the trajectory its group
     would get (the scenario's [plan] timing), its duration and the centroid path's
-    limit at v_max (the planned waypoints' polyline; ``ratio`` = duration / limit).
+    limit at v_max (the planned waypoints' polyline; ``ratio`` = duration / limit), and
+    ``chords_s``: its knots' chords each at the speed bound's pace (the least any
+    abstract motion through them needs, shape changes and turns included).
 
     Args:
         sc: the scenario.
@@ -241,8 +243,15 @@ def plan_timing(sc, start: np.ndarray, goals, reach: float | None) -> dict:
         return out
     traj, _ = trajectory_maker(sc, sc.robots)(np.asarray(start, dtype=float), goals, None,
                                               reach)
+    # the same path at the bound's own pace on every chord, with no start, stop or bend:
+    # what an abstract motion through these knots needs at the least (docs/math.md 12)
+    far = sc.trajectory.far_sigmas if reach is None else max(1.0, REACH_SLACK * reach)
+    chords = sum(chord_time(a, b, sc.robots, sc.robot.v_max_mps, sc.robot.omega_max_radps,
+                            sc.trajectory.margin, far)
+                 for a, b in zip(traj.x[:-1], traj.x[1:], strict=True))
     out.update(duration_s=round(traj.end, 3),
                ratio=round(traj.end / limit, 3) if limit > 0 else None,
+               chords_s=round(chords, 3),
                margin=sc.trajectory.margin, reach_sigmas=reach,
                knots=[{"t": round(float(t), 4), "x": [round(float(v), 5) for v in x]}
                       for t, x in zip(traj.t, traj.x, strict=True)])
