@@ -19,9 +19,9 @@ from swarm.core.consensus import (
     extrapolated,
     metropolis,
     phi,
-    pi_ff_update,
     stable_gains,
 )
+from swarm.nodes.estimate import GroupEstimate
 
 
 def _moments(q: np.ndarray) -> np.ndarray:
@@ -99,9 +99,11 @@ def test_metropolis_weights_are_symmetric():
 
 def _simulate(params: EstimatorParams, radius: float, motion, t_end: float, seed: int = 1,
               kill: tuple[set[int], float] | None = None):
-    """20 robots tick at 8-15 Hz with random phases; each tick updates the estimator
-    and sends (t, q, u, z, eta, d) to the robots within ``radius``, each copy delayed
-    U(0, 50 ms).  Returns (times, per-robot abstract estimates, true abstract states)."""
+    """20 robots tick at 8-15 Hz with random phases; each runs the robot node's own
+    estimator (:class:`GroupEstimate`: its inbox, staleness, Metropolis weights, flood
+    count) and sends its state with its estimator tail to the robots within ``radius``,
+    each copy delayed U(0, 50 ms).  Returns (times, per-robot abstract estimates, true
+    abstract states)."""
     rng = np.random.default_rng(seed)
     n = 20
     q0 = []
@@ -111,17 +113,12 @@ def _simulate(params: EstimatorParams, radius: float, motion, t_end: float, seed
             q0.append(c)
     q0 = np.array(q0)
     period = 1.0 / rng.uniform(8, 15, n)
-    z = [phi(*q0[i]) for i in range(n)]
-    eta = [[0.0] * 5 for _ in range(n)]
-    prev = [phi(*q0[i]) for i in range(n)]
-    t_prev = [0.0] * n
-    inbox: list[dict[int, tuple]] = [{} for _ in range(n)]
+    est = [GroupEstimate(i, params, q0[i], 0) for i in range(n)]
     mail: list[tuple[float, int, int, tuple]] = []  # (arrival, to, from, message)
     ticks = [(rng.uniform(0, period[i]), i) for i in range(n)]
     heapq.heapify(ticks)
     dead: set[int] = set()
     out_t, out_est, out_true = [], [], []
-    degree = [0] * n
     while ticks:
         t, i = heapq.heappop(ticks)
         if t > t_end:
@@ -129,28 +126,21 @@ def _simulate(params: EstimatorParams, radius: float, motion, t_end: float, seed
         if kill is not None and t >= kill[1]:
             dead = kill[0]
         while mail and mail[0][0] <= t:
-            _, to, frm, msg = heapq.heappop(mail)
-            inbox[to][frm] = msg
+            _, to, frm, (t_ns, qj, uj, tail) = heapq.heappop(mail)
+            est[to].hear(frm, 0, t_ns, qj[0], qj[1], uj[0], uj[1], tail)
         if i in dead:
             continue
         q, u = motion(q0, t)
-        qi = q[i]
-        nb = []
-        live = {j: m for j, m in inbox[i].items() if t - m[0] <= params.t_stale}
-        degree[i] = len(live)
-        for _j, (tj, qj, uj, zj, ej, dj) in live.items():
-            nb.append((metropolis(degree[i], dj), extrapolated(zj, qj, uj, t - tj), ej))
-        ph = phi(*qi)
-        z[i], eta[i] = pi_ff_update(z[i], eta[i], ph, prev[i], t - t_prev[i], nb, params)
-        prev[i], t_prev[i] = ph, t
-        msg = (t, qi.copy(), u[i].copy(), list(z[i]), list(eta[i]), degree[i])
+        t_ns = round(t * 1e9)
+        x = est[i].step(t_ns, q[i], 0)
+        msg = (t_ns, q[i].copy(), u[i].copy(), est[i].tail())
         for j in range(n):
-            if j != i and j not in dead and np.hypot(*(q[j] - qi)) <= radius:
+            if j != i and j not in dead and np.hypot(*(q[j] - q[i])) <= radius:
                 heapq.heappush(mail, (t + rng.uniform(0, 0.05), j, i, msg))
         heapq.heappush(ticks, (t + period[i], i))
         alive = [k for k in range(n) if k not in dead]
         out_t.append(t)
-        out_est.append((i, abstract_of_moments(z[i], len(alive))))
+        out_est.append((i, x))
         out_true.append(abstract_state(q[alive]))
     return out_t, out_est, out_true
 
@@ -200,18 +190,12 @@ def test_estimates_track_a_moving_swarm():
     assert np.median(e[:, 3:]) < 0.1
 
 
-def test_without_extrapolation_the_common_motion_drags_the_estimate():
+def test_without_extrapolation_the_common_motion_drags_the_estimate(monkeypatch):
     """The estimator without step 3 (neighbour values not moved on by their age) lags the
     translation: what the test above would show if extrapolated() were wrong."""
-    import swarm.core.consensus as cons
-
     p = EstimatorParams.at_control_rate()
-    keep = cons.extrapolated
-    try:
-        globals()["extrapolated"] = lambda z, q, u, age: list(z)
-        t, est, true = _simulate(p, 2.1, _moving, 20.0)
-    finally:
-        globals()["extrapolated"] = keep
+    monkeypatch.setattr("swarm.nodes.estimate.extrapolated", lambda z, q, u, age: list(z))
+    t, est, true = _simulate(p, 2.1, _moving, 20.0)
     e = _errors(t, est, true, 8.0)
     assert np.median(e[:, :2]) > 0.05
 
@@ -221,3 +205,60 @@ def test_dead_robots_leave_the_average():
     t, est, true = _simulate(p, 2.1, _still, 25.0, kill=({3, 11}, 8.0))
     e = _errors(t, est, true, 22.0)
     assert np.median(e[:, :2]) < 0.03 and np.median(e[:, 3:]) < 0.05
+
+
+# --- GroupEstimate, the robot node's part, on fixed inputs -----------------------------
+
+S_NS = 1_000_000_000
+
+
+def _tail_of(rid: int, q, params) -> tuple:
+    return GroupEstimate(rid, params, q, 0).tail()
+
+
+def test_a_lone_robot_has_no_usable_estimate():
+    p = EstimatorParams.at_control_rate()
+    e = GroupEstimate(0, p, (0.0, 0.0), 0)
+    assert e.step(S_NS // 10, (0.0, 0.0), 0) is None
+    assert e.n == 1 and e.degree == 0
+
+
+def test_only_fresh_neighbours_of_the_same_group_within_the_cells_are_used():
+    p = EstimatorParams.at_control_rate()
+    e = GroupEstimate(0, p, (0.5, 0.5), 0)
+    t = S_NS
+    e.hear(0, 0, t, 0.5, 0.5, 0, 0, _tail_of(0, (0.5, 0.5), p))  # itself: ignored
+    e.hear(1, 0, t, 1.2, 0.5, 0, 0, _tail_of(1, (1.2, 0.5), p))  # next cell: used
+    e.hear(2, 1, t, 0.9, 0.5, 0, 0, _tail_of(2, (0.9, 0.5), p))  # another group
+    e.hear(3, 0, t, 2.5, 0.5, 0, 0, _tail_of(3, (2.5, 0.5), p))  # two cells away
+    stale = t - round(2 * p.t_stale * 1e9)
+    e.hear(4, 0, stale, 0.7, 0.5, 0, 0, _tail_of(4, (0.7, 0.5), p))  # too old
+    e.step(t, (0.5, 0.5), 0, cell_m=1.0)
+    assert e.degree == 1
+    assert set(e.inbox) == {1, 2, 3, 4}
+    e.step(t, (0.5, 0.5), 0)  # without the cell rule robot 3 counts too
+    assert e.degree == 2
+    # an older copy does not replace the newest; a neighbour long silent is dropped
+    e.hear(1, 0, t - 5, 9.0, 9.0, 0, 0, _tail_of(1, (9.0, 9.0), p))
+    assert e.inbox[1][2] == 1.2
+    e.step(t + round(11 * p.t_stale * 1e9), (0.5, 0.5), 0)
+    assert 4 not in e.inbox
+
+
+def test_three_robots_that_hear_each_other_agree_on_their_state():
+    p = EstimatorParams.at_control_rate()
+    pts = [(0.0, 0.0), (1.0, 0.0), (0.0, 0.5)]
+    es = [GroupEstimate(i, p, q, 0) for i, q in enumerate(pts)]
+    true = abstract_state(np.array(pts))
+    for k in range(1, 200):
+        t = k * S_NS // 20
+        tails = [e.tail() for e in es]
+        for i, e in enumerate(es):
+            for j, q in enumerate(pts):
+                if j != i:
+                    e.hear(j, 0, t, q[0], q[1], 0.0, 0.0, tails[j])
+        xs = [e.step(t, pts[i], 0) for i, e in enumerate(es)]
+    assert all(e.n == 3 and e.degree == 2 for e in es)
+    for x in xs:
+        assert x is not None
+        np.testing.assert_allclose(abstract_error(true, x), 0.0, atol=1e-3)

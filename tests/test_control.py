@@ -286,7 +286,8 @@ def test_tick_without_neighbours_keeps_limits_and_the_convergence_row(seed,
 
 
 def _departures(seed, spread_configuration, rot):
-    """(tick u, expected u) for every robot whose expected answer is inside the speed set.
+    """(tick u, expected u, u*, projected) for every robot whose expected answer is inside
+    the speed set.
 
     A goal close to the current state keeps u* inside the speed set, so the QP's answer
     is u* where a . u* >= 0 and the projection onto a . u = 0 where it is not (Prop. 1).
@@ -300,26 +301,34 @@ def _departures(seed, spread_configuration, rot):
         res = control_tick(poses[i], x, n, goal, PAPER_K, NO_NEIGHBOURS, ROBOT, RECIPROCAL,
                            qp, DT)
         a = _row(q, x, goal, i, n, rot)
-        target = res.u_star if a @ res.u_star >= 0 else \
-            res.u_star - (a @ res.u_star) / (a @ a) * a
+        projected = bool(a @ res.u_star < 0)
+        target = res.u_star - (a @ res.u_star) / (a @ a) * a if projected else res.u_star
         rows, half = speed_set(poses[i, 2], ROBOT.v_max_mps, ROBOT.omega_max_radps,
                                ROBOT.offset_m)
         if np.all(np.abs(rows @ target) < half):
-            out.append((res.u, target))
+            out.append((res.u, target, res.u_star, projected))
     assert len(out) >= n // 2
     return out
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-def test_tick_departs_from_nu_star_only_as_the_rows_demand(seed, spread_configuration, rot):
-    for u, target in _departures(seed, spread_configuration, rot):
+def test_tick_departs_from_nu_star_only_as_the_rows_demand(spread_configuration, rot):
+    """Where the convergence row cuts u* off, the answer is u*'s projection onto it."""
+    got = [(u, target) for seed in SEEDS for u, target, _, projected in
+           _departures(seed, spread_configuration, rot) if projected]
+    assert got  # Proposition 1 fails for some robots (docs/math.md section 5)
+    for u, target in got:
         assert np.allclose(u, target, atol=1e-6)
 
 
 def test_tick_returns_nu_star_exactly_when_admissible(spread_configuration, rot):
+    """Where u* meets the row, the QP hands back u* itself (no solver drift)."""
+    n_free = 0
     for seed in SEEDS:
-        for u, target in _departures(seed, spread_configuration, rot):
-            assert np.allclose(u, target, atol=1e-7)
+        for u, _, u_star, projected in _departures(seed, spread_configuration, rot):
+            if not projected:
+                assert np.allclose(u, u_star, atol=1e-7)
+                n_free += 1
+    assert n_free >= len(SEEDS)
 
 
 def _neighbour(pos, vel, age=0.0, static=False):

@@ -224,4 +224,11 @@ def test_swarm_auction_is_the_function_however_it_is_imported():
     from swarm.mission.auction import auction as the_function
 
     assert auction is swarm.auction is the_function and callable(auction)
-    assert swarm.__version__ and swarm.__version__ != "0.1.0+unknown"
+    # the installed distribution's version (the fallback of an uninstalled tree is
+    # 0.0.0+unknown): the one pyproject.toml gives
+    import tomllib
+
+    from helpers_proc import ROOT
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert swarm.__version__ == project["version"]

@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from helpers_proc import ROOT, end_process
 
@@ -81,3 +82,30 @@ def test_analyze_of_an_emulator_log_with_split_merge_and_faults_agrees_with_laun
     _agree(ran, logged)
     assert logged["net_latency_ms"] == ran["net_latency_ms"]
     assert logged["messages_invalid_by"]["agents"] == ran["messages_invalid_by"]["agents"]
+
+
+@pytest.mark.parametrize("name", ["paper-4-robots", "paper-20-robots"])
+def test_the_summary_agrees_with_the_twins_own_truth(name):
+    """Not a round trip through one builder: the summary, read off the messages, against
+    what the twin knows without them (its true abstract state every tick, its true
+    bodies every 10 ms)."""
+    from swarm.core.abstraction import abstract_error, error_within
+
+    sc = load_scenario(name)
+    res = run_twin(sc, trace=True)
+    s = res.summary
+    t, x = res.trace["t"], res.trace["x"]
+    goal = sc.goals[-1].x
+    inside = np.array([error_within(abstract_error(goal, xi), sc.tolerance) for xi in x])
+    # the start of the last run of ticks within tolerance that lasted hold_s
+    k = len(inside)
+    while k > 0 and inside[k - 1]:
+        k -= 1
+    assert t[-1] - t[k] >= sc.hold_s - 0.2
+    assert s["converged"]
+    # the observer samples at 20 Hz and its states age on the way: within a few samples
+    assert abs(s["time_to_converge_s"] - t[k]) <= 0.3
+    np.testing.assert_allclose(s["final_error"], abstract_error(goal, x[-1]), atol=0.02)
+    # the published states' closest approach against the true bodies'
+    assert abs(s["min_separation_m"] - s["min_separation_true_m"]) <= 0.03
+    assert s["collisions"] == s["collisions_true"] == 0
