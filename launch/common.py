@@ -22,7 +22,7 @@ from swarm.mission.scenario import (
 from swarm.net import DEFAULT_PORT
 
 DEFAULT_SCENARIO = "paper-20-robots"
-#: Exit statuses (README, "Exit codes"): done; the run failed (not converged, a collision,
+#: Exit statuses (docs/cli.md, "Commands"): done; the run failed (not converged, a collision,
 #: a process that crashed); bad input or a known failure at start; interrupted (Ctrl-C).
 EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 #: The log level a launch hands its children (they log to their own output).

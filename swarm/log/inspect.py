@@ -1,4 +1,4 @@
-"""What a log holds, for ``swarm info`` (README, "Seeing the swarm").
+"""What a log holds, for ``swarm info`` (docs/viewer.md).
 
 Works on both files of a run: the raw log (wire keys, msgpack) and the viewer file
 (``/robot/{id}/state``..., JSON).  Everything is read off the file itself: the span of

@@ -155,7 +155,7 @@ def run_metadata(sc: Any | None, argv: Iterable[str], mode: str, prefix: str = "
 
 
 class _ChunkWriter:
-    """An MCAP writer with a fast message path (README, "Benchmarks": >= 50,000 msg/s).
+    """An MCAP writer with a fast message path (docs/benchmarks.md: >= 50,000 msg/s).
 
     ``mcap.writer.Writer`` costs about 6-10 us per message (a Message object, a
     RecordBuilder write per field); the recorder's budget is a few us.  This

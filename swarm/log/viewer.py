@@ -1,5 +1,5 @@
 """What the viewers show: the run as Foxglove's well-known messages and plot-friendly
-channels, in JSON (docs/architecture.md, "Recording"; README, "Seeing the swarm").
+channels, in JSON (docs/architecture.md, "Recording"; docs/viewer.md).
 
 One module serves the three places that make a viewer's channels, so that a recorded
 run, the twin's run and an export look the same:

@@ -2,7 +2,7 @@
 
 A scenario is refused with a :class:`ScenarioError` whose message is one line
 naming the problem (unknown key, wrong type, impossible value).  The format is
-documented in the README ("Scenario files").
+documented in docs/scenarios.md.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""The live view: viewer messages served over Foxglove's WebSocket protocol (README,
-"Seeing the swarm").
+"""The live view: viewer messages served over Foxglove's WebSocket protocol
+(docs/viewer.md).
 
 The server is the ``foxglove-sdk`` package's (a Rust server in a thread pool of its
 own; clients subscribe to the channels they show, and a channel nobody subscribes to

@@ -6,7 +6,7 @@ whole process, so nothing is done there.  Raising a nice value needs no privileg
 lowering it again does, so a thread that starts processes must not be lowered (they
 would inherit its value).
 
-Who runs lower, and why (README, "Processes"): a robot's Zenoh threads run 5 below its
+Who runs lower, and why (docs/limitations.md, "Scale"): a robot's Zenoh threads run 5 below its
 control loop, the launcher's bookkeeping 10 below the processes it starts.  On a busy
 machine the control loops then get the CPU first; on an idle one nothing changes.
 """
