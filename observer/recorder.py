@@ -1,5 +1,5 @@
-"""The recorder process: every message under the prefix to an MCAP file (docs/architecture.md
-sections 2 and 8), and what the viewers show, to a second file and a live view.
+"""The recorder process: every message under the prefix to an MCAP file (docs/architecture.md,
+"Processes" and "Recording"), and what the viewers show, to a second file and a live view.
 
 The Zenoh callback only appends (key, bytes, receive time) to a deque, so it
 never slows a publisher; the main loop drains the deque into

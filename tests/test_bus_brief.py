@@ -1,5 +1,5 @@
 """The neighbour brief on the bus: read from the attachment, the payload when there is
-none, dropped and counted when bad (swarm/bus.py, swarm/wire.py)."""
+none, dropped and counted when bad (swarm/net/zenoh_bus.py, swarm/wire/brief.py)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The minimum-energy law, the per-robot convergence row and the control tick
 (docs/math.md sections 3, 5, 6 and 7; docs/math.md section 6).
 
-The control tick (swarm/tick.py) is tested here too, at the end of the file.
+The control tick (swarm/core/tick.py) is tested here too, at the end of the file.
 """
 
 from __future__ import annotations
@@ -231,7 +231,7 @@ def test_nu_star_breaks_the_row_for_some_robots_in_random_trials(spread_configur
     assert violated > 0
 
 
-# --- the control tick (swarm/tick.py) -----------------------------------------------------
+# --- the control tick (swarm/core/tick.py) -----------------------------------------------------
 
 ROBOT = RobotParams()
 RECIPROCAL = ControlParams(safety="reciprocal")

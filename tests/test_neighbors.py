@@ -1,4 +1,4 @@
-"""Cell-grid neighbour search (swarm/neighbors.py) against brute force."""
+"""Cell-grid neighbour search (swarm/core/neighbors.py) against brute force."""
 
 from __future__ import annotations
 

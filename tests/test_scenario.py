@@ -1,4 +1,4 @@
-"""Scenario files: schema, refusals in one line, initial conditions (swarm/scenario.py)."""
+"""Scenario files: schema, refusals in one line, initial conditions (swarm/mission/scenario.py)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Thread priorities (swarm/sched.py): a nice value changes one thread, not its process."""
+"""Thread priorities (swarm/net/sched.py): a nice value changes one thread, not its process."""
 
 from __future__ import annotations
 

@@ -109,3 +109,21 @@ def test_the_summary_agrees_with_the_twins_own_truth(name):
     # the published states' closest approach against the true bodies'
     assert abs(s["min_separation_m"] - s["min_separation_true_m"]) <= 0.03
     assert s["collisions"] == s["collisions_true"] == 0
+
+
+def test_every_key_a_run_emits_is_documented(tmp_path):
+    """docs/summary.md names every key of a twin run's summary (a trajectory, consensus
+    and faults included), and the keys ``swarm analyze`` adds."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "summary.md").read_text()
+    sc = load_scenario("trajectory-circle").with_overrides(robots=8, duration_s=6.0,
+                                                           estimator="consensus")
+    faults = parse_fault_args(sc.robots, sc.seed, latency="20:10", loss="0.02",
+                              drops=["3@4"], freezes=None, kill_observer=None)
+    log = tmp_path / "run.mcap"
+    with McapRecorder(log, metadata=run_metadata(sc, ["test"], "sim")) as rec:
+        ran = run_twin(sc, sink=rec.write_message, faults=faults).summary
+    logged, _ = analyze(log)
+    missing = sorted(k for k in {*ran, *logged} if f"`{k}`" not in doc)
+    assert not missing, f"docs/summary.md does not document {missing}"

@@ -1,5 +1,5 @@
 """The lockstep twin on the paper's scenarios: convergence, safety, determinism, the
-Lyapunov function and heterogeneous rates (swarm/twin.py)."""
+Lyapunov function and heterogeneous rates (swarm/sim/twin.py)."""
 
 from __future__ import annotations
 

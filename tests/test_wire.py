@@ -1,5 +1,5 @@
 """The wire contract: round trips, and decode never lets anything but WireError out
-(swarm/wire.py, docs/wire.md)."""
+(swarm/wire/, docs/wire.md)."""
 
 from __future__ import annotations
 

@@ -51,7 +51,7 @@ FORGET_SILENT_S = 4.0
 
 @dataclass
 class RobotConfig:
-    """Everything a robot node is made of (see :func:`swarm.mission.run.robot_config`)."""
+    """Everything a robot node is made of (see :func:`swarm.nodes.from_scenario.robot_config`)."""
 
     rid: int
     pose: tuple[float, float, float]  # axle x, y, heading psi at the start
