@@ -88,7 +88,8 @@ def extrapolated(z, q, u, age_s: float) -> list[float]:
 
     Args:
         z: (CHANNELS,) the neighbour's estimate as sent.
-        q, u: (2,) its reference point and velocity as sent.
+        q: (2,) its reference point as sent.
+        u: (2,) its velocity as sent.
         age_s: now minus its send time, s (>= 0).
     """
     x, y = float(q[0]), float(q[1])
@@ -109,9 +110,11 @@ def pi_ff_update(z, eta, phi_now, phi_prev, dt: float, neighbours, params: Estim
     """One estimator step of robot i (docs/consensus.md section 2, steps 2, 4 and 5).
 
     Args:
-        z, eta: (CHANNELS,) the robot's estimate of the group's mean values (moments and
-            stress) and its integrator.
-        phi_now, phi_prev: (CHANNELS,) its own values now and at its previous step.
+        z: (CHANNELS,) the robot's estimate of the group's mean values (moments and
+            stress).
+        eta: (CHANNELS,) its integrator.
+        phi_now: (CHANNELS,) its own values now.
+        phi_prev: (CHANNELS,) its own values at its previous step.
         dt: time since its previous step, s (clipped to ``params.dt_max`` here).
         neighbours: ``(w_ij, zhat_j, eta_j)`` for each neighbour in use: the Metropolis
             weight, the extrapolated estimate and the integrator, each (CHANNELS,).

@@ -114,7 +114,8 @@ def timed_knots(start: np.ndarray, goals: Sequence[np.ndarray], n: int, v_max: f
         start: the group's abstract state now.
         goals: the states to pass, in order (a plan's waypoints, a split's goals).
         n: the group's robots.
-        v_max, omega_max: the robots' limits.
+        v_max: the robots' speed limit, m/s.
+        omega_max: their turn-rate limit, rad/s.
         clear: the planner's admissibility test of many states (None: no obstacles): the
             spline must pass it.
         roomy: the stricter test a run that shortens the path must pass (default: clear).
