@@ -17,7 +17,7 @@ import numpy as np
 
 from swarm.core.abstraction import normalize_goal
 from swarm.core.consensus import EstimatorParams, stable_gains
-from swarm.core.params import PAPER_GAINS, SAFETY_RULES, ControlParams, RobotParams
+from swarm.core.params import SAFETY_RULES, ControlParams, RobotParams
 
 __all__ = ["ScenarioError", "Scenario", "Goal", "GroupSpec", "PlanSpec", "SplitSpec",
            "MergeSpec", "load_scenario", "parse_scenario", "initial_poses", "robot_rates",
@@ -373,79 +373,128 @@ def parse_rate(text: str) -> tuple[float, float]:
 
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
-    """Validate a parsed TOML document and build a Scenario."""
+    """Validate a parsed TOML document and build a Scenario: the robots, their control,
+    the start, the observer, the mission (goals, trajectory, groups, plan, split, merge)
+    and the convergence test, each from its own table."""
     _check_table(data, "")
     for sec in ("robots", "control", "observer", "convergence", "estimator"):
         _check_table(data.get(sec, {}), sec)
     rb = data.get("robots", {})
-    ct = data.get("control", {})
-    ob = data.get("observer", {})
-    cv = data.get("convergence", {})
+    count, robot = _parse_robots(rb)
+    mission = _parse_mission(data, rb, count)
+    count = mission.pop("robots")
+    poses, rates, phases = _fixed_start(rb, count)
+    est = data.get("estimator", {})
+    return Scenario(
+        name=data.get("name", Path(source).stem),
+        description=data.get("description", ""),
+        seed=_seed(data.get("seed", 0)),
+        duration_s=_positive(data.get("duration_s", 60.0), "duration_s"),
+        robots=count,
+        robot=robot,
+        control=_parse_control(data.get("control", {})),
+        region_robots=count,
+        **_parse_start(rb, robot),
+        **_parse_observer(data.get("observer", {})),
+        **_parse_convergence(data.get("convergence", {})),
+        **mission,
+        dt_s=_positive(data.get("dt_s", 0.001), "dt_s"),
+        source=source,
+        raw=data,
+        estimator=_estimator_mode(est.get("mode", "observer"), "estimator.mode"),
+        estimator_params=_estimator_params(est),
+        poses=poses,
+        rates=rates,
+        phases=phases,
+    )
 
+
+def _parse_robots(rb: dict) -> tuple[int, RobotParams]:
+    """[robots]: how many, and their size and limits."""
     count = rb.get("count", 20)
     if count < 3:
         raise ScenarioError(f"robots.count must be >= 3 (got {count}): the abstract state needs 3")
+    d = RobotParams()
     robot = RobotParams(
-        radius_m=_positive(rb.get("radius_m", 0.15), "robots.radius_m"),
-        offset_m=_positive(rb.get("offset_m", 0.1), "robots.offset_m"),
-        safety_margin_m=_positive(rb.get("safety_margin_m", 0.1), "robots.safety_margin_m", True),
-        v_max_mps=_positive(rb.get("v_max_mps", 0.3), "robots.v_max_mps"),
-        omega_max_radps=_positive(rb.get("omega_max_radps", 1.0), "robots.omega_max_radps"),
+        radius_m=_positive(rb.get("radius_m", d.radius_m), "robots.radius_m"),
+        offset_m=_positive(rb.get("offset_m", d.offset_m), "robots.offset_m"),
+        safety_margin_m=_positive(rb.get("safety_margin_m", d.safety_margin_m),
+                                  "robots.safety_margin_m", True),
+        v_max_mps=_positive(rb.get("v_max_mps", d.v_max_mps), "robots.v_max_mps"),
+        omega_max_radps=_positive(rb.get("omega_max_radps", d.omega_max_radps),
+                                  "robots.omega_max_radps"),
     )
-    gains = _numbers(ct.get("gains", list(PAPER_GAINS)), 5, "control.gains")
+    return count, robot
+
+
+def _parse_control(ct: dict) -> ControlParams:
+    """[control]: the gains, the safety rule and the deadlock rule (defaults: ControlParams)."""
+    d = ControlParams()
+    gains = _numbers(ct.get("gains", list(d.gains)), 5, "control.gains")
     if any(g <= 0 for g in gains):
         raise ScenarioError(f"control.gains must all be > 0 (got {list(gains)})")
-    dc = ControlParams()
-    safety = ct.get("safety", dc.safety)
+    safety = ct.get("safety", d.safety)
     if safety not in SAFETY_RULES:
         raise ScenarioError(f"control.safety must be one of {', '.join(SAFETY_RULES)} "
                             f"(got {safety!r})")
-    max_nb = ct.get("max_neighbours", 16)
+    max_nb = ct.get("max_neighbours", d.max_neighbours)
     if max_nb < 1:
         raise ScenarioError(f"control.max_neighbours must be >= 1 (got {max_nb})")
-    control = ControlParams(
-        gains=gains,
-        safety=safety,
-        watchdog_s=_positive(ct.get("watchdog_s", 0.5), "control.watchdog_s"),
-        max_neighbours=max_nb,
-        recovery_gain=_positive(ct.get("recovery_gain", 1.0), "control.recovery_gain", True),
-        barrier_rate=_positive(ct.get("barrier_rate", dc.barrier_rate), "control.barrier_rate"),
-        clearance_gain=_positive(ct.get("clearance_gain", dc.clearance_gain),
-                                 "control.clearance_gain", True),
-        clearance_m=_positive(ct.get("clearance_m", dc.clearance_m), "control.clearance_m",
-                              True),
-        escape_max_s=_positive(ct.get("escape_max_s", dc.escape_max_s), "control.escape_max_s"),
-        detour=ct.get("detour", True),
-        stuck_after_s=_positive(ct.get("stuck_after_s", 1.0), "control.stuck_after_s"),
-        detour_max_s=_positive(ct.get("detour_max_s", 4.0), "control.detour_max_s"),
-        stuck_progress=_fraction(ct.get("stuck_progress", 0.2), "control.stuck_progress",
-                                 closed=True),
+
+    def pos(key: str, zero_ok: bool = False) -> float:
+        return _positive(ct.get(key, getattr(d, key)), f"control.{key}", zero_ok)
+
+    return ControlParams(
+        gains=gains, safety=safety, max_neighbours=max_nb, detour=ct.get("detour", d.detour),
+        watchdog_s=pos("watchdog_s"), recovery_gain=pos("recovery_gain", True),
+        barrier_rate=pos("barrier_rate"), clearance_gain=pos("clearance_gain", True),
+        clearance_m=pos("clearance_m", True), escape_max_s=pos("escape_max_s"),
+        stuck_after_s=pos("stuck_after_s"), detour_max_s=pos("detour_max_s"),
+        stuck_progress=_fraction(ct.get("stuck_progress", d.stuck_progress),
+                                 "control.stuck_progress", closed=True),
     )
+
+
+def _parse_start(rb: dict, robot: RobotParams) -> dict:
+    """[robots]: where and how the robots start (rates, phases, region, spacing)."""
     phase = rb.get("phase", "random")
     if phase not in ("random", "aligned"):
         raise ScenarioError(f"robots.phase must be 'random' or 'aligned' (got {phase!r})")
     region = _numbers(rb.get("start_region", [-2.0, -2.0, 2.0, 2.0]), 4, "robots.start_region")
     if not (region[0] < region[2] and region[1] < region[3]):
         raise ScenarioError(f"robots.start_region must be [xmin, ymin, xmax, ymax] (got {region})")
+    return {"rate_hz": _check_rate(rb.get("rate_hz", [8.0, 15.0]), "robots.rate_hz"),
+            "phase": phase, "start_region": region,
+            "start_spacing_m": _positive(rb.get("start_spacing_m", robot.epsilon),
+                                         "robots.start_spacing_m")}
+
+
+def _parse_observer(ob: dict) -> dict:
     mode = ob.get("mode", "published")
     if mode not in ("published", "ideal"):
         raise ScenarioError(f"observer.mode must be 'published' or 'ideal' (got {mode!r})")
+    return {"observer_rate_hz": _positive(ob.get("rate_hz", 20.0), "observer.rate_hz"),
+            "observer_mode": mode,
+            "observer_noise_m": _positive(ob.get("noise_m", 0.0), "observer.noise_m", True)}
 
-    groups_raw = data.get("groups", [])
-    goals_raw = data.get("goals")
-    trajectory = _parse_trajectory(data.get("trajectory", {}))
-    if not goals_raw and not groups_raw and "plan" not in data and not trajectory.knots:
-        raise ScenarioError("the scenario needs at least one [[goals]] entry with x = [5 numbers]"
-                            " (or [trajectory] knots)")
-    goals = _parse_goals(goals_raw, "goals") if goals_raw else ()
-    if trajectory.knots:
-        if goals_raw or groups_raw or "plan" in data:
-            raise ScenarioError("[trajectory] knots are the first group's goals: leave out "
-                                "[[goals]], [[groups]] and [plan]")
-        goals = (Goal(trajectory.knots[-1][1]),)
 
-    spacing = rb.get("start_spacing_m", robot.epsilon)
-    obstacles = tuple(_parse_obstacle(o, k) for k, o in enumerate(data.get("obstacles", [])))
+def _parse_convergence(cv: dict) -> dict:
+    return {
+        "tolerance": (_positive(cv.get("position_m", 0.05), "convergence.position_m"),
+                      _positive(cv.get("angle_rad", 0.05), "convergence.angle_rad"),
+                      _positive(cv.get("shape_m2", 0.05), "convergence.shape_m2")),
+        "hold_s": _positive(cv.get("hold_s", 1.0), "convergence.hold_s", True),
+        "waypoint_scale": _positive(cv.get("waypoint_scale", 3.0),
+                                    "convergence.waypoint_scale"),
+        "stall_window_s": _positive(cv.get("stall_window_s", 10.0),
+                                    "convergence.stall_window_s"),
+        "stall_fraction": _fraction(cv.get("stall_fraction", 0.05),
+                                    "convergence.stall_fraction"),
+    }
+
+
+def _parse_groups(groups_raw: list) -> list[GroupSpec]:
+    """[[groups]]: each group's robots (numbered in file order), region and goals."""
     groups: list[GroupSpec] = []
     first = 0
     for k, g in enumerate(groups_raw):
@@ -462,10 +511,30 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         groups.append(GroupSpec(tuple(range(first, first + cnt)), reg,
                                 _goal_list(g["goals"], f"{where}.goals")))
         first += cnt
+    return groups
+
+
+def _parse_mission(data: dict, rb: dict, count: int) -> dict:
+    """The goals, trajectory, obstacles, groups, plan, split and merge, and the robot
+    count the groups give (key ``robots``)."""
+    groups_raw = data.get("groups", [])
+    goals_raw = data.get("goals")
+    trajectory = _parse_trajectory(data.get("trajectory", {}))
+    if not goals_raw and not groups_raw and "plan" not in data and not trajectory.knots:
+        raise ScenarioError("the scenario needs at least one [[goals]] entry with x = [5 numbers]"
+                            " (or [trajectory] knots)")
+    goals = _parse_goals(goals_raw, "goals") if goals_raw else ()
+    if trajectory.knots:
+        if goals_raw or groups_raw or "plan" in data:
+            raise ScenarioError("[trajectory] knots are the first group's goals: leave out "
+                                "[[goals]], [[groups]] and [plan]")
+        goals = (Goal(trajectory.knots[-1][1]),)
+    groups = _parse_groups(groups_raw)
     if groups:
-        if "count" in rb and rb["count"] != first:
-            raise ScenarioError(f"robots.count = {rb['count']} but the groups hold {first}")
-        count = first
+        held = sum(len(g.robots) for g in groups)
+        if "count" in rb and rb["count"] != held:
+            raise ScenarioError(f"robots.count = {rb['count']} but the groups hold {held}")
+        count = held
         if not goals:
             goals = groups[-1].goals
     if "split" in data and max((len(g.robots) for g in groups), default=count) < 6:
@@ -473,54 +542,17 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     plan = _parse_plan(data["plan"], goals) if "plan" in data else None
     if plan is not None:
         goals = (Goal(plan.goal),)
-    split = _parse_split(data["split"]) if "split" in data else None
-    merge = _parse_merge(data["merge"]) if "merge" in data else None
-    poses, rates, phases = _fixed_start(rb, count)
-    return Scenario(
-        name=data.get("name", Path(source).stem),
-        description=data.get("description", ""),
-        seed=_seed(data.get("seed", 0)),
-        duration_s=_positive(data.get("duration_s", 60.0), "duration_s"),
-        robots=count,
-        robot=robot,
-        control=control,
-        rate_hz=_check_rate(rb.get("rate_hz", [8.0, 15.0]), "robots.rate_hz"),
-        phase=phase,
-        start_region=region,
-        region_robots=count,
-        start_spacing_m=_positive(spacing, "robots.start_spacing_m"),
-        observer_rate_hz=_positive(ob.get("rate_hz", 20.0), "observer.rate_hz"),
-        observer_mode=mode,
-        observer_noise_m=_positive(ob.get("noise_m", 0.0), "observer.noise_m", True),
-        goals=tuple(goals),
-        tolerance=(
-            _positive(cv.get("position_m", 0.05), "convergence.position_m"),
-            _positive(cv.get("angle_rad", 0.05), "convergence.angle_rad"),
-            _positive(cv.get("shape_m2", 0.05), "convergence.shape_m2"),
-        ),
-        hold_s=_positive(cv.get("hold_s", 1.0), "convergence.hold_s", True),
-        dt_s=_positive(data.get("dt_s", 0.001), "dt_s"),
-        source=source,
-        raw=data,
-        obstacles=obstacles,
-        groups=tuple(groups),
-        plan=plan,
-        split=split,
-        merge=merge,
-        waypoint_scale=_positive(cv.get("waypoint_scale", 3.0), "convergence.waypoint_scale"),
-        stall_window_s=_positive(cv.get("stall_window_s", 10.0), "convergence.stall_window_s"),
-        stall_fraction=_fraction(cv.get("stall_fraction", 0.05), "convergence.stall_fraction"),
-        estimator=_estimator_mode(data.get("estimator", {}).get("mode", "observer"),
-                                  "estimator.mode"),
-        estimator_params=_estimator_params(data.get("estimator", {})),
-        poses=poses,
-        rates=rates,
-        phases=phases,
-        trajectory=trajectory,
-        plan_timing=_timing(data.get("plan", {}), "plan", "min-time"),
-        split_timing=_timing(data.get("split", {}), "split", "waypoints"),
-        merge_timing=_timing(data.get("merge", {}), "merge", "waypoints"),
-    )
+    return {
+        "robots": count, "goals": tuple(goals), "groups": tuple(groups), "plan": plan,
+        "obstacles": tuple(_parse_obstacle(o, k) for k, o in enumerate(data.get("obstacles",
+                                                                                  []))),
+        "split": _parse_split(data["split"]) if "split" in data else None,
+        "merge": _parse_merge(data["merge"]) if "merge" in data else None,
+        "trajectory": trajectory,
+        "plan_timing": _timing(data.get("plan", {}), "plan", "min-time"),
+        "split_timing": _timing(data.get("split", {}), "split", "waypoints"),
+        "merge_timing": _timing(data.get("merge", {}), "merge", "waypoints"),
+    }
 
 
 def _timing(table: dict, where: str, default: str) -> str:
