@@ -246,43 +246,17 @@ def run_twin(
     for text in plan.net_descriptions():  # announced like the launcher does
         world.bus.publish(None, Put(keys.event(prefix, "fault"),
                                     event_msg(t0_ns, "net-fault", text), "event"), t0_ns)
-    n = sc.robots
     ideal = sc.observer_mode == "ideal"
-    gains = sc.control.gain_matrix()
     end_ns = t0_ns + round(sc.duration_s * 1e9)
-    check_ns = round(_CHECK_S * 1e9)
-    check_next = t0_ns
+    bodies = _TrueBodies(sc, t0_ns)
+    tracer = _Trace(sc.control.gain_matrix()) if trace else None
     schedule = sorted(plan.timed)
     fault_i = 0
-    big = n > _SMALL_N
-    top = robot.top_speed_mps
-    list_radius = 2 * robot.rho + 2 * top * _REBUILD_S + 0.1
-    rebuild_ns = round(_REBUILD_S * 1e9)
-    rebuild_next = t0_ns
-    pairs: np.ndarray | None = None
-    every_pair = np.column_stack(np.triu_indices(n, 1))
-    min_true = math.inf
-    true_collisions: set[tuple[int, int]] = set()
-    tr_t: list[float] = []
-    tr_L: list[float] = []
-    tr_relaxed: list[bool] = []
-    tr_detour: list[bool] = []
-    tr_x: list[np.ndarray] = []
     next_progress = t0_ns + 1_000_000_000
     sup, t = world.supervisor, t0_ns
     stopped = "duration"
     while True:
-        cands = [end_ns + 1, check_next, sup.next_step_ns()]
-        if world.heap:
-            cands.append(world.heap[0][0])
-        if world.observer_ep is not None:
-            cands.append(world.observer.next_step_ns())
-        if fault_i < len(schedule):
-            cands.append(t0_ns + round(schedule[fault_i].t_s * 1e9))
-        tok = world.bus.next_token_drop_ns()
-        if tok is not None:
-            cands.append(tok)
-        t = min(cands)
+        t = _next_event_ns(world, end_ns, bodies.check_next, schedule[fault_i:], t0_ns)
         if t > end_ns:
             break
         world.bus.expire_tokens(t)
@@ -295,25 +269,11 @@ def run_twin(
         if ideal and world.heap and world.heap[0][0] <= t:
             world.feed_ideal_observer(t)
         ticked = world.step_robots(t)
-        if t >= check_next:
-            check_next = t + check_ns
-            q = world.positions(t)
-            if big and t >= rebuild_next:
-                pairs = candidate_pairs(q, list_radius)
-                rebuild_next = t + rebuild_ns
-            m, pr, dv = _pairwise_min(q, pairs if big else every_pair)
-            min_true = min(min_true, m)
-            if m < 2 * robot.rho:
-                for a, b in pr[dv < 2 * robot.rho]:
-                    true_collisions.add((int(a), int(b)))
+        if t >= bodies.check_next:
+            bodies.check(t, world.positions(t))
         world.bus.deliver_taps(t)
-        if trace and ticked and len(sup.mission.active) == 1:
-            x_true = abstract_state(world.positions(t))
-            tr_t.append((t - t0_ns) * 1e-9)
-            tr_x.append(x_true)
-            tr_L.append(lyapunov(x_true, sup.mission.active[0].seq.current, gains))
-            tr_relaxed.append(any(r.last_tick.report.convergence_relaxed for r in ticked))
-            tr_detour.append(any(r.last_tick.mode == "detour" for r in ticked))
+        if tracer is not None and ticked and len(sup.mission.active) == 1:
+            tracer.record((t - t0_ns) * 1e-9, world.positions(t), sup, ticked)
         if progress is not None and t >= next_progress:
             next_progress += 1_000_000_000
             g = builder.main_group()
@@ -322,10 +282,94 @@ def run_twin(
         if stop_when_converged and builder.converged():
             stopped = "converged"
             break
+    summary = _summary(builder, bodies, world, sc, scope, stopped, wall0)
+    t_last = min(t, end_ns)
+    result = TwinResult(summary, final_poses=np.array([r.pose_at(max(t_last, r.last_ns or 0))
+                                                       for r in world.robots]))
+    if tracer is not None:
+        result.trace = tracer.arrays()
+    return result
 
+
+def _next_event_ns(world: _World, end_ns: int, check_ns: int, faults_left: list,
+                   t0_ns: int) -> int:
+    """The time of the twin's next event: a node's step, a delivery, a fault, a token
+    that lapses, the next check of the true bodies, or the end (end_ns + 1)."""
+    cands = [end_ns + 1, check_ns, world.supervisor.next_step_ns()]
+    if world.heap:
+        cands.append(world.heap[0][0])
+    if world.observer_ep is not None:
+        cands.append(world.observer.next_step_ns())
+    if faults_left:
+        cands.append(t0_ns + round(faults_left[0].t_s * 1e9))
+    tok = world.bus.next_token_drop_ns()
+    if tok is not None:
+        cands.append(tok)
+    return min(cands)
+
+
+class _TrueBodies:
+    """The true bodies' closest approach and collisions, every _CHECK_S: all pairs for a
+    few robots, a Verlet list of candidate pairs (rebuilt every _REBUILD_S) for many."""
+
+    def __init__(self, sc: Scenario, t0_ns: int) -> None:
+        robot = sc.robot
+        self.two_rho = 2 * robot.rho
+        self.check_ns = round(_CHECK_S * 1e9)
+        self.check_next = t0_ns
+        self.big = sc.robots > _SMALL_N
+        self.list_radius = 2 * robot.rho + 2 * robot.top_speed_mps * _REBUILD_S + 0.1
+        self.rebuild_ns = round(_REBUILD_S * 1e9)
+        self.rebuild_next = t0_ns
+        self.pairs: np.ndarray = np.column_stack(np.triu_indices(sc.robots, 1))
+        self.min_true = math.inf
+        self.collisions: set[tuple[int, int]] = set()
+
+    def check(self, t: int, q: np.ndarray) -> None:
+        self.check_next = t + self.check_ns
+        if self.big and t >= self.rebuild_next:
+            self.pairs = candidate_pairs(q, self.list_radius)
+            self.rebuild_next = t + self.rebuild_ns
+        m, pr, dv = _pairwise_min(q, self.pairs)
+        self.min_true = min(self.min_true, m)
+        if m < self.two_rho:
+            for a, b in pr[dv < self.two_rho]:
+                self.collisions.add((int(a), int(b)))
+
+
+class _Trace:
+    """Per-tick traces of a one-group run (``run_twin(trace=True)``): the true abstract
+    state, L against the active goal, relaxed convergence rows, detours."""
+
+    def __init__(self, gains: np.ndarray) -> None:
+        self.gains = gains
+        self.t: list[float] = []
+        self.x: list[np.ndarray] = []
+        self.L: list[float] = []
+        self.relaxed: list[bool] = []
+        self.detour: list[bool] = []
+
+    def record(self, t_s: float, q: np.ndarray, sup, ticked: list) -> None:
+        x_true = abstract_state(q)
+        self.t.append(t_s)
+        self.x.append(x_true)
+        self.L.append(lyapunov(x_true, sup.mission.active[0].seq.current, self.gains))
+        self.relaxed.append(any(r.last_tick.report.convergence_relaxed for r in ticked))
+        self.detour.append(any(r.last_tick.mode == "detour" for r in ticked))
+
+    def arrays(self) -> dict:
+        return {"t": np.array(self.t), "L": np.array(self.L),
+                "convergence_relaxed": np.array(self.relaxed),
+                "detour": np.array(self.detour), "x": np.array(self.x)}
+
+
+def _summary(builder: SummaryBuilder, bodies: _TrueBodies, world: _World, sc: Scenario,
+             scope: str, stopped: str, wall0: float) -> dict:
+    """The summary of the messages, with what only the twin knows."""
     summary = builder.summary()
-    summary["min_separation_true_m"] = None if math.isinf(min_true) else round(min_true, 4)
-    summary["collisions_true"] = len(true_collisions)
+    m = bodies.min_true
+    summary["min_separation_true_m"] = None if math.isinf(m) else round(m, 4)
+    summary["collisions_true"] = len(bodies.collisions)
     summary["robot_ticks"] = world.robot_ticks
     summary["wall_time_s"] = round(time.perf_counter() - wall0, 3)
     summary["seed"] = sc.seed
@@ -333,11 +377,4 @@ def run_twin(
     summary["scope"] = scope
     summary["stopped_because"] = "stalled" if stopped == "duration" and summary["stalled"] \
         else stopped
-    t_last = min(t, end_ns)
-    result = TwinResult(summary, final_poses=np.array([r.pose_at(max(t_last, r.last_ns or 0))
-                                                       for r in world.robots]))
-    if trace:
-        result.trace = {"t": np.array(tr_t), "L": np.array(tr_L),
-                        "convergence_relaxed": np.array(tr_relaxed),
-                        "detour": np.array(tr_detour), "x": np.array(tr_x)}
-    return result
+    return summary
