@@ -728,6 +728,73 @@ def plan(
     x0 = normalize_goal(start)
     xg = normalize_goal(goal)
     n = int(n)
+    gamma = _check_plan_args(n, eps, alpha, beta, gamma, potential_kind, dt)
+    r = _resolve_r0(n, eps, r0)
+    a0 = r ** (-2.0 * (gamma - 1.0)) if potential_kind == "reference" else 0.0
+    polys = _as_polygons(obstacles)
+    bounds = _check_bounds(bounds)
+
+    def result(found: bool, reason: str = "", admissible: int = 0, setup: float = 0.0,
+               **kw) -> PlanResult:
+        out = dict(waypoints=np.zeros((0, 5)), cost=math.inf, nodes_expanded=0,
+                   search_time_s=0.0)
+        out.update(kw)
+        return PlanResult(r0=r, potential_kind=potential_kind, found=found, reason=reason,
+                          setup_time_s=setup, nodes_admissible=admissible, start=x0, goal=xg,
+                          **out)
+
+    ends = admissible_states(np.stack([x0, xg]), polys, k_sigma, rho, bounds)
+    if not ends[0]:
+        return result(False, "the start state is not admissible (its ellipse meets an "
+                             "obstacle)")
+    if not ends[1]:
+        return result(False, "the goal state is not admissible (its ellipse meets an "
+                             "obstacle)")
+    coords = lattice.coordinates()
+    ok = lattice.valid() & admissible_states(coords, polys, k_sigma, rho, bounds)
+    n_ok = int(ok.sum())
+    si, gi = lattice.nearest(x0), lattice.nearest(xg)
+    if not ok[si]:
+        return result(False, "the lattice node nearest the start is not admissible", n_ok)
+    if not ok[gi]:
+        return result(False, "the lattice node nearest the goal is not admissible", n_ok)
+    rate = (beta, gamma, a0, potential_kind)
+    nbr, cost_table = _edge_tables(lattice, coords, ok, n, alpha, rate, dt)
+    h = _heuristic(lattice, coords, gi, n, alpha, rate) if heuristic else [0.0] * lattice.size
+    setup_s = time.perf_counter() - t_setup
+
+    t_search = time.perf_counter()
+    dist, parent, expanded, reached = _astar(nbr, cost_table, h, si, gi)
+    search_s = time.perf_counter() - t_search
+    if not reached:
+        return result(False, "no admissible path on the lattice joins the start and the goal",
+                      n_ok, setup_s, nodes_expanded=expanded, search_time_s=search_s)
+    path = [gi]
+    while path[-1] != si:
+        path.append(parent[path[-1]])
+    path.reverse()
+    nodes = _state_from_lattice_theta(coords[path])
+    # Lattice nodes that coincide with the exact start or goal are not repeated.
+    middle = nodes
+    if middle.shape[0] and np.allclose(middle[0], x0, rtol=0.0, atol=1e-12):
+        middle = middle[1:]
+    if middle.shape[0] and np.allclose(middle[-1], xg, rtol=0.0, atol=1e-12):
+        middle = middle[:-1]
+
+    def exact_cost(xa: np.ndarray, xb: np.ndarray) -> float:
+        return edge_cost(xa, xb, n, alpha, beta, gamma, dt, potential_kind=potential_kind, r0=r)
+
+    total = float(dist[gi])
+    total += exact_cost(x0, nodes[0]) + exact_cost(nodes[-1], xg)
+    return result(True, "", n_ok, setup_s, waypoints=np.vstack([x0[None, :], middle,
+                                                                 xg[None, :]]),
+                  cost=total, nodes_expanded=expanded, search_time_s=search_s,
+                  lattice_path=np.asarray(path, dtype=np.int64))
+
+
+def _check_plan_args(n: int, eps: float, alpha: float, beta: float, gamma: float,
+                     potential_kind: str, dt: float | None) -> float:
+    """Refuse what :func:`plan` cannot take (ValueError, one line); returns gamma."""
     if n < 2:
         raise ValueError(f"n must be >= 2, got {n}")
     if not (alpha > 0.0 and beta > 0.0):
@@ -738,48 +805,14 @@ def plan(
         raise ValueError(f"dt must be > 0 or None, got {dt}")
     if not eps > 0.0:
         raise ValueError(f"eps must be > 0, got {eps}")
-    gamma = _check_gamma(gamma)
-    r = _resolve_r0(n, eps, r0)
-    a0 = r ** (-2.0 * (gamma - 1.0)) if potential_kind == "reference" else 0.0
-    polys = _as_polygons(obstacles)
-    bounds = _check_bounds(bounds)
+    return _check_gamma(gamma)
 
-    def failure(reason: str, admissible: int = 0, setup: float = 0.0) -> PlanResult:
-        return PlanResult(
-            r0=r,
-            potential_kind=potential_kind,
-            waypoints=np.zeros((0, 5)),
-            cost=math.inf,
-            nodes_expanded=0,
-            search_time_s=0.0,
-            found=False,
-            reason=reason,
-            setup_time_s=setup,
-            nodes_admissible=admissible,
-            start=x0,
-            goal=xg,
-        )
 
-    def exact_cost(xa: np.ndarray, xb: np.ndarray) -> float:
-        return edge_cost(xa, xb, n, alpha, beta, gamma, dt, potential_kind=potential_kind, r0=r)
-
-    ends = admissible_states(np.stack([x0, xg]), polys, k_sigma, rho, bounds)
-    if not ends[0]:
-        return failure("the start state is not admissible (its ellipse meets an obstacle)")
-    if not ends[1]:
-        return failure("the goal state is not admissible (its ellipse meets an obstacle)")
-
-    coords = lattice.coordinates()
-    ok = lattice.valid() & admissible_states(coords, polys, k_sigma, rho, bounds)
-    n_ok = int(ok.sum())
-    si = lattice.nearest(x0)
-    gi = lattice.nearest(xg)
-    if not ok[si]:
-        return failure("the lattice node nearest the start is not admissible", n_ok)
-    if not ok[gi]:
-        return failure("the lattice node nearest the goal is not admissible", n_ok)
-
-    # Neighbour and cost tables: column 2m is move m forward, 2m + 1 backward.
+def _edge_tables(lattice: Lattice, coords: np.ndarray, ok: np.ndarray, n: int, alpha: float,
+                 rate: tuple, dt: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Each node's neighbours and edge costs (size, 2 moves): column 2m is move m
+    forward, 2m + 1 backward; -1 and inf where an end is not admissible."""
+    beta, gamma, a0, potential_kind = rate
     moves = lattice.moves()
     size = lattice.size
     nbr = np.full((size, 2 * len(moves)), -1, dtype=np.int32)
@@ -792,32 +825,31 @@ def plan(
         ds = xb[:, 3:] - xa[:, 3:]
         sbar = 0.5 * (xa[:, 3:] + xb[:, 3:])
         dth = wrap_angle(xb[:, 2] - xa[:, 2])
-        action = _action(
-            np.einsum("ij,ij->i", dmu, dmu),
-            dth,
-            np.einsum("ij,ij->i", ds, ds),
-            sbar.sum(axis=1),
-            n,
-            alpha,
-        )
+        action = _action(np.einsum("ij,ij->i", dmu, dmu), dth, np.einsum("ij,ij->i", ds, ds),
+                         sbar.sum(axis=1), n, alpha)
         c = _cost(action, _rate(sbar[:, 0], sbar[:, 1], beta, gamma, a0, potential_kind), dt)
         nbr[src, 2 * m] = dst
         cost_table[src, 2 * m] = c
         nbr[dst, 2 * m + 1] = src
         cost_table[dst, 2 * m + 1] = c
-    if heuristic:
-        weight = math.sqrt(2.0 * _rate_floor(lattice, beta, gamma, a0, potential_kind))
-        dmu = coords[:, :2] - coords[gi, :2]
-        ds = coords[:, 3:] - coords[gi, 3:]
-        h_arr = weight * np.sqrt(
-            n * np.einsum("ij,ij->i", dmu, dmu) + alpha * np.einsum("ij,ij->i", ds, ds)
-        )
-        h = h_arr.tolist()
-    else:
-        h = [0.0] * size
-    setup_s = time.perf_counter() - t_setup
+    return nbr, cost_table
 
-    t_search = time.perf_counter()
+
+def _heuristic(lattice: Lattice, coords: np.ndarray, gi: int, n: int, alpha: float,
+               rate: tuple) -> list[float]:
+    """A*'s heuristic of every node (see :func:`plan`): admissible and consistent."""
+    beta, gamma, a0, potential_kind = rate
+    weight = math.sqrt(2.0 * _rate_floor(lattice, beta, gamma, a0, potential_kind))
+    dmu = coords[:, :2] - coords[gi, :2]
+    ds = coords[:, 3:] - coords[gi, 3:]
+    return (weight * np.sqrt(n * np.einsum("ij,ij->i", dmu, dmu)
+                             + alpha * np.einsum("ij,ij->i", ds, ds))).tolist()
+
+
+def _astar(nbr: np.ndarray, cost_table: np.ndarray, h: list[float], si: int, gi: int
+           ) -> tuple[list[float], list[int], int, bool]:
+    """A* from si to gi: (dist, parent, nodes expanded, reached)."""
+    size = nbr.shape[0]
     inf = math.inf
     dist = [inf] * size
     parent = [-1] * size
@@ -826,7 +858,6 @@ def plan(
     heap = [(h[si], 0.0, si)]
     push, pop = heapq.heappush, heapq.heappop
     expanded = 0
-    reached = False
     while heap:
         _, g, i = pop(heap)
         if closed[i]:
@@ -834,8 +865,7 @@ def plan(
         closed[i] = 1
         expanded += 1
         if i == gi:
-            reached = True
-            break
+            return dist, parent, expanded, True
         for j, c in zip(nbr[i].tolist(), cost_table[i].tolist(), strict=True):
             if j < 0 or closed[j]:
                 continue
@@ -844,51 +874,7 @@ def plan(
                 dist[j] = nd
                 parent[j] = i
                 push(heap, (nd + h[j], nd, j))
-    search_s = time.perf_counter() - t_search
-
-    if not reached:
-        return PlanResult(
-            r0=r,
-            potential_kind=potential_kind,
-            waypoints=np.zeros((0, 5)),
-            cost=math.inf,
-            nodes_expanded=expanded,
-            search_time_s=search_s,
-            found=False,
-            reason="no admissible path on the lattice joins the start and the goal",
-            setup_time_s=setup_s,
-            nodes_admissible=n_ok,
-            start=x0,
-            goal=xg,
-        )
-    path = [gi]
-    while path[-1] != si:
-        path.append(parent[path[-1]])
-    path.reverse()
-    nodes = _state_from_lattice_theta(coords[path])
-    # Lattice nodes that coincide with the exact start or goal are not repeated.
-    middle = nodes
-    if middle.shape[0] and np.allclose(middle[0], x0, rtol=0.0, atol=1e-12):
-        middle = middle[1:]
-    if middle.shape[0] and np.allclose(middle[-1], xg, rtol=0.0, atol=1e-12):
-        middle = middle[:-1]
-    waypoints = np.vstack([x0[None, :], middle, xg[None, :]])
-    total = float(dist[gi])
-    total += exact_cost(x0, nodes[0]) + exact_cost(nodes[-1], xg)
-    return PlanResult(
-        r0=r,
-        potential_kind=potential_kind,
-        waypoints=waypoints,
-        cost=total,
-        nodes_expanded=expanded,
-        search_time_s=search_s,
-        found=True,
-        setup_time_s=setup_s,
-        nodes_admissible=n_ok,
-        lattice_path=np.asarray(path, dtype=np.int64),
-        start=x0,
-        goal=xg,
-    )
+    return dist, parent, expanded, False
 
 
 # --------------------------------------------------------------------------- plotting
