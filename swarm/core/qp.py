@@ -162,6 +162,9 @@ class SafetyQP:
     ) -> tuple[np.ndarray, QPReport]:
         """Solve the QP of one tick.
 
+        A tuned hot path (every robot, every tick): one function on purpose, so that a
+        tick makes no calls it does not need (docs/limitations.md, "Speed").
+
         Args:
             u_star: (2,) unconstrained optimum u* (inertial).
             a: (2,) inertial convergence row, or None when there is nothing to

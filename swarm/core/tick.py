@@ -128,6 +128,8 @@ def safety_rows(
 ) -> tuple[list[tuple[float, float]], list[float], list[int]]:
     """Pairwise safety rows n_j . u >= b_j for neighbours in range (docs/math.md section 6).
 
+    A tuned hot path (every robot, every tick, every neighbour): kept in one piece.
+
     The neighbour's position is extrapolated by its age (q_j + u_j * age, age capped at
     ``max_extrapolation_s``; static bodies are not extrapolated); m = v_top * age is what
     it may have moved unseen.  By ``control.safety``:
@@ -275,6 +277,8 @@ def control_tick(
     goal_rate=None,
 ) -> TickResult:
     """Compute one robot's command for one tick.
+
+    A tuned hot path (every robot, every tick), on plain floats: kept in one piece.
 
     Args:
         pose: (3,) own axle pose (x, y, psi).

@@ -218,7 +218,8 @@ class SummaryBuilder:
 
     def robot_state(self, m: dict) -> bool:
         """Feed one robot state message; False (and nothing done) for a copy of one fed
-        (:class:`RecentSeqs`)."""
+        (:class:`RecentSeqs`).  A tuned hot path (every state of every robot, in the
+        launcher and the analysis): kept in one piece."""
         rid = m["id"]
         if not self._copies.first(rid, m["seq"]):
             return False

@@ -169,26 +169,131 @@ def run_node(node: Node, bus: Bus, clock: WallClock, stop: threading.Event,
     Returns:
         counters: ``steps``, ``invalid`` (messages dropped as malformed), ``lost``.
     """
-    bus.clock = clock
-    lock = threading.Lock()
-    inp = _Inputs()
-    outbox = Outbox(bus, faults)
-    rings: dict[Subscription, Drained] = {}
-    arrival_subs: dict[Subscription, Any] = {}
-    node.link.pid = os.getpid()
+    host = _Host(node, bus, clock, faults)
+    host.start(stop, io_nice)
+    try:
+        host.loop(stop, io_nice, duration_s)
+    finally:
+        host.outbox.close()
+    return {"steps": host.steps, "invalid": bus.invalid.total, "lost": host.outbox.lost}
 
-    def declare(sub: Subscription) -> None:
+
+class _Host:
+    """One node on a Zenoh bus: its subscriptions (rings drained at its step, or
+    arrivals handed over by Zenoh's threads), its queryables and liveliness, and the
+    loop that sleeps until the node's next step, hands it what came, steps it and sends
+    what it says (:func:`run_node`)."""
+
+    def __init__(self, node: Node, bus: Bus, clock: WallClock,
+                 faults: LinkFaults | None) -> None:
+        bus.clock = clock
+        self.node, self.bus, self.clock = node, bus, clock
+        self.lock = threading.Lock()
+        self.inp = _Inputs()
+        self.outbox = Outbox(bus, faults)
+        self.rings: dict[Subscription, Drained] = {}
+        self.arrival_subs: dict[Subscription, Any] = {}
+        self.steps = 0
+        self.pending = 0  # queries out, whose replies have not come back
+        node.link.pid = os.getpid()
+
+    # -- start ----------------------------------------------------------------------
+    def start(self, stop: threading.Event, io_nice: int) -> None:
+        """Subscriptions, queryables, liveliness watches and the node's own token."""
+        node, bus, inp = self.node, self.bus, self.inp
+        for sub in node.subscriptions():
+            self.declare(sub)
+        self.seen_version = node.subs_version
+        for key, kind in node.queryables().items():
+            bus.queryable(key, kind, self.answer)
+        for role in node.watches:
+            bus.watch_alive(role, lambda ident, up, r=role: (inp.alive.append((r, ident, up)),))
+        bus.declare_alive(node.role, node.ident)
+        bus.lower_io_priority(io_nice)
+        threading.Thread(target=lambda: (stop.wait(), inp.wake.set()), name="stop-watch",
+                         daemon=True).start()
+
+    def declare(self, sub: Subscription) -> None:
+        inp, bus = self.inp, self.bus
         if not sub.on_arrival:
-            rings[sub] = bus.subscribe_drained(sub.key_expr, sub.kind, sub.capacity)
+            self.rings[sub] = bus.subscribe_drained(sub.key_expr, sub.kind, sub.capacity)
         elif sub.kind == "robot_state_brief":
-            arrival_subs[sub] = bus.subscribe_briefs(
+            self.arrival_subs[sub] = bus.subscribe_briefs(
                 sub.key_expr, lambda f, t, s=sub: (inp.arrivals.append((s, None, f, t))))
         else:  # few messages (an abstract state): handled on Zenoh's own thread
-            arrival_subs[sub] = bus.subscribe(
+            self.arrival_subs[sub] = bus.subscribe(
                 sub.key_expr, lambda k, m, t, s=sub: inp.arrivals.append((s, k, m, t)),
                 sub.kind, direct=sub.capacity <= 64)
 
-    def hand_over(sub: Subscription, ring: Drained, now_ns: int) -> None:
+    def answer(self, key: str, req: dict) -> dict | None:
+        with self.lock:
+            return self.node.on_query(key, req, self.clock())
+
+    # -- run ------------------------------------------------------------------------
+    def loop(self, stop: threading.Event, io_nice: int, duration_s: float | None) -> None:
+        start_mono = time.monotonic()
+        end_mono = None if duration_s is None else start_mono + duration_s
+        link_at = renice_at = start_mono
+        while not stop.is_set():
+            if not self._wait(end_mono):
+                continue
+            if stop.is_set():
+                break
+            mono = time.monotonic()
+            if end_mono is not None and mono >= end_mono:
+                break
+            now = self.clock()
+            with self.lock:
+                link = mono >= link_at
+                if link:
+                    link_at = mono + LINK_EVERY_S
+                self._deliver(now, link)
+                outs = self._step(now)
+            self._send(outs)
+            if mono >= renice_at:  # after sending: off the latency path
+                self.bus.lower_io_priority(io_nice)
+                renice_at = mono + RENICE_EVERY_S
+
+    def _wait(self, end_mono: float | None) -> bool:
+        """Wait toward the node's next step; False when the loop should wait again (a
+        plain sleep, cut at _SLEEP_MAX_S so that a stop is seen)."""
+        due = self.node.next_step_ns()
+        wait = _IDLE_WAIT_S if due == NEVER else min(_IDLE_WAIT_S, self.clock.seconds_until(due))
+        if end_mono is not None:
+            wait = min(wait, end_mono - time.monotonic())
+        if wait <= 0:
+            return True
+        if self.pending:  # a query's replies wake the loop at once
+            if self.inp.wake.wait(wait):
+                self.inp.wake.clear()
+            return True
+        time.sleep(min(wait, _SLEEP_MAX_S))  # cheaper than an Event's wait (every tick)
+        return False
+
+    def _deliver(self, now: int, link: bool) -> None:
+        """Hand the node what came: liveliness, the hub link (every LINK_EVERY_S), query
+        replies, the rings, arrivals."""
+        node, inp = self.node, self.inp
+        while inp.alive:
+            role, ident, up = inp.alive.popleft()
+            node.on_alive(role, ident, up, now)
+        if link:
+            node.on_link(self.bus.hub_connected(), now)
+        while inp.replies:
+            qid, reps = inp.replies.popleft()
+            self.pending -= 1
+            node.on_replies(qid, reps, now)
+        for sub, ring in list(self.rings.items()):
+            self.hand_over(sub, ring, now)
+        while inp.arrivals:
+            sub, key, m, t = inp.arrivals.popleft()
+            if key is None:
+                node.on_brief(m, t)
+            else:
+                node.on_message(sub.kind or _kind(key), key, m, t)
+
+    def hand_over(self, sub: Subscription, ring: Drained, now_ns: int) -> None:
+        node = self.node
         if sub.kind == "robot_state_brief":
             on_brief = node.on_brief
             ring.drain_briefs(lambda f: on_brief(f, now_ns))
@@ -196,91 +301,47 @@ def run_node(node: Node, bus: Bus, clock: WallClock, stop: threading.Event,
             on_message = node.on_message
             ring.drain(lambda k, m, _t: on_message(sub.kind or _kind(k), k, m, now_ns))
 
-    def answer(key: str, req: dict) -> dict | None:
-        with lock:
-            return node.on_query(key, req, clock())
+    def _step(self, now: int) -> list[Put | Query]:
+        """The node's step, if it is due; then its new subscriptions, if any."""
+        node, outs = self.node, []
+        if now >= node.next_step_ns():
+            node.link.invalid = self.bus.invalid.total
+            node.link.lost = self.outbox.lost
+            if self.clock.rtt_ns is not None:
+                node.link.clock_offset_ns = self.clock.offset_ns
+                node.link.clock_rtt_ns = self.clock.rtt_ns
+            outs = node.step(now, self.clock)
+            self.steps += 1
+        if node.subs_version != self.seen_version:
+            self.seen_version = node.subs_version
+            self._reconcile(now)
+        return outs
 
-    for sub in node.subscriptions():
-        declare(sub)
-    seen_version = node.subs_version
-    for key, kind in node.queryables().items():
-        bus.queryable(key, kind, answer)
-    for role in node.watches:
-        bus.watch_alive(role, lambda ident, up, r=role: (inp.alive.append((r, ident, up)),))
-    bus.declare_alive(node.role, node.ident)
-    bus.lower_io_priority(io_nice)
-    threading.Thread(target=lambda: (stop.wait(), inp.wake.set()), name="stop-watch",
-                     daemon=True).start()
+    def _send(self, outs: list[Put | Query]) -> None:
+        inp = self.inp
+        for o in outs:
+            if isinstance(o, Put):
+                self.outbox.send(o)
+            else:
+                self.pending += 1
+                self.bus.query_async(o.selector, o.request, o.reply_kind, o.timeout_s,
+                                     lambda reps, qid=o.qid: (inp.replies.append((qid, reps)),
+                                                              inp.wake.set()))
 
-    start_mono = time.monotonic()
-    end_mono = None if duration_s is None else start_mono + duration_s
-    link_at = renice_at = start_mono
-    steps = 0
-    pending = 0  # queries out, whose replies have not come back
-    try:
-        while not stop.is_set():
-            due = node.next_step_ns()
-            wait = _IDLE_WAIT_S if due == NEVER else min(_IDLE_WAIT_S, clock.seconds_until(due))
-            if end_mono is not None:
-                wait = min(wait, end_mono - time.monotonic())
-            if wait > 0:
-                if pending:  # a query's replies wake the loop at once
-                    if inp.wake.wait(wait):
-                        inp.wake.clear()
-                else:  # a plain sleep costs less than an Event's wait (a robot's every tick)
-                    time.sleep(min(wait, _SLEEP_MAX_S))
-                    continue
-            if stop.is_set():
-                break
-            mono = time.monotonic()
-            if end_mono is not None and mono >= end_mono:
-                break
-            now = clock()
-            with lock:
-                while inp.alive:
-                    role, ident, up = inp.alive.popleft()
-                    node.on_alive(role, ident, up, now)
-                if mono >= link_at:
-                    node.on_link(bus.hub_connected(), now)
-                    link_at = mono + LINK_EVERY_S
-                while inp.replies:
-                    qid, reps = inp.replies.popleft()
-                    pending -= 1
-                    node.on_replies(qid, reps, now)
-                for sub, ring in list(rings.items()):
-                    hand_over(sub, ring, now)
-                while inp.arrivals:
-                    sub, key, m, t = inp.arrivals.popleft()
-                    if key is None:
-                        node.on_brief(m, t)
-                    else:
-                        node.on_message(sub.kind or _kind(key), key, m, t)
-                outs: list[Put | Query] = []
-                if now >= node.next_step_ns():
-                    node.link.invalid = bus.invalid.total
-                    node.link.lost = outbox.lost
-                    if clock.rtt_ns is not None:
-                        node.link.clock_offset_ns = clock.offset_ns
-                        node.link.clock_rtt_ns = clock.rtt_ns
-                    outs = node.step(now, clock)
-                    steps += 1
-                if node.subs_version != seen_version:
-                    seen_version = node.subs_version
-                    _reconcile(node, rings, arrival_subs, declare, hand_over, bus, now)
-            for o in outs:
-                if isinstance(o, Put):
-                    outbox.send(o)
-                else:
-                    pending += 1
-                    bus.query_async(o.selector, o.request, o.reply_kind, o.timeout_s,
-                                    lambda reps, qid=o.qid: (inp.replies.append((qid, reps)),
-                                                             inp.wake.set()))
-            if mono >= renice_at:  # after sending: off the latency path
-                bus.lower_io_priority(io_nice)
-                renice_at = mono + RENICE_EVERY_S
-    finally:
-        outbox.close()
-    return {"steps": steps, "invalid": bus.invalid.total, "lost": outbox.lost}
+    def _reconcile(self, now: int) -> None:
+        """Declare the node's new subscriptions first, then hand over what the dropped
+        ones still hold (news too) and let them go, so that nothing in between is
+        missed."""
+        want = set(self.node.subscriptions())
+        for sub in self.node.subscriptions():
+            if sub not in self.rings and sub not in self.arrival_subs:
+                self.declare(sub)
+        for sub in [s for s in self.rings if s not in want]:
+            ring = self.rings.pop(sub)
+            self.hand_over(sub, ring, now)
+            self.bus.unsubscribe(ring.sub)
+        for sub in [s for s in self.arrival_subs if s not in want]:
+            self.bus.unsubscribe(self.arrival_subs.pop(sub))
 
 
 def _kind(key: str) -> str:
@@ -289,17 +350,3 @@ def _kind(key: str) -> str:
     return kind_of_key(key) or "unknown"
 
 
-def _reconcile(node: Node, rings: dict, arrival_subs: dict, declare, hand_over, bus: Bus,
-               now: int) -> None:
-    """Declare the node's new subscriptions first, then hand over what the dropped ones
-    still hold (news too) and let them go, so that nothing in between is missed."""
-    want = set(node.subscriptions())
-    for sub in node.subscriptions():
-        if sub not in rings and sub not in arrival_subs:
-            declare(sub)
-    for sub in [s for s in rings if s not in want]:
-        ring = rings.pop(sub)
-        hand_over(sub, ring, now)
-        bus.unsubscribe(ring.sub)
-    for sub in [s for s in arrival_subs if s not in want]:
-        bus.unsubscribe(arrival_subs.pop(sub))
