@@ -412,177 +412,226 @@ def _clock_report(robots: dict[int, dict], faults: FaultPlan) -> dict:
 
 
 def run_launch(opts: LaunchOptions, console=None) -> dict:
-    """Run one launch to the end; returns the summary dict."""
-    from rich.console import Console
-    from rich.live import Live
+    """Run one launch to the end; returns the summary dict.
 
-    sc = opts.scenario
+    The phases: start the processes and the launcher's own session (the monitor, the
+    dashboard), wait for the run's start, run it (faults, the stop test, the progress
+    line), stop it (the stop event, the monitor halted), drain what was still on its way,
+    and report (the summary with what only the launcher knows)."""
+    from rich.console import Console
+
     console = console or Console(stderr=True)
     stop = threading.Event()
     restore_signals = install_stop_handlers(stop)
-    launcher = Launcher(opts)
-    mon = launcher.monitor = _Monitor(sc)  # (a sampler reads it: the robots' latest states)
-    reason = "duration"
-    wall0 = time.monotonic()
-    clock_report: dict = {}
+    run = _Run(opts, console, stop)
     try:
-        launcher.start_all()
+        run.launcher.start_all()
         if opts.live is not None:
             console.print(f"live view: open ws://{opts.live[0]}:{opts.live[1]} in Foxglove or "
                           "Lichtblick", highlight=False)
-        bus, clock, sync = open_clocked(opts.prefix, [launcher.endpoint], launcher.identity,
-                                        launcher.zenoh_overrides)
-        mon.clock = clock
+        bus, clock, sync = open_clocked(opts.prefix, [run.launcher.endpoint],
+                                        run.launcher.identity, run.launcher.zenoh_overrides)
+        run.mon.clock = clock
         with contextlib.closing(bus):
-            # the monitor drains its queue a few times a second: no wake-up per message
-            inbox = bus.subscribe_drained(keys.everything(opts.prefix), None, capacity=1 << 17)
-            # the start of the run, seen at once: the monitor, at its lower priority, can
-            # lag behind the traffic of a saturated machine, and the wait below must not
-            start_seen = threading.Event()
-            bus.subscribe(keys.event(opts.prefix, "start"),
-                          lambda _k, _m, _t: start_seen.set(), "event")
-            bus.watch_alive("agent", mon.on_alive)
-            halt = threading.Event()
-            line = ProgressLine()
-            live = None
-            render = None
-            t_run_at: list[float] = []  # when the run began (the dashboard's clock)
-            if not opts.headless:
-                # drawn by the monitor thread, at its lower priority, not by rich's own
-                live = Live(console=console, auto_refresh=False, transient=False)
-                live.start()
-
-                def render() -> None:
-                    if t_run_at:
-                        live.update(_dashboard(mon, sc, time.monotonic() - t_run_at[0]),
-                                    refresh=True)
-            monitor = threading.Thread(target=_monitor, args=(inbox, mon, halt, render),
-                                       name="monitor", daemon=True)
-            monitor.start()
+            run.watch(bus, clock)
+            reason = "duration"  # (what the stop event says if the run itself fails)
             try:
-                t_start_wait = time.monotonic()
-                failed = False
-                while not (start_seen.wait(0.1) or mon.started.is_set()):
-                    if stop.is_set():
-                        reason = "interrupted"
-                        failed = True
-                        break
-                    if launcher.dead_children():
-                        reason = "a process died during start-up"
-                        failed = True
-                        break
-                    if time.monotonic() - t_start_wait > opts.start_timeout_s + 15:
-                        reason = "start-up timed out"
-                        failed = True
-                        break
-                    if opts.headless:
-                        with mon.lock:
-                            n = len(mon.alive)
-                        line.show(f"starting: {n}/{sc.robots} robots alive")
-                t_run = time.monotonic()
-                t_run_at.append(t_run)
-                for text in opts.faults.net_descriptions():  # recorded with the run
-                    bus.put(keys.event(opts.prefix, "fault"),
-                            event_msg(clock(), "net-fault", text))
-                schedule = list(opts.faults.timed)
-                while not failed:
-                    if stop.wait(0.25):
-                        reason = "interrupted"
-                        break
-                    elapsed = time.monotonic() - t_run
-                    with mon.lock:
-                        done = mon.builder is not None and mon.builder.converged()
-                    if opts.sampler is not None:
-                        opts.sampler(launcher, elapsed)
-                    if done and opts.stop_when_converged:
-                        reason = "converged"
-                        break
-                    if elapsed >= sc.duration_s:
-                        reason = "duration"
-                        break
-                    while schedule and schedule[0].t_s <= elapsed:
-                        _inject(schedule.pop(0), launcher, bus, opts.prefix, console)
-                    # (the monitor thread draws the dashboard; headless, a progress line)
-                    if live is None:
-                        with mon.lock:
-                            gid = max(mon.groups, default=None)
-                            g = mon.groups.get(gid)
-                            goal = mon.goals.get(gid)
-                            n = len(mon.alive)
-                            stalled = bool(mon.stalled)
-                        txt = "waiting for the abstract state"
-                        if g is not None and goal is not None:
-                            txt = error_text(abstract_error(np.asarray(goal),
-                                                            np.asarray(g["x"])))
-                        line.show(f"t={elapsed:6.1f} s  {n} robots  {txt}"
-                                  + ("  STALLED" if stalled else ""))
+                reason = run.await_start() or run.run()
             finally:
-                line.done()
-                # the end of the run, recorded like any message: an analysis of the log
-                # stops here, before the processes are ended one by one
-                t_stop = clock()
-                with mon.lock:
-                    mon.stop_ns = t_stop
-                bus.put(keys.event(opts.prefix, "stop"),
-                        event_msg(t_stop, "stop", f"launcher stopping: {reason}"))
-                halt.set()
-                monitor.join(5.0)
-                if live is not None:
-                    live.stop()
-            # what arrived since the last look, and what was still on its way at the stop:
-            # each sender's messages come in order, so once a live robot's state, an
-            # abstract state and a goal sent after the stop are in, so is the run
-            end_wait = time.monotonic() + 1.0
-            while True:
-                inbox.drain(mon.on_message, budget_s=2.0)
-                with mon.lock:
-                    live = {int(i) for i in mon.alive if i.isdigit()}
-                    done = live <= mon.after_stop and {"abstract", "goal"} <= mon.after_stop
-                if done or time.monotonic() >= end_wait:
-                    break
-                time.sleep(0.02)
-            with mon.lock:
-                builder = mon.builder
-                if builder is None:  # the run never started: the same keys, all empty
-                    builder = SummaryBuilder(sc.robot.rho, sc.tolerance, sc.hold_s,
-                                             time.time_ns())
-                summary = builder.summary()
-                if bus.invalid.total:  # what the launcher itself dropped, and why
-                    by = summary.setdefault("messages_invalid_by", {})
-                    by["launcher"] = bus.invalid.total
-                    by["launcher_last"] = bus.invalid.last_error
-                    summary["messages_invalid"] = summary.get("messages_invalid", 0) + \
-                        bus.invalid.total
-                if mon.monitor_errors:
-                    summary["monitor_errors"] = {"count": mon.monitor_errors,
-                                                 "last": mon.monitor_last_error}
-                clock_report = _clock_report(mon.robots, opts.faults)
+                run.stop_run(reason)
+            run.drain()
+            summary = run.summary()
             sync.stop()
     finally:
-        launcher.stop_all()
+        run.launcher.stop_all()
         restore_signals()
-    summary["agents_started"] = len(set(launcher.agent_pids()))
-    summary.update(exit_report(launcher.children))
-    summary["stopped_because"] = "stalled" if reason == "duration" and summary.get("stalled") \
-        else reason
-    summary["security"] = launcher.security
-    if clock_report:
-        summary["clock"] = clock_report
-    if opts.record:
-        summary["record"] = opts.record
-        if opts.viewer:
-            from swarm.log.viewer import viewer_path_for
+    return run.report(summary)
 
-            summary["viewer"] = viewer_path_for(opts.record)
-    if opts.log_dir is not None:
-        summary["output"] = str(opts.log_dir)
-    if opts.live is not None:
-        summary["live_view"] = f"ws://{opts.live[0]}:{opts.live[1]}"
-    summary["wall_time_s"] = round(time.monotonic() - wall0, 3)
-    summary["port"] = launcher.port
-    summary["seed"] = sc.seed
-    summary["scenario"] = sc.name
-    if summary.get("time_to_converge_s") is not None and not math.isfinite(
-            summary["time_to_converge_s"]):
-        summary["time_to_converge_s"] = None
-    return summary
+
+class _Run:
+    """One launch's state between its phases (:func:`run_launch`)."""
+
+    def __init__(self, opts: LaunchOptions, console, stop: threading.Event) -> None:
+        self.opts, self.sc, self.console, self.stop = opts, opts.scenario, console, stop
+        self.launcher = Launcher(opts)
+        # (a sampler reads it: the robots' latest states)
+        self.mon = self.launcher.monitor = _Monitor(self.sc)
+        self.wall0 = time.monotonic()
+        self.reason = "duration"
+        self.clock_report: dict = {}
+        self.line = ProgressLine()
+        self.dashboard = None  # rich's Live, unless headless
+        self.t_run_at: list[float] = []  # when the run began (the dashboard's clock)
+
+    # -- start ----------------------------------------------------------------------
+    def watch(self, bus, clock) -> None:
+        """The launcher's subscriptions, the monitor thread and the dashboard."""
+        opts, mon = self.opts, self.mon
+        self.bus, self.clock = bus, clock
+        # the monitor drains its queue a few times a second: no wake-up per message
+        self.inbox = bus.subscribe_drained(keys.everything(opts.prefix), None, capacity=1 << 17)
+        # the start of the run, seen at once: the monitor, at its lower priority, can lag
+        # behind the traffic of a saturated machine, and the wait for the start must not
+        self.start_seen = threading.Event()
+        bus.subscribe(keys.event(opts.prefix, "start"),
+                      lambda _k, _m, _t: self.start_seen.set(), "event")
+        bus.watch_alive("agent", mon.on_alive)
+        self.halt = threading.Event()
+        render = None
+        if not opts.headless:
+            from rich.live import Live
+
+            # drawn by the monitor thread, at its lower priority, not by rich's own
+            self.dashboard = Live(console=self.console, auto_refresh=False, transient=False)
+            self.dashboard.start()
+            render = self._render
+        self.monitor = threading.Thread(target=_monitor, args=(self.inbox, mon, self.halt,
+                                                                render),
+                                        name="monitor", daemon=True)
+        self.monitor.start()
+
+    def _render(self) -> None:
+        if self.t_run_at:
+            self.dashboard.update(_dashboard(self.mon, self.sc,
+                                             time.monotonic() - self.t_run_at[0]),
+                                  refresh=True)
+
+    def await_start(self) -> str | None:
+        """Wait for the supervisor's start; the reason the launch ends instead, or None."""
+        t0 = time.monotonic()
+        while not (self.start_seen.wait(0.1) or self.mon.started.is_set()):
+            if self.stop.is_set():
+                return "interrupted"
+            if self.launcher.dead_children():
+                return "a process died during start-up"
+            if time.monotonic() - t0 > self.opts.start_timeout_s + 15:
+                return "start-up timed out"
+            if self.opts.headless:
+                with self.mon.lock:
+                    n = len(self.mon.alive)
+                self.line.show(f"starting: {n}/{self.sc.robots} robots alive")
+        return None
+
+    # -- run ------------------------------------------------------------------------
+    def run(self) -> str:
+        """Run until converged (if asked), the duration, or a stop; returns the reason."""
+        opts, mon, sc = self.opts, self.mon, self.sc
+        t_run = time.monotonic()
+        self.t_run_at.append(t_run)
+        for text in opts.faults.net_descriptions():  # recorded with the run
+            self.bus.put(keys.event(opts.prefix, "fault"),
+                         event_msg(self.clock(), "net-fault", text))
+        schedule = list(opts.faults.timed)
+        while True:
+            if self.stop.wait(0.25):
+                return "interrupted"
+            elapsed = time.monotonic() - t_run
+            with mon.lock:
+                done = mon.builder is not None and mon.builder.converged()
+            if opts.sampler is not None:
+                opts.sampler(self.launcher, elapsed)
+            if done and opts.stop_when_converged:
+                return "converged"
+            if elapsed >= sc.duration_s:
+                return "duration"
+            while schedule and schedule[0].t_s <= elapsed:
+                _inject(schedule.pop(0), self.launcher, self.bus, opts.prefix, self.console)
+            if self.dashboard is None:  # (else the monitor thread draws the dashboard)
+                self._progress(elapsed)
+
+    def _progress(self, elapsed: float) -> None:
+        mon = self.mon
+        with mon.lock:
+            gid = max(mon.groups, default=None)
+            g = mon.groups.get(gid)
+            goal = mon.goals.get(gid)
+            n = len(mon.alive)
+            stalled = bool(mon.stalled)
+        txt = "waiting for the abstract state"
+        if g is not None and goal is not None:
+            txt = error_text(abstract_error(np.asarray(goal), np.asarray(g["x"])))
+        self.line.show(f"t={elapsed:6.1f} s  {n} robots  {txt}"
+                       + ("  STALLED" if stalled else ""))
+
+    # -- stop -----------------------------------------------------------------------
+    def stop_run(self, reason: str) -> None:
+        """The end of the run, recorded like any message (an analysis of the log stops
+        here, before the processes are ended one by one); the monitor halted."""
+        self.reason = reason
+        self.line.done()
+        t_stop = self.clock()
+        with self.mon.lock:
+            self.mon.stop_ns = t_stop
+        self.bus.put(keys.event(self.opts.prefix, "stop"),
+                     event_msg(t_stop, "stop", f"launcher stopping: {reason}"))
+        self.halt.set()
+        self.monitor.join(5.0)
+        if self.dashboard is not None:
+            self.dashboard.stop()
+
+    def drain(self) -> None:
+        """What arrived since the last look, and what was still on its way at the stop:
+        each sender's messages come in order, so once every live robot's state, an
+        abstract state and a goal sent after the stop are in, so is the run."""
+        mon = self.mon
+        end_wait = time.monotonic() + 1.0
+        while True:
+            self.inbox.drain(mon.on_message, budget_s=2.0)
+            with mon.lock:
+                alive_ids = {int(i) for i in mon.alive if i.isdigit()}
+                done = alive_ids <= mon.after_stop and {"abstract", "goal"} <= mon.after_stop
+            if done or time.monotonic() >= end_wait:
+                return
+            time.sleep(0.02)
+
+    # -- report ---------------------------------------------------------------------
+    def summary(self) -> dict:
+        """The monitor's summary of the messages, with what the launcher dropped."""
+        mon, sc, bus = self.mon, self.sc, self.bus
+        with mon.lock:
+            builder = mon.builder
+            if builder is None:  # the run never started: the same keys, all empty
+                builder = SummaryBuilder(sc.robot.rho, sc.tolerance, sc.hold_s, time.time_ns())
+            summary = builder.summary()
+            if bus.invalid.total:  # what the launcher itself dropped, and why
+                by = summary.setdefault("messages_invalid_by", {})
+                by["launcher"] = bus.invalid.total
+                by["launcher_last"] = bus.invalid.last_error
+                summary["messages_invalid"] = summary.get("messages_invalid", 0) + \
+                    bus.invalid.total
+            if mon.monitor_errors:
+                summary["monitor_errors"] = {"count": mon.monitor_errors,
+                                             "last": mon.monitor_last_error}
+            self.clock_report = _clock_report(mon.robots, self.opts.faults)
+        return summary
+
+    def report(self, summary: dict) -> dict:
+        """What only the launcher knows: its processes, why it stopped, its files."""
+        opts, launcher, sc = self.opts, self.launcher, self.sc
+        summary["agents_started"] = len(set(launcher.agent_pids()))
+        summary.update(exit_report(launcher.children))
+        summary["stopped_because"] = "stalled" if self.reason == "duration" and \
+            summary.get("stalled") else self.reason
+        summary["security"] = launcher.security
+        if self.clock_report:
+            summary["clock"] = self.clock_report
+        if opts.record:
+            summary["record"] = opts.record
+            if opts.viewer:
+                from swarm.log.viewer import viewer_path_for
+
+                summary["viewer"] = viewer_path_for(opts.record)
+        if opts.log_dir is not None:
+            summary["output"] = str(opts.log_dir)
+        if opts.live is not None:
+            summary["live_view"] = f"ws://{opts.live[0]}:{opts.live[1]}"
+        summary["wall_time_s"] = round(time.monotonic() - self.wall0, 3)
+        summary["port"] = launcher.port
+        summary["seed"] = sc.seed
+        summary["scenario"] = sc.name
+        t = summary.get("time_to_converge_s")
+        if t is not None and not math.isfinite(t):
+            summary["time_to_converge_s"] = None
+        return summary
+
+
