@@ -222,25 +222,51 @@ def refuse_viewer_file(raw, path: str, command: str) -> None:
 
 @_one_line_errors
 def cmd_replay(args: argparse.Namespace) -> int:
-    from collections import Counter
-
+    """``swarm replay``: the log read and checked, a hub started or joined (or the live
+    view alone), the messages republished with their recorded timing, a summary."""
     from swarm.launch.viewing import check_view_port, live_address
-    from swarm.log.mcaplog import LogError, read_raw
-    from swarm.net.zenoh_bus import free_port, wait_for_port
-    from swarm.observer.recorder import open_bus
-    from swarm.wire import decode
 
+    _check_replay_args(args)
+    view_at = live_address(args)
+    # with --foxglove alone, the log is shown, not republished: no hub is needed
+    publish = not (view_at is not None and args.port is None and not args.connect)
+    if view_at is not None:
+        check_view_port(*view_at)
+    raw, topics = _replay_log(args)
+    order = raw.order()
+    stop = threading.Event()
+    restore_signals = install_stop_handlers(stop)
+    wall0 = time.monotonic()
+    hub = view = None
+    try:
+        view, feed = _replay_view(view_at, raw)
+        hub, connect = _replay_hub(args) if publish else (None, None)
+        with _replay_bus(args, connect, len(order)) as bus:
+            stop.wait(args.wait)  # let subscribers of a fresh hub (or a viewer) be matched
+            sent, counts = _replay_loop(args, raw, order, topics, bus, feed, stop)
+            time.sleep(0.2)  # let the last messages leave before the session closes
+    finally:
+        if view is not None:
+            view.close()
+        if hub is not None:
+            _end_hub(hub)
+        restore_signals()
+    return _replay_summary(args, raw, len(order), sent, counts, view, stop, wall0)
+
+
+def _check_replay_args(args: argparse.Namespace) -> None:
     if args.port is not None and args.connect:
         raise UsageError("give --port (start a hub) or --connect (use one), not both")
     if args.port is not None and not 0 <= args.port < 65536:
         raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
     if args.prefix is not None:
         check_prefix(args.prefix)
-    view_at = live_address(args)
-    # with --foxglove alone, the log is shown, not republished: no hub is needed
-    publish = not (view_at is not None and args.port is None and not args.connect)
-    if view_at is not None:
-        check_view_port(*view_at)
+
+
+def _replay_log(args: argparse.Namespace):
+    """The log, and each channel's topic under the prefix the replay publishes to."""
+    from swarm.log.mcaplog import LogError, read_raw
+
     try:
         raw = read_raw(args.file, allow_truncated=args.truncated)
     except LogError as exc:
@@ -254,115 +280,134 @@ def cmd_replay(args: argparse.Namespace) -> int:
     topics = list(raw.topics)
     if old is not None and old != new:
         topics = [new + t[len(old):] if t.startswith(old + "/") else t for t in topics]
-    order = raw.order()
-    hub = None
-    stop = threading.Event()
-    restore_signals = install_stop_handlers(stop)
+    return raw, topics
+
+
+def _replay_view(view_at, raw):
+    """The live view (--foxglove) and the viewer feed into it, or (None, None)."""
+    if view_at is None:
+        return None, None
+    from swarm.log.viewer import SceneInfo, ViewerFeed, channel_schemas
+    from swarm.net.foxglove_ws import LiveView, LiveViewError
+
+    try:
+        view = LiveView(view_at[0], view_at[1], channel_schemas)
+    except LiveViewError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"live view: open {view.url} in Foxglove or Lichtblick", file=sys.stderr, flush=True)
+    return view, ViewerFeed(SceneInfo.from_metadata(raw.info), [view])
+
+
+def _replay_hub(args: argparse.Namespace):
+    """A hub of its own (--port) or the one to join (--connect): (process or None,
+    endpoints)."""
+    from swarm.net.zenoh_bus import free_port, reachable, wait_for_port
+
+    if args.port is not None:
+        port = args.port or free_port()
+        hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port", str(port)],
+                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        if not wait_for_port("127.0.0.1", port, 15.0):
+            _end_hub(hub)
+            raise UsageError(f"the hub did not listen on port {port} within 15 s")
+        return hub, [f"tcp/127.0.0.1:{port}"]
+    connect = connect_endpoints(args)
+    if not reachable(connect):
+        raise UsageError(f"no hub answers at {', '.join(connect)}: start one there (swarm "
+                         f"hub), or give --port 0 to replay into a hub of its own")
+    return None, connect
+
+
+def _replay_bus(args: argparse.Namespace, connect, n: int) -> contextlib.AbstractContextManager:
+    """The session the replay publishes on (closed at the end), or none: the view alone."""
+    from swarm.observer.recorder import open_bus
+
+    if connect is None:
+        print(f"replaying {n} messages of {args.file} at x{args.speed:g} to the live view "
+              f"only", file=sys.stderr, flush=True)
+        return contextlib.nullcontext(None)
+    print(f"replaying {n} messages of {args.file} at x{args.speed:g} to "
+          f"{', '.join(connect)} (prefix {args.prefix})", file=sys.stderr, flush=True)
+    try:
+        return contextlib.closing(open_bus(args.prefix, connect))  # open already
+    except ConnectionError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _end_hub(hub: subprocess.Popen) -> None:
+    hub.terminate()
+    try:
+        hub.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        hub.kill()
+        hub.wait(timeout=5)
+
+
+def _replay_loop(args: argparse.Namespace, raw, order, topics: list[str], bus, feed,
+                 stop: threading.Event):
+    """Every message at its recorded time (scaled by --speed), to the bus and the view;
+    the dashboard (--dashboard) drawn 4 times a second.  Returns (sent, counts by kind)."""
+    from collections import Counter
+
+    from swarm.wire import decode
+
     counts: Counter[str] = Counter()
     sent = 0
-    wall0 = time.monotonic()
-    live = None
-    view = feed = None
+    dashboard = None
+    if args.dashboard:
+        from rich.console import Console
+        from rich.live import Live
+
+        dashboard = Live(console=Console(stderr=True), refresh_per_second=4)
+        dashboard.start()
     try:
-        if view_at is not None:
-            from swarm.log.viewer import SceneInfo, ViewerFeed, channel_schemas
-            from swarm.net.foxglove_ws import LiveView, LiveViewError
-
-            try:
-                view = LiveView(view_at[0], view_at[1], channel_schemas)
-            except LiveViewError as exc:
-                raise UsageError(str(exc)) from None
-            feed = ViewerFeed(SceneInfo.from_metadata(raw.info), [view])
-            print(f"live view: open {view.url} in Foxglove or Lichtblick", file=sys.stderr,
-                  flush=True)
-        bus_ctx: contextlib.AbstractContextManager = contextlib.nullcontext(None)
-        if publish:
-            if args.port is not None:
-                port = args.port or free_port()
-                hub = subprocess.Popen([sys.executable, "-m", "swarm", "hub", "--port",
-                                        str(port)], stdin=subprocess.DEVNULL,
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                if not wait_for_port("127.0.0.1", port, 15.0):
-                    raise UsageError(f"the hub did not listen on port {port} within 15 s")
-                connect = [f"tcp/127.0.0.1:{port}"]
-            else:
-                connect = connect_endpoints(args)
-                from swarm.net.zenoh_bus import reachable
-
-                if not reachable(connect):
-                    raise UsageError(f"no hub answers at {', '.join(connect)}: start one "
-                                     f"there (swarm hub), or give --port 0 to replay into a "
-                                     f"hub of its own")
-            print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to "
-                  f"{', '.join(connect)} (prefix {new})", file=sys.stderr, flush=True)
-            try:
-                bus_ctx = contextlib.closing(open_bus(new, connect))  # open already
-            except ConnectionError as exc:
-                raise UsageError(str(exc)) from None
-        else:
-            print(f"replaying {len(order)} messages of {args.file} at x{args.speed:g} to the "
-                  f"live view only", file=sys.stderr, flush=True)
-        with bus_ctx as bus:
-            stop.wait(args.wait)  # let subscribers of a fresh hub (or a viewer) be matched
-            if args.dashboard:
-                from rich.console import Console
-                from rich.live import Live
-
-                live = Live(console=Console(stderr=True), refresh_per_second=4)
-                live.start()
-            view_state = ReplayView()
-            t_first = int(raw.log_time[order[0]])
-            lt = raw.log_time[order].tolist()
-            ch = raw.channel[order].tolist()
-            kinds = raw.kinds
-            data = raw.data
-            start = time.monotonic()
-            next_draw = 0.0
-            for i, c, t in zip(order.tolist(), ch, lt, strict=True):
-                due = (t - t_first) * 1e-9 / args.speed
-                wait = due - (time.monotonic() - start)
-                if wait > 0.001 and stop.wait(wait):
-                    break
-                if stop.is_set():
-                    break
-                if bus is not None:
-                    bus.put_bytes(topics[c], data[i])
-                if feed is not None:
-                    feed.feed_raw(topics[c], data[i], t)
-                sent += 1
-                kind = kinds[c]
-                counts[kind or "unknown"] += 1
-                if live is not None and kind in ReplayView.KINDS:
-                    try:
-                        m = decode(data[i], kind)
-                    except Exception:
-                        m = None
-                    if m is not None:
-                        view_state.feed(kind, m)
-                    now = time.monotonic()
-                    if now >= next_draw:
-                        next_draw = now + 0.25
-                        live.update(view_state.render((t - t_first) * 1e-9, sent))
-            if live is not None:
-                live.update(view_state.render((lt[-1] - t_first) * 1e-9, sent))
-            time.sleep(0.2)  # let the last messages leave before the session closes
+        view_state = ReplayView()
+        t_first = int(raw.log_time[order[0]])
+        lt = raw.log_time[order].tolist()
+        ch = raw.channel[order].tolist()
+        kinds, data = raw.kinds, raw.data
+        start = time.monotonic()
+        next_draw = 0.0
+        for i, c, t in zip(order.tolist(), ch, lt, strict=True):
+            due = (t - t_first) * 1e-9 / args.speed
+            wait = due - (time.monotonic() - start)
+            if wait > 0.001 and stop.wait(wait):
+                break
+            if stop.is_set():
+                break
+            if bus is not None:
+                bus.put_bytes(topics[c], data[i])
+            if feed is not None:
+                feed.feed_raw(topics[c], data[i], t)
+            sent += 1
+            kind = kinds[c]
+            counts[kind or "unknown"] += 1
+            if dashboard is not None and kind in ReplayView.KINDS:
+                try:
+                    m = decode(data[i], kind)
+                except Exception:
+                    m = None
+                if m is not None:
+                    view_state.feed(kind, m)
+                now = time.monotonic()
+                if now >= next_draw:
+                    next_draw = now + 0.25
+                    dashboard.update(view_state.render((t - t_first) * 1e-9, sent))
+        if dashboard is not None:
+            dashboard.update(view_state.render((lt[-1] - t_first) * 1e-9, sent))
     finally:
-        if live is not None:
-            live.stop()
-        if view is not None:
-            view.close()
-        if hub is not None:
-            hub.terminate()
-            try:
-                hub.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                hub.kill()
-                hub.wait(timeout=5)
-        restore_signals()
+        if dashboard is not None:
+            dashboard.stop()
+    return sent, counts
+
+
+def _replay_summary(args: argparse.Namespace, raw, n: int, sent: int, counts, view,
+                    stop: threading.Event, wall0: float) -> int:
     from swarm.launch.report import print_summary
 
     span = (int(raw.log_time.max()) - int(raw.log_time.min())) * 1e-9
-    summary = {"file": args.file, "messages_replayed": sent, "messages_in_log": len(order),
+    summary = {"file": args.file, "messages_replayed": sent, "messages_in_log": n,
                "by_kind": dict(sorted(counts.items())), "log_span_s": round(span, 3),
                "speed": args.speed, "wall_time_s": round(time.monotonic() - wall0, 3),
                "interrupted": stop.is_set()}
@@ -370,10 +415,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         summary["live_view"] = view.url
         summary["viewer_messages"] = view.messages
     print_summary(summary, title=f"swarm replay: {args.file}")
-    return EXIT_OK if sent == len(order) else EXIT_FAIL
+    return EXIT_OK if sent == n else EXIT_FAIL
 
-
-# --- analyze, recover, export ------------------------------------------------------------
 
 class _ProgressBar:
     """A rich progress bar on stderr for mcaplog's progress(stage, done, total), started
