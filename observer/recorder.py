@@ -18,6 +18,7 @@ made from them (README, "Seeing the swarm": why two files).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
@@ -103,18 +104,48 @@ def run_recorder(
     """
     stop = stop or threading.Event()
     restore_signals = install_stop_handlers(stop)
-    queue: deque[tuple[str, bytes, int]] = deque()
-    append = queue.append
-    stats = {"messages": 0, "no_t_ns": 0, "flushes": 0, "max_backlog": 0,
-             "path": None if path is None else str(path), "viewer_messages": 0,
-             "viewer_invalid": 0}
+    drainer = _Drainer(path)
+    try:
+        bus = open_bus(prefix, connect, identity, overrides)
+        clock = WallClock()
+        sync = ClockSync(clock, bus.hub_time_sample)
+        sync.wait_synced(5.0)
+        sync.start()
+        bus.clock = clock
+        try:
+            bus.subscribe_raw(keys.everything(prefix), drainer.on_sample)
+            with contextlib.ExitStack() as closing:  # each file and view closed at the end
+                rec, view, feed = _open_sinks(closing, path, viewer_path, live, on_live,
+                                              metadata)
+                bus.declare_alive("recorder", 0)
+                _record(stop, drainer, rec, view, feed, flush_s)
+                bus.close()  # no more callbacks; then store what is still queued
+                drainer.drain(rec, feed)
+                if feed is not None:
+                    drainer.stats["viewer_messages"] = feed.messages
+                    drainer.stats["viewer_invalid"] = feed.invalid
+        finally:
+            sync.stop()
+            bus.close()
+    finally:
+        restore_signals()
+    return drainer.stats
 
-    def on_sample(key: str, data: bytes, recv_ns: int) -> None:
-        append((key, data, recv_ns))
 
-    def drain(rec: McapRecorder | None, feed: ViewerFeed | None) -> None:
-        # in slices, with a short sleep between them: the writer holds the GIL while it
-        # works, and Zenoh's thread needs it for every sample it hands over
+class _Drainer:
+    """The queue Zenoh's callback appends to, and its drain into the files: in slices,
+    with a short sleep between them (the writer holds the GIL while it works, and
+    Zenoh's thread needs it for every sample it hands over)."""
+
+    def __init__(self, path) -> None:
+        self.queue: deque[tuple[str, bytes, int]] = deque()
+        self.on_sample = lambda key, data, recv_ns: self.queue.append((key, data, recv_ns))
+        self.stats = {"messages": 0, "no_t_ns": 0, "flushes": 0, "max_backlog": 0,
+                      "path": None if path is None else str(path), "viewer_messages": 0,
+                      "viewer_invalid": 0}
+
+    def drain(self, rec: McapRecorder | None, feed: ViewerFeed | None) -> None:
+        queue, stats = self.queue, self.stats
         while queue:
             n = min(len(queue), _SLICE)
             stats["max_backlog"] = max(stats["max_backlog"], len(queue))
@@ -136,64 +167,45 @@ def run_recorder(
             if queue:
                 time.sleep(_YIELD_S)
 
-    rec: McapRecorder | None = None
-    view: ViewerFile | None = None
-    server = None
-    try:
-        bus = open_bus(prefix, connect, identity, overrides)
-        clock = WallClock()
-        sync = ClockSync(clock, bus.hub_time_sample)
-        sync.wait_synced(5.0)
-        sync.start()
-        bus.clock = clock
-        try:
-            bus.subscribe_raw(keys.everything(prefix), on_sample)
-            sinks: list = []
-            try:
-                if path is not None:
-                    rec = McapRecorder(path, metadata=metadata)
-                if viewer_path is not None:
-                    md = dict(metadata or {})
-                    if path is not None:
-                        md["raw_log"] = str(path)
-                    view = ViewerFile(viewer_path, metadata=md)
-                    sinks.append(view)
-                if live is not None:
-                    from swarm.log.viewer import channel_schemas
-                    from swarm.net.foxglove_ws import LiveView
 
-                    server = LiveView(live[0], live[1], channel_schemas)
-                    sinks.append(server)
-                    if on_live is not None:
-                        on_live(server.url)
-                feed = ViewerFeed(SceneInfo.from_metadata(metadata or {}), sinks) \
-                    if sinks else None
-                bus.declare_alive("recorder", 0)
-                next_flush = time.monotonic() + flush_s
-                while not stop.wait(DRAIN_S):
-                    drain(rec, feed)
-                    if time.monotonic() >= next_flush:
-                        if rec is not None:
-                            rec.flush(fsync=True)
-                        if view is not None:
-                            view.flush()
-                        stats["flushes"] += 1
-                        next_flush = time.monotonic() + flush_s
-                bus.close()  # no more callbacks; then store what is still queued
-                drain(rec, feed)
-                if feed is not None:
-                    stats["viewer_messages"] = feed.messages
-                    stats["viewer_invalid"] = feed.invalid
-            finally:
-                for closer in (rec, view, server):
-                    if closer is not None:
-                        closer.close()
-        finally:
-            sync.stop()
-            bus.close()
-    finally:
-        restore_signals()
-    return stats
+def _open_sinks(closing: contextlib.ExitStack, path, viewer_path, live, on_live, metadata):
+    """The raw log, the viewer file and the live view that are asked for, each closed by
+    ``closing``; returns (recorder, viewer file, the viewer feed into file and view)."""
+    rec = view = None
+    sinks: list = []
+    if path is not None:
+        rec = closing.enter_context(contextlib.closing(McapRecorder(path, metadata=metadata)))
+    if viewer_path is not None:
+        md = dict(metadata or {})
+        if path is not None:
+            md["raw_log"] = str(path)
+        view = closing.enter_context(contextlib.closing(ViewerFile(viewer_path, metadata=md)))
+        sinks.append(view)
+    if live is not None:
+        from swarm.log.viewer import channel_schemas
+        from swarm.net.foxglove_ws import LiveView
+
+        server = closing.enter_context(contextlib.closing(
+            LiveView(live[0], live[1], channel_schemas)))
+        sinks.append(server)
+        if on_live is not None:
+            on_live(server.url)
+    feed = ViewerFeed(SceneInfo.from_metadata(metadata or {}), sinks) if sinks else None
+    return rec, view, feed
+
+
+def _record(stop: threading.Event, drainer: _Drainer, rec, view, feed, flush_s: float) -> None:
+    """Drain every DRAIN_S, flush (and fsync the raw log) every flush_s, until stopped."""
+    next_flush = time.monotonic() + flush_s
+    while not stop.wait(DRAIN_S):
+        drainer.drain(rec, feed)
+        if time.monotonic() >= next_flush:
+            if rec is not None:
+                rec.flush(fsync=True)
+            if view is not None:
+                view.flush()
+            drainer.stats["flushes"] += 1
+            next_flush = time.monotonic() + flush_s
 
 
 def open_bus(prefix: str, connect: list[str], identity: Identity | None = None,
