@@ -310,7 +310,13 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    """Register the subcommands on the ``swarm`` parser."""
+    """Register the subcommands on the ``swarm`` parser, one function each."""
+    for add in (_add_sim, _add_launch, _add_plan, _add_hub, _add_agent, _add_observer,
+                _add_supervisor):
+        add(sub, common)
+
+
+def _add_sim(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("sim", parents=[common], help="run a scenario in the lockstep twin",
                        description="Run every node of a run (robots, observer, supervisor) "
                                    "in one process on a simulated clock: the same objects as "
@@ -326,6 +332,8 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     fault_options(p, hub=False)
     p.set_defaults(func=cmd_sim)
 
+
+def _add_launch(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("launch", parents=[common],
                        help="run a scenario as N agent processes over Zenoh",
                        description="Start a hub (Zenoh router on loopback), the observer, the "
@@ -355,6 +363,8 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     fault_options(p)
     p.set_defaults(func=cmd_launch)
 
+
+def _add_plan(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("plan", help="plan the ensemble's motion through obstacles",
                        description="Minimum-energy path in the abstract space (docs/math.md "
                                    "section 9) for a scenario with a [plan] table.")
@@ -364,6 +374,8 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--json", metavar="PATH", help="write the plan as JSON")
     p.set_defaults(func=cmd_plan)
 
+
+def _add_hub(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("hub", help="run the Zenoh router that every process connects to")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"port to listen on (default {DEFAULT_PORT}; 0: a free one, printed)")
@@ -383,6 +395,8 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     secure_options(p)
     p.set_defaults(func=cmd_hub)
 
+
+def _add_agent(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("agent", parents=[common], help="run one robot process")
     p.add_argument("--id", type=int_at_least(0), required=True, help="robot id (0..N-1)")
     p.add_argument("--scope", choices=("cells", "all"), default="cells",
@@ -404,17 +418,20 @@ def add_subcommands(sub: argparse._SubParsersAction, common: argparse.ArgumentPa
     net_fault_options(p)
     p.set_defaults(func=cmd_agent)
 
+
+def _add_observer(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("observer", parents=[common],
                        help="run the observer (computes and publishes abstract states)")
     p.add_argument("--rate-hz", type=positive_float, help="observer rate (default: scenario)")
     net_options(p)
     p.set_defaults(func=cmd_observer)
 
+
+def _add_supervisor(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("supervisor", parents=[common],
                        help="run the supervisor (publishes goals)")
     p.add_argument("--start-timeout", type=positive_float, default=60.0,
                    help="start even if not every robot is alive after this many seconds")
     net_options(p)
     p.set_defaults(func=cmd_supervisor)
-
 
