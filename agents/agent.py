@@ -15,7 +15,7 @@ from swarm.mission.faults import NetFault
 from swarm.net.faults import LinkFaults
 from swarm.net.host import WallClock, open_clocked, run_node
 from swarm.net.security import Identity
-from swarm.net.zenoh_bus import stop_on_signals
+from swarm.net.signals import stop_on_signals
 from swarm.nodes.robot import RobotConfig, RobotNode
 
 __all__ = ["run_agent"]

@@ -18,7 +18,7 @@ def running_hub(name: str, deadline_s: float = 30.0, secure: str | None = None,
     PID.  Exits with a one-line message if it does not listen within ``deadline_s``.
     ``secure``: a key directory (``swarm keys init``): the hub on TLS with access control
     for ``prefix``."""
-    from swarm.net.zenoh_bus import free_port, wait_for_port
+    from swarm.net.ports import free_port, wait_for_port
 
     port = free_port()
     sec = [] if secure is None else ["--secure", secure, "--prefix", prefix]

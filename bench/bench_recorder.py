@@ -29,7 +29,8 @@ sys.path.insert(0, str(ROOT))
 from swarm.core.qp import QPReport  # noqa: E402
 from swarm.core.tick import TickResult  # noqa: E402
 from swarm.log.mcaplog import McapRecorder, read_raw  # noqa: E402
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port  # noqa: E402
+from swarm.net.ports import free_port, wait_for_port  # noqa: E402
+from swarm.net.zenoh_bus import Bus  # noqa: E402
 from swarm.observer.recorder import publish_time_of  # noqa: E402
 from swarm.wire import encode, keys, robot_state_msg  # noqa: E402
 
@@ -94,7 +95,8 @@ def _publish_at(bus: Bus, prefix: str, rate: float, seconds: float) -> tuple[int
 _COUNTER = """
 import sys, threading
 sys.path.insert(0, sys.argv[4])
-from swarm.net.zenoh_bus import Bus, stop_on_signals
+from swarm.net.signals import stop_on_signals
+from swarm.net.zenoh_bus import Bus
 stop = stop_on_signals()
 counts = {}
 def on_sample(key, data, recv_ns):

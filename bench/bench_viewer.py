@@ -155,7 +155,7 @@ def _launch(window_s: float, viewer: bool, live: bool, tmp: Path, n: int = 20) -
     from rich.console import Console
 
     from swarm.launch.launcher import LaunchOptions, run_launch
-    from swarm.net.zenoh_bus import free_port, wait_for_port
+    from swarm.net.ports import free_port, wait_for_port
 
     sc = load_scenario("paper-20-robots").with_overrides(robots=n, duration_s=window_s + 6.0)
     args = ["paper-20-robots", "-n", str(n), "--duration", str(window_s + 6.0)]

@@ -98,8 +98,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
 # --- roles -----------------------------------------------------------------------------
 
 def cmd_hub(args: argparse.Namespace) -> int:
+    from swarm.net.ports import free_port, parse_endpoint
     from swarm.net.security import acl_config
-    from swarm.net.zenoh_bus import free_port, parse_endpoint, run_hub, stop_on_signals
+    from swarm.net.signals import stop_on_signals
+    from swarm.net.zenoh_bus import run_hub
 
     if not 0 <= args.port < 65536:
         raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
@@ -190,7 +192,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if args.port is not None and not 0 <= args.port < 65536:
         raise UsageError(f"--port must be in 0..65535, 0 for a free one (got {args.port})")
     if args.port:
-        from swarm.net.zenoh_bus import port_free
+        from swarm.net.ports import port_free
 
         if not port_free(args.port):
             raise UsageError(f"port {args.port} on 127.0.0.1 is in use (another program, or "
@@ -213,7 +215,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     live = live_address(args)
     if live is not None:
         if live[1] == 0:
-            from swarm.net.zenoh_bus import free_port
+            from swarm.net.ports import free_port
 
             live = (live[0], free_port())
         check_view_port(*live)

@@ -255,7 +255,7 @@ PROTOCOLS = ("tcp", "udp", "tls")
 
 def connect_endpoints(args: argparse.Namespace) -> list[str]:
     """The ``--connect`` endpoints: tcp/, udp/ or (with ``--secure``) tls/ HOST:PORT."""
-    from swarm.net.zenoh_bus import parse_endpoint
+    from swarm.net.ports import parse_endpoint
 
     secure = bool(getattr(args, "secure", None))
     eps = args.connect or [f"{'tls' if secure else 'tcp'}/127.0.0.1:{DEFAULT_PORT}"]

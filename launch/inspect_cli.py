@@ -189,7 +189,7 @@ def _until(args: argparse.Namespace) -> float:
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
-    from swarm.net.zenoh_bus import install_stop_handlers
+    from swarm.net.signals import install_stop_handlers
 
     lis = _Listener(args)
     stop = threading.Event()
@@ -226,7 +226,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
 
 
 def cmd_hz(args: argparse.Namespace) -> int:
-    from swarm.net.zenoh_bus import install_stop_handlers
+    from swarm.net.signals import install_stop_handlers
 
     lis = _Listener(args)
     stop = threading.Event()

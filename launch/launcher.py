@@ -31,15 +31,11 @@ from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
 from swarm.net.clock import WallClock
 from swarm.net.host import open_clocked
+from swarm.net.ports import free_port, wait_for_port
 from swarm.net.sched import lower_priority
 from swarm.net.security import KeyDir
-from swarm.net.zenoh_bus import (
-    Bus,
-    free_port,
-    install_stop_handlers,
-    load_zenoh_config,
-    wait_for_port,
-)
+from swarm.net.signals import install_stop_handlers
+from swarm.net.zenoh_bus import Bus, load_zenoh_config
 from swarm.wire import event_msg, keys, kind_of_key
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]

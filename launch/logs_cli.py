@@ -28,7 +28,7 @@ from swarm.launch.common import (
     write_json,
 )
 from swarm.launch.viewing import foxglove_options
-from swarm.net.zenoh_bus import install_stop_handlers
+from swarm.net.signals import install_stop_handlers
 
 __all__ = ["add_log_subcommands", "cmd_record", "cmd_replay", "cmd_analyze", "cmd_recover",
            "cmd_export", "default_recovered_path"]
@@ -76,7 +76,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     live = live_address(args)
     if args.file is None and live is None:
         raise UsageError("give FILE.mcap, --foxglove [PORT], or both")
-    from swarm.net.zenoh_bus import reachable
+    from swarm.net.ports import reachable
 
     if not reachable(connect):
         raise UsageError(f"no hub answers at {', '.join(connect)}: start one there "
@@ -301,7 +301,7 @@ def _replay_view(view_at, raw):
 def _replay_hub(args: argparse.Namespace):
     """A hub of its own (--port) or the one to join (--connect): (process or None,
     endpoints)."""
-    from swarm.net.zenoh_bus import free_port, reachable, wait_for_port
+    from swarm.net.ports import free_port, reachable, wait_for_port
 
     if args.port is not None:
         port = args.port or free_port()

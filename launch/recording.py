@@ -118,7 +118,7 @@ def wait_for_recorder(proc: subprocess.Popen, path: str | None, deadline_s: floa
     """Wait until the recorder has written its header (its subscriber is declared by
     then), or, recording nothing, until its live view listens; False at the deadline.
     Raises RuntimeError if the recorder exits."""
-    from swarm.net.zenoh_bus import wait_for_port
+    from swarm.net.ports import wait_for_port
 
     end = time.monotonic() + deadline_s
     while time.monotonic() < end:

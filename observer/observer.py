@@ -8,7 +8,7 @@ import threading
 
 from swarm.net.host import open_clocked, run_node
 from swarm.net.security import Identity
-from swarm.net.zenoh_bus import stop_on_signals
+from swarm.net.signals import stop_on_signals
 from swarm.nodes.observer import ObserverNode
 
 __all__ = ["run_observer"]

@@ -31,7 +31,8 @@ from swarm.log.mcaplog import McapRecorder
 from swarm.log.viewer import SceneInfo, ViewerFeed, ViewerFile
 from swarm.net.clock import ClockSync, WallClock
 from swarm.net.security import Identity
-from swarm.net.zenoh_bus import Bus, install_stop_handlers
+from swarm.net.signals import install_stop_handlers
+from swarm.net.zenoh_bus import Bus
 from swarm.wire import keys
 
 __all__ = ["run_recorder", "publish_time_of", "open_bus"]

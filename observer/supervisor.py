@@ -9,7 +9,7 @@ import threading
 from swarm.mission.scenario import Scenario
 from swarm.net.host import open_clocked, run_node
 from swarm.net.security import Identity
-from swarm.net.zenoh_bus import stop_on_signals
+from swarm.net.signals import stop_on_signals
 from swarm.nodes.from_scenario import supervisor_node
 
 __all__ = ["run_supervisor"]

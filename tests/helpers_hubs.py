@@ -150,7 +150,7 @@ def run_two_hubs(log_dir: Path, keys: str | None, scenario: str, robots: int, on
     sec = ["--secure", keys] if keys else []
     ns_a = machines.ns_a if machines else None
     ns_b = machines.ns_b if machines else None
-    from swarm.net.zenoh_bus import free_port
+    from swarm.net.ports import free_port
 
     port_a = free_port()
     port_b = port_a if machines else free_port()  # two namespaces: the same port on each

@@ -76,7 +76,7 @@ def launch_summary(tmp_path: Path, *args: str, timeout: float = 240.0) -> tuple[
     """Run ``swarm launch ARGS --headless`` on a free port; its exit status and summary."""
     import json
 
-    from swarm.net.zenoh_bus import free_port
+    from swarm.net.ports import free_port
 
     out = tmp_path / f"launch-{time.monotonic_ns()}.json"
     proc = subprocess.Popen(

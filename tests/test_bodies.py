@@ -19,7 +19,8 @@ from helpers_proc import EXAMPLES, ROOT, end_process, swarm_cmd, wait_until
 from swarm.core.drive import reference_point_of
 from swarm.core.tick import stop_tick
 from swarm.mission.scenario import initial_poses, load_scenario
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.net.ports import free_port, wait_for_port
+from swarm.net.zenoh_bus import Bus
 from swarm.nodes.bodies import BODY_GRACE_S, GoneTracker
 from swarm.nodes.robot import cell_of
 from swarm.wire import abstract_msg, encode_brief, goal_msg, keys, robot_state_msg

@@ -11,7 +11,8 @@ import time
 import pytest
 from helpers_proc import end_process, swarm_cmd, wait_until
 
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.net.ports import free_port, wait_for_port
+from swarm.net.zenoh_bus import Bus
 from swarm.wire import BRIEF, SCHEMA_VERSION, encode_brief, keys
 
 pytestmark = pytest.mark.slow

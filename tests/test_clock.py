@@ -13,7 +13,8 @@ from helpers_proc import EXAMPLES, end_process, launch_summary, swarm_cmd
 
 from swarm.mission.faults import FaultError, parse_fault_args
 from swarm.net.clock import MAX_RTT_S, ClockSample, ClockSync, WallClock, best_offset
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.net.ports import free_port, wait_for_port
+from swarm.net.zenoh_bus import Bus
 
 
 def test_the_estimate_keeps_the_shortest_round_trip():

@@ -22,8 +22,8 @@ from helpers_proc import (
 )
 
 from swarm.launch.common import EXIT_INTERRUPTED
+from swarm.net.ports import free_port
 from swarm.net.sched import thread_names
-from swarm.net.zenoh_bus import free_port
 
 pytestmark = pytest.mark.slow
 

@@ -18,7 +18,8 @@ from helpers_proc import EXAMPLES, end_process, launch_summary, swarm_cmd, wait_
 
 from swarm.log.mcaplog import read_messages
 from swarm.mission.faults import FaultError, parse_fault_args
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.net.ports import free_port, wait_for_port
+from swarm.net.zenoh_bus import Bus
 from swarm.wire import BRIEF, SCHEMA_VERSION, encode, encode_brief
 
 pytestmark = pytest.mark.reliability

@@ -22,7 +22,7 @@ import pytest
 from helpers_proc import EXAMPLES, end_process, swarm_cmd
 from viewer_rules import mcap_channel_errors, official_foxglove_schemas
 
-from swarm.net.zenoh_bus import free_port, wait_for_port
+from swarm.net.ports import free_port, wait_for_port
 
 pytestmark = pytest.mark.slow
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (Foxglove's app too)

@@ -32,7 +32,8 @@ from swarm.mission.auction import (
 )
 from swarm.mission.groups import SplitRequest
 from swarm.net.host import WallClock, run_node
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.net.ports import free_port, wait_for_port
+from swarm.net.zenoh_bus import Bus
 from swarm.nodes.robot import RobotConfig, RobotNode
 from swarm.wire import bid_request, keys
 

@@ -21,7 +21,8 @@ import pytest
 from swarm.log.analysis import analyze
 from swarm.log.mcaplog import is_truncated, read_messages, read_raw, recover
 from swarm.mission.scenario import EXAMPLES_DIR
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.net.ports import free_port, wait_for_port
+from swarm.net.zenoh_bus import Bus
 from swarm.wire import kind_of_key
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

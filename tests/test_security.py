@@ -18,6 +18,7 @@ from helpers_proc import EXAMPLES, end_process, swarm_cmd, wait_until
 
 from swarm.launch.cli import main
 from swarm.net.errors import HubRefused
+from swarm.net.ports import free_port, wait_for_port
 from swarm.net.security import (
     LAUNCHER_EVENTS,
     MANIFEST,
@@ -28,7 +29,7 @@ from swarm.net.security import (
     create_key_dir,
     role_rights,
 )
-from swarm.net.zenoh_bus import Bus, free_port, wait_for_port
+from swarm.net.zenoh_bus import Bus
 from swarm.wire import WireError, decode, encode, event_msg, goal_msg, key_matches, keys
 
 

@@ -13,7 +13,7 @@ from helpers_proc import EXAMPLES, swarm_cmd
 
 from swarm.launch.cli import main
 from swarm.launch.report import ProgressLine, error_text
-from swarm.net.zenoh_bus import free_port, port_free, reachable
+from swarm.net.ports import free_port, port_free, reachable
 
 PAPER4 = str(EXAMPLES / "paper-4-robots.toml")
 

@@ -16,7 +16,7 @@ from swarm.log.analysis import analyze
 from swarm.log.mcaplog import McapRecorder, run_metadata
 from swarm.mission.faults import parse_fault_args
 from swarm.mission.scenario import EXAMPLES_DIR, load_scenario
-from swarm.net.zenoh_bus import free_port
+from swarm.net.ports import free_port
 from swarm.sim.twin import run_twin
 
 EXAMPLES = sorted(p.stem for p in EXAMPLES_DIR.glob("*.toml"))

@@ -11,7 +11,7 @@ import tomllib
 import pytest
 from helpers_proc import EXAMPLES, end_process, swarm_cmd
 
-from swarm.net.zenoh_bus import free_port
+from swarm.net.ports import free_port
 
 pytestmark = pytest.mark.slow
 

@@ -161,7 +161,7 @@ def run_node(node: Node, bus: Bus, clock: WallClock, stop: threading.Event,
         node: the node (its first step is at its ``next_step_ns``).
         bus: an open Zenoh bus (the caller closes it).
         clock: the swarm's clock; it also stamps what the bus receives.
-        stop: set it (SIGINT/SIGTERM do, :func:`swarm.net.zenoh_bus.stop_on_signals`) to end.
+        stop: set it (SIGINT/SIGTERM do, :func:`swarm.net.signals.stop_on_signals`) to end.
         faults: injected faults of the node's outgoing robot states.
         io_nice: run Zenoh's threads this many nice levels below the loop (Linux).
         duration_s: end after this long.

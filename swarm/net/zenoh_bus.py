@@ -30,6 +30,7 @@ import zenoh
 from swarm.net import DEFAULT_PORT
 from swarm.net.clock import ClockSample, ClockSync, WallClock, best_offset
 from swarm.net.errors import HubRefused, ZenohConfigError
+from swarm.net.ports import parse_endpoint, port_open
 from swarm.net.sched import nice_at_least, nice_of, thread_names
 from swarm.net.security import Identity
 from swarm.wire import (
@@ -46,9 +47,8 @@ from swarm.wire import (
     validate,
 )
 
-__all__ = ["Bus", "BusError", "zenoh_config", "free_port", "wait_for_port", "port_free",
-           "reachable", "DEFAULT_PORT", "HubRefused", "ZenohConfigError", "load_zenoh_config",
-           "run_hub", "parse_endpoint"]
+__all__ = ["Bus", "BusError", "zenoh_config", "DEFAULT_PORT", "HubRefused",
+           "ZenohConfigError", "load_zenoh_config", "run_hub"]
 
 
 class BusError(HubRefused):
@@ -71,50 +71,6 @@ _log = logging.getLogger("swarm.net.zenoh_bus")
 CONNECT_TIMEOUT_MS = 10000
 
 
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free on ``host`` right now (tests and launches pick their own)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def port_free(port: int, host: str = "127.0.0.1") -> bool:
-    """True if nothing listens on ``host:port`` (this process can bind it now)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-        return True
-
-
-def reachable(endpoints: list[str], deadline_s: float = 2.0) -> bool:
-    """True if a TCP connection to one of ``endpoints`` (``tcp/HOST:PORT``, ``tls/...``)
-    succeeds within the deadline: something listens there (a command that needs a hub
-    now says so at once instead of waiting for Zenoh's connect timeout)."""
-    end = time.monotonic() + deadline_s
-    hosts = []
-    for e in endpoints:
-        proto, _, addr = e.partition("/")
-        host, _, port = addr.rpartition(":")
-        if proto != "tcp":
-            return True  # (a TLS listener holds back its next connection after a bare probe)
-        if port.isdigit():
-            hosts.append((host.strip("[]"), int(port)))
-    if not hosts:
-        return True  # not a TCP address: let Zenoh tell
-    while True:
-        for host, port in hosts:
-            try:
-                with socket.create_connection((host, port), timeout=0.2):
-                    return True
-            except OSError:
-                pass
-        if time.monotonic() >= end:
-            return False
-        time.sleep(0.05)
-
-
 def _why(exc: Exception, listen: list[str] | None, connect: list[str] | None) -> str:
     """zenoh's error as one line, with the fix where there is one."""
     text = " ".join(str(exc).split())
@@ -128,18 +84,6 @@ def _why(exc: Exception, listen: list[str] | None, connect: list[str] | None) ->
         return (f"no hub answered at {where}: start one there (swarm hub --port PORT), check "
                 f"the address, or give --port 0 where a command can start its own")
     return short
-
-
-def wait_for_port(host: str, port: int, deadline_s: float) -> bool:
-    """Poll a TCP connect until the hub listens or the deadline passes (startup only)."""
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        try:
-            with socket.create_connection((host, port), timeout=0.2):
-                return True
-        except OSError:
-            time.sleep(0.05)
-    return False
 
 
 _log_ready = False
@@ -251,25 +195,6 @@ def zenoh_config(
     if overrides:
         _apply_overrides(conf, overrides)
     return conf
-
-
-def parse_endpoint(ep: str) -> tuple[str, str, int]:
-    """``tcp/HOST:PORT`` -> (proto, host, port); ValueError if it is not one.  IPv6 hosts
-    in brackets (``tls/[::1]:7447``)."""
-    proto, sep, rest = ep.partition("/")
-    rest = rest.split("#", 1)[0].split("?", 1)[0]
-    host, colon, port = rest.rpartition(":")
-    if not sep or not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"not an endpoint: {ep!r}")
-    return proto, host.strip("[]"), int(port)
-
-
-def _port_open(host: str, port: int, timeout_s: float = 0.5) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return True
-    except OSError:
-        return False
 
 
 def diagnose(ep: str, identity: Identity | None, timeout_s: float = 1.0) -> str | None:
@@ -405,7 +330,7 @@ class Bus:
                 continue
             # (a TLS listener that sees a connection close before its handshake holds
             # back the next one by about 100 ms: tls/ is tried without looking first)
-            if proto == "tls" or _port_open(host, port):
+            if proto == "tls" or port_open(host, port):
                 reachable.append(ep)
         if reachable:
             try:
@@ -856,36 +781,6 @@ class Drained:
             if fields is not None:
                 callback(fields)
         return n
-
-
-def install_stop_handlers(stop: threading.Event) -> Callable[[], None]:
-    """Let SIGINT and SIGTERM set ``stop``; returns a function restoring the old handlers.
-
-    A handler that only sets a flag while the main thread blocks in Zenoh hangs the
-    process (docs/architecture.md, "Zenoh, as measured"): loops wait on the Event
-    instead.  Handlers can only be installed from the main thread; elsewhere (tests)
-    nothing is installed.
-    """
-    import signal
-
-    prev: dict = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            prev[sig] = signal.signal(sig, lambda *_: stop.set())
-
-    def restore() -> None:
-        for sig, handler in prev.items():
-            signal.signal(sig, handler)
-
-    return restore
-
-
-def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
-    """The Event a process's main loop waits on, set by SIGINT and SIGTERM (for process
-    entry points, which never give the handlers back)."""
-    stop = stop or threading.Event()
-    install_stop_handlers(stop)
-    return stop
 
 
 def run_hub(port: int, host: str = "127.0.0.1", stop: threading.Event | None = None,
