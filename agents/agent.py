@@ -9,10 +9,8 @@ from __future__ import annotations
 import logging
 import threading
 
-import numpy as np
-
 from swarm.mission.faults import NetFault
-from swarm.net.faults import LinkFaults
+from swarm.net.faults import link_faults_for
 from swarm.net.host import WallClock, open_clocked, run_node
 from swarm.net.security import Identity
 from swarm.net.signals import stop_on_signals
@@ -49,8 +47,7 @@ def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
     """
     stop = stop_on_signals(stop)
     net = net or NetFault()
-    faults = LinkFaults(net.latency_ms / 1e3, net.jitter_ms / 1e3, net.loss,
-                        np.random.default_rng([cfg.seed, cfg.rid, 7]))
+    faults = link_faults_for(net, cfg.seed, cfg.rid)
     bus, synced, sync = open_clocked(cfg.prefix, connect, identity, overrides,
                                      skew_ns=round(skew_ms * 1e6))
     clock = clock or synced

@@ -43,6 +43,7 @@ from swarm.launch.common import (
 from swarm.launch.viewing import foxglove_options
 from swarm.mission.faults import parse_fault_args
 from swarm.net import DEFAULT_PORT
+from swarm.nodes.supervisor import START_TIMEOUT_S
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -301,8 +302,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
            "waypoints": res.waypoints.tolist(), "timing": timing}
     write_json(args.json, out)
     if args.plot:
-        p = sc.plan.bounds
-        bounds = None if p is None else (p[0], p[2], p[1], p[3])
+        bounds = sc.plan.planner_bounds
         try:
             plot_plan(res, list(sc.obstacles), args.plot, sc.plan.k_sigma, sc.robot.rho, bounds)
         except OSError as exc:
@@ -432,7 +432,7 @@ def _add_observer(sub: argparse._SubParsersAction, common: argparse.ArgumentPars
 def _add_supervisor(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("supervisor", parents=[common],
                        help="run the supervisor (publishes goals)")
-    p.add_argument("--start-timeout", type=positive_float, default=60.0,
+    p.add_argument("--start-timeout", type=positive_float, default=START_TIMEOUT_S,
                    help="start even if not every robot is alive after this many seconds")
     net_options(p)
     p.set_defaults(func=cmd_supervisor)

@@ -26,7 +26,7 @@ import numpy as np
 from swarm.core.abstraction import abstract_error
 from swarm.core.tick import obstacle_edges
 from swarm.launch.report import ProgressLine, error_text, fault_status, robot_status
-from swarm.log.summary import SummaryBuilder, truth_of
+from swarm.log.summary import SummaryBuilder, stopped_because, truth_of
 from swarm.mission.faults import FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
 from swarm.net.clock import WallClock
@@ -36,6 +36,7 @@ from swarm.net.sched import lower_priority
 from swarm.net.security import KeyDir
 from swarm.net.signals import install_stop_handlers
 from swarm.net.zenoh_bus import Bus, load_zenoh_config
+from swarm.nodes.supervisor import START_TIMEOUT_S
 from swarm.wire import event_msg, keys, kind_of_key
 
 __all__ = ["LaunchOptions", "Launcher", "run_launch"]
@@ -48,7 +49,7 @@ class LaunchOptions:
     port: int | None = None
     prefix: str = "swarm"
     headless: bool = False
-    start_timeout_s: float = 60.0
+    start_timeout_s: float = START_TIMEOUT_S
     extra_agent_args: list[str] = field(default_factory=list)
     log_dir: Path | None = None
     faults: FaultPlan = field(default_factory=FaultPlan)
@@ -606,8 +607,7 @@ class _Run:
         opts, launcher, sc = self.opts, self.launcher, self.sc
         summary["agents_started"] = len(set(launcher.agent_pids()))
         summary.update(exit_report(launcher.children))
-        summary["stopped_because"] = "stalled" if self.reason == "duration" and \
-            summary.get("stalled") else self.reason
+        summary["stopped_because"] = stopped_because(self.reason, summary)
         summary["security"] = launcher.security
         if self.clock_report:
             summary["clock"] = self.clock_report

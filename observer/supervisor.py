@@ -11,6 +11,7 @@ from swarm.net.host import open_clocked, run_node
 from swarm.net.security import Identity
 from swarm.net.signals import stop_on_signals
 from swarm.nodes.from_scenario import supervisor_node
+from swarm.nodes.supervisor import START_TIMEOUT_S
 
 __all__ = ["run_supervisor"]
 
@@ -18,7 +19,7 @@ _log = logging.getLogger("swarm.supervisor")
 
 
 def run_supervisor(sc: Scenario, prefix: str, connect: list[str],
-                   expected_robots: int | None = None, start_timeout_s: float = 30.0,
+                   expected_robots: int | None = None, start_timeout_s: float = START_TIMEOUT_S,
                    stop: threading.Event | None = None,
                    duration_s: float | None = None, identity: Identity | None = None,
                    overrides: dict | None = None) -> dict:

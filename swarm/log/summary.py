@@ -42,6 +42,12 @@ _EXTRAPOLATE_CAP_S = 0.5
 _X_NAMES = ("mu1", "mu2", "theta", "s1", "s2")
 
 
+def stopped_because(reason: str, summary: dict) -> str:
+    """Why a run stopped, as the summary says it: "stalled" when the duration ran out
+    while a group was stalled, else the runner's own reason (the twin's, the launcher's)."""
+    return "stalled" if reason == "duration" and summary.get("stalled") else reason
+
+
 def truth_of(estimator: str) -> str:
     """Where a run's true group states come from: the observer's abstract states, or,
     with the consensus estimator (the observer only a monitor), the robots' positions."""

@@ -165,9 +165,7 @@ def planned_goals(sc: Scenario, start: np.ndarray):
     assert p is not None
     lattice = Lattice.regular(p.mu1, p.mu2, p.step, p.n_theta, list(p.s1), list(p.s2))
     st = np.asarray(p.start if p.start is not None else start, dtype=float)
-    # the scenario writes regions as [xmin, ymin, xmax, ymax]; the planner takes
-    # (xmin, xmax, ymin, ymax)
-    bounds = None if p.bounds is None else (p.bounds[0], p.bounds[2], p.bounds[1], p.bounds[3])
+    bounds = p.planner_bounds
     res = plan(st, np.asarray(p.goal), list(sc.obstacles), lattice, sc.robots,
                sc.robot.epsilon, p.alpha, p.beta, p.gamma, r0=p.r0, k_sigma=p.k_sigma,
                rho=sc.robot.rho, bounds=bounds, potential_kind=p.potential)

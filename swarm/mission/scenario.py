@@ -78,7 +78,13 @@ class PlanSpec:
     r0: float | None
     k_sigma: float
     potential: str
-    bounds: tuple[float, float, float, float] | None
+    bounds: tuple[float, float, float, float] | None  # as written: xmin, ymin, xmax, ymax
+
+    @property
+    def planner_bounds(self) -> tuple[float, float, float, float] | None:
+        """The workspace as the planner takes it: (xmin, xmax, ymin, ymax)."""
+        b = self.bounds
+        return None if b is None else (b[0], b[2], b[1], b[3])
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +127,8 @@ class TrajectorySpec:
 #: How plans, splits and merges pass their goals: "min-time" (a trajectory timed as
 #: fast as the robots can follow) or "waypoints" (set points, one after another).
 TIMINGS = ("min-time", "waypoints")
+#: An intermediate goal is reached within this many times the convergence tolerance.
+WAYPOINT_SCALE = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,7 +159,7 @@ class Scenario:
     plan: PlanSpec | None = None
     split: SplitSpec | None = None
     merge: MergeSpec | None = None
-    waypoint_scale: float = 3.0
+    waypoint_scale: float = WAYPOINT_SCALE
     stall_window_s: float = 10.0  # a group is stuck when L has not fallen ...
     stall_fraction: float = 0.05  # ... by this fraction over the window
     estimator: str = "observer"  # "observer" or "consensus" (docs/consensus.md)
@@ -484,7 +492,7 @@ def _parse_convergence(cv: dict) -> dict:
                       _positive(cv.get("angle_rad", 0.05), "convergence.angle_rad"),
                       _positive(cv.get("shape_m2", 0.05), "convergence.shape_m2")),
         "hold_s": _positive(cv.get("hold_s", 1.0), "convergence.hold_s", True),
-        "waypoint_scale": _positive(cv.get("waypoint_scale", 3.0),
+        "waypoint_scale": _positive(cv.get("waypoint_scale", WAYPOINT_SCALE),
                                     "convergence.waypoint_scale"),
         "stall_window_s": _positive(cv.get("stall_window_s", 10.0),
                                     "convergence.stall_window_s"),

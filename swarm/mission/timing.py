@@ -189,8 +189,7 @@ def trajectory_maker(sc, n: int):
     if sc.obstacles:
         p = sc.plan
         k_sigma = 1.0 if p is None else p.k_sigma
-        bounds = None if p is None or p.bounds is None else (
-            p.bounds[0], p.bounds[2], p.bounds[1], p.bounds[3])
+        bounds = None if p is None else p.planner_bounds
         obstacles = list(sc.obstacles)
 
         def clear(xs: np.ndarray) -> np.ndarray:

@@ -13,6 +13,14 @@ FAULTED_KINDS = ("robot_state", "estimate")
 __all__ = ["FAULTED_KINDS", "LinkFaults"]
 
 
+def link_faults_for(net, seed: int, rid: int) -> LinkFaults:
+    """A robot's outgoing link faults (its :class:`swarm.mission.faults.NetFault`), with its
+    own generator drawn from the run's seed and its id: the twin and the robot process
+    draw the same losses and delays for the same seed."""
+    return LinkFaults(net.latency_ms / 1e3, net.jitter_ms / 1e3, net.loss,
+                      np.random.default_rng([seed, rid, 7]))
+
+
 class LinkFaults:
     """Whether each outgoing message is lost, and how long it is delayed.
 

@@ -16,7 +16,7 @@ from swarm.mission.groups import planned_goals
 from swarm.mission.scenario import Goal, Scenario, initial_poses, robot_rates
 from swarm.nodes.observer import ObserverNode
 from swarm.nodes.robot import RobotConfig
-from swarm.nodes.supervisor import SupervisorNode
+from swarm.nodes.supervisor import START_TIMEOUT_S, SupervisorNode
 
 __all__ = ["robot_configs", "robot_config", "first_goals", "observer_node", "supervisor_node",
            "observer_clearance"]
@@ -87,7 +87,7 @@ def observer_clearance(sc: Scenario) -> tuple[float, float]:
 
 
 def supervisor_node(sc: Scenario, prefix: str = "swarm", start_ns: int = 0,
-                    expected: int | None = None, start_timeout_s: float = 60.0,
+                    expected: int | None = None, start_timeout_s: float = START_TIMEOUT_S,
                     goals0: tuple[Goal, ...] | None = None) -> SupervisorNode:
     return SupervisorNode(sc, goals0 if goals0 is not None else first_goals(sc), expected,
                           start_timeout_s, prefix, start_ns)

@@ -32,6 +32,9 @@ __all__ = ["SupervisorNode", "GOAL_PERIOD_S", "WAIT_PERIOD_S", "TRAJECTORY_PERIO
 
 #: How often the goals are published once the mission runs.
 GOAL_PERIOD_S = 0.2
+#: The supervisor starts the mission when every expected robot is alive, or after this
+#: long anyway (s; ``--start-timeout``).
+START_TIMEOUT_S = 60.0
 #: A trajectory is sent again this often (a robot that starts late, or lost it, has it
 #: within this long; until then it steers by the goals, the reference of the moment).
 TRAJECTORY_PERIOD_S = 1.0
@@ -71,7 +74,7 @@ class SupervisorNode(Node):
     """
 
     def __init__(self, sc: Scenario, goals0: tuple[Goal, ...] | None = None,
-                 expected: int | None = None, start_timeout_s: float = 60.0,
+                 expected: int | None = None, start_timeout_s: float = START_TIMEOUT_S,
                  prefix: str = "swarm", start_ns: int = 0) -> None:
         super().__init__("supervisor", 0, prefix)
         self.watches = ("agent",)

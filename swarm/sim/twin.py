@@ -34,10 +34,10 @@ from swarm.core.control import lyapunov
 from swarm.core.drive import integrate_unicycle, reference_point
 from swarm.core.neighbors import candidate_pairs
 from swarm.core.tick import obstacle_edges
-from swarm.log.summary import SummaryBuilder, truth_of
+from swarm.log.summary import SummaryBuilder, stopped_because, truth_of
 from swarm.mission.faults import FaultError, FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
-from swarm.net.faults import LinkFaults
+from swarm.net.faults import link_faults_for
 from swarm.net.memory import Endpoint, MemoryBus
 from swarm.nodes.base import Node, Put, Query
 from swarm.nodes.from_scenario import observer_node, robot_configs, supervisor_node
@@ -75,8 +75,7 @@ class _World:
         self.robot_ep: list[Endpoint | None] = []
         for r in self.robots:  # tokens first, so that the supervisor starts at once
             net = plan.net_for(r.cfg.rid)
-            faults = LinkFaults(net.latency_ms / 1e3, net.jitter_ms / 1e3, net.loss,
-                                np.random.default_rng([sc.seed, r.cfg.rid, 7]))
+            faults = link_faults_for(net, sc.seed, r.cfg.rid)
             self.robot_ep.append(self.bus.attach(r, t0_ns, faults if faults.active else None))
         self.observer = observer_node(sc, prefix, t0_ns)
         self.observer_ep: Endpoint | None = self.bus.attach(self.observer, t0_ns)
@@ -375,6 +374,5 @@ def _summary(builder: SummaryBuilder, bodies: _TrueBodies, world: _World, sc: Sc
     summary["seed"] = sc.seed
     summary["scenario"] = sc.name
     summary["scope"] = scope
-    summary["stopped_because"] = "stalled" if stopped == "duration" and summary["stalled"] \
-        else stopped
+    summary["stopped_because"] = stopped_because(stopped, summary)
     return summary
