@@ -171,8 +171,11 @@ def test_replay_serves_a_log_to_a_viewer_without_a_hub(tmp_path):
     main(["sim", "paper-4-robots", "--record", str(raw), "-q", "--duration", "6",
           "--no-viewer"])
     view = free_port()
+    # 4 s for the client to connect and subscribe before the replay starts, then 6 s of
+    # scenes at 20 Hz: the 20 wanted come in the first second (a loaded machine once
+    # needed more than the 2 s this gave, and the replay ended first)
     proc = subprocess.Popen(swarm_cmd("replay", str(raw), "--foxglove", str(view), "--speed",
-                                      "2", "--wait", "2"),
+                                      "1", "--wait", "4"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     client = None
     try:

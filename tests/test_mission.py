@@ -16,7 +16,7 @@ import pytest
 from helpers_proc import ROOT, swarm_cmd
 from scipy.optimize import linear_sum_assignment
 
-from swarm.core.abstraction import abstract_state
+from swarm.core.abstraction import abstract_error, abstract_state
 from swarm.core.drive import reference_point
 from swarm.launch.cli import main
 from swarm.mission.auction import half_capacities, slot_groups, split_benefit, stochastic_choice
@@ -590,7 +590,8 @@ def test_twin_stochastic_split_into_a_tiny_subgroup_still_finishes():
 
 @pytest.mark.slow
 def test_twin_follows_the_planned_corridor_waypoints():
-    sc = load_scenario(PLAN_CORRIDOR)
+    """With plan.timing = "waypoints": one set point after another."""
+    sc = dataclasses.replace(load_scenario(PLAN_CORRIDOR), plan_timing="waypoints")
     goals, _ = planned_goals(sc, _start_state(sc))
     s, sink = _run(sc)
     assert s["converged"], s
@@ -603,6 +604,27 @@ def test_twin_follows_the_planned_corridor_waypoints():
     for m in msgs:
         np.testing.assert_allclose(m["x"], goals[m["index"]].x)
         assert m["final"] == (m["index"] == len(goals) - 1)
+
+
+@pytest.mark.slow
+def test_twin_follows_the_planned_corridor_as_one_trajectory():
+    """With the default min-time timing: one trajectory from the start to the plan's goal,
+    clear of the walls, and the goal messages carry x_d(t) up to the final goal."""
+    sc = load_scenario(PLAN_CORRIDOR)
+    assert sc.plan_timing == "min-time"
+    goals, _ = planned_goals(sc, _start_state(sc))
+    s, sink = _run(sc)
+    assert s["converged"], s
+    _safe(s)
+    trajs = [m for _, m in sink.of("trajectory") if m["group"] == 0]
+    assert trajs and len({m["t0_ns"] for m in trajs}) == 1  # made once, sent again
+    knots = np.asarray(trajs[0]["x"]).reshape(-1, 5)
+    np.testing.assert_allclose(abstract_error(np.array(goals[-1].x), knots[-1]), 0.0,
+                               atol=1e-6)
+    msgs = [m for _, m in sink.of("goal") if m["group"] == 0]
+    assert msgs[-1]["final"] and not msgs[0]["final"]
+    np.testing.assert_allclose(msgs[-1]["x"], goals[-1].x, atol=1e-6)
+    assert s["tracking_error"] is not None
 
 
 @pytest.mark.parametrize("path", [PLAN_CORRIDOR, PLAN_OBSTACLES], ids=lambda p: p.stem)
