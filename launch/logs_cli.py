@@ -287,11 +287,12 @@ def _replay_view(view_at, raw):
     """The live view (--foxglove) and the viewer feed into it, or (None, None)."""
     if view_at is None:
         return None, None
-    from swarm.log.viewer import SceneInfo, ViewerFeed, channel_schemas
+    from swarm.log.viewer import SceneInfo, ViewerFeed, channel_schemas, expected_topics
     from swarm.net.foxglove_ws import LiveView, LiveViewError
 
     try:
-        view = LiveView(view_at[0], view_at[1], channel_schemas)
+        view = LiveView(view_at[0], view_at[1], channel_schemas,
+                        topics=expected_topics(raw.info))
     except LiveViewError as exc:
         raise UsageError(str(exc)) from None
     print(f"live view: open {view.url} in Foxglove or Lichtblick", file=sys.stderr, flush=True)

@@ -183,11 +183,12 @@ def _open_sinks(closing: contextlib.ExitStack, path, viewer_path, live, on_live,
         view = closing.enter_context(contextlib.closing(ViewerFile(viewer_path, metadata=md)))
         sinks.append(view)
     if live is not None:
-        from swarm.log.viewer import channel_schemas
+        from swarm.log.viewer import channel_schemas, expected_topics
         from swarm.net.foxglove_ws import LiveView
 
         server = closing.enter_context(contextlib.closing(
-            LiveView(live[0], live[1], channel_schemas)))
+            LiveView(live[0], live[1], channel_schemas,
+                     topics=expected_topics(metadata or {}))))
         sinks.append(server)
         if on_live is not None:
             on_live(server.url)

@@ -91,10 +91,13 @@ def test_a_launch_streams_its_scene_writes_its_viewer_file_and_answers_echo_and_
     hub, view = free_port(), free_port()
     raw = tmp_path / "run.mcap"
     out = tmp_path / "summary.json"
+    # a goal 11 m away, which the robots cannot reach in the 25 s: the launch runs its
+    # whole duration, not until the group converges (about 11 s of paper-4-robots), so
+    # that the view, echo and hz below find it running on a loaded machine too
     proc = subprocess.Popen(
         swarm_cmd("launch", str(EXAMPLES / "paper-4-robots.toml"), "--headless", "--port",
-                  str(hub), "--duration", "14", "--record", str(raw), "--foxglove", str(view),
-                  "--json", str(out)),
+                  str(hub), "--duration", "25", "--goal", "8,8,0,0.5,0.3", "--record",
+                  str(raw), "--foxglove", str(view), "--json", str(out)),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
     client = None
     try:

@@ -175,6 +175,19 @@ def channel_schemas(topic: str) -> tuple[str, bytes]:
     return name, data
 
 
+def expected_topics(md: dict[str, str]) -> list[str]:
+    """The viewer topics a run is sure to have, from its "swarm" metadata record: the
+    scene's, every robot's state and the first group's.  A live view creates their
+    channels before it listens (:class:`swarm.net.foxglove_ws.LiveView`): a viewer that
+    subscribes to a channel in the instant it is first advertised can be left without its
+    messages (foxglove-sdk 0.30; docs/limitations.md)."""
+    out = [TOPIC_SCENE, TOPIC_MAP, TOPIC_TF, TOPIC_EVENTS]
+    robots = md.get("robots", "")
+    if robots.isdigit():
+        out += [robot_topic(r) for r in range(min(int(robots), 10_000))]
+    return out + [group_topic(0, w) for w in ("abstract", "goal", "error")]
+
+
 # --- the scenario's part ------------------------------------------------------------------
 
 @dataclass

@@ -17,7 +17,7 @@ only ``foxglove.websocket.v1`` and fail to connect.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 __all__ = ["LiveView", "LiveViewError", "DEFAULT_VIEW_PORT"]
 
@@ -36,10 +36,13 @@ class LiveView:
         port: TCP port.
         schema_of: topic -> (schema name, JSON Schema bytes) of its channel.
         name: the server's name, shown by the viewer.
+        topics: channels to create before the server listens (a client then finds them
+            advertised when it connects: no race between its subscription and their
+            creation); others are created with their first message.
     """
 
     def __init__(self, host: str, port: int, schema_of: Callable[[str], tuple[str, bytes]],
-                 name: str = "swarm") -> None:
+                 name: str = "swarm", topics: Iterable[str] = ()) -> None:
         import foxglove
         from foxglove.websocket import Capability
 
@@ -50,6 +53,8 @@ class LiveView:
         self._lock = threading.Lock()
         self.host = host
         self.messages = 0
+        for topic in topics:
+            self._channel(topic)
         try:
             self._server = foxglove.start_server(name=name, host=host, port=port,
                                                  context=self._ctx,
@@ -65,8 +70,7 @@ class LiveView:
         """The address to open in Foxglove or Lichtblick (Open connection)."""
         return f"ws://{self.host}:{self.port}"
 
-    def send(self, topic: str, data: bytes, log_ns: int) -> None:
-        """Send one JSON message on ``topic`` (its channel advertised the first time)."""
+    def _channel(self, topic: str):
         ch = self._channels.get(topic)
         if ch is None:
             with self._lock:
@@ -77,7 +81,11 @@ class LiveView:
                         topic, schema=self._foxglove.Schema(name=name, encoding="jsonschema",
                                                             data=schema),
                         message_encoding="json", context=self._ctx)
-        ch.log(data, log_time=int(log_ns))
+        return ch
+
+    def send(self, topic: str, data: bytes, log_ns: int) -> None:
+        """Send one JSON message on ``topic`` (its channel advertised the first time)."""
+        self._channel(topic).log(data, log_time=int(log_ns))
         self.messages += 1
 
     def write(self, out) -> None:
