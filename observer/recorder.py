@@ -18,7 +18,6 @@ made from them (README, "Seeing the swarm": why two files).
 
 from __future__ import annotations
 
-import contextlib
 import os
 import threading
 import time
@@ -115,8 +114,9 @@ def run_recorder(
         bus.clock = clock
         try:
             bus.subscribe_raw(keys.everything(prefix), drainer.on_sample)
-            with contextlib.ExitStack() as closing:  # each file and view closed at the end
-                rec, view, feed = _open_sinks(closing, path, viewer_path, live, on_live,
+            opened: list = []  # closed in the order opened: the files before the view
+            try:
+                rec, view, feed = _open_sinks(opened, path, viewer_path, live, on_live,
                                               metadata)
                 bus.declare_alive("recorder", 0)
                 _record(stop, drainer, rec, view, feed, flush_s)
@@ -125,6 +125,9 @@ def run_recorder(
                 if feed is not None:
                     drainer.stats["viewer_messages"] = feed.messages
                     drainer.stats["viewer_invalid"] = feed.invalid
+            finally:
+                for sink in opened:
+                    sink.close()
         finally:
             sync.stop()
             bus.close()
@@ -169,26 +172,29 @@ class _Drainer:
                 time.sleep(_YIELD_S)
 
 
-def _open_sinks(closing: contextlib.ExitStack, path, viewer_path, live, on_live, metadata):
-    """The raw log, the viewer file and the live view that are asked for, each closed by
-    ``closing``; returns (recorder, viewer file, the viewer feed into file and view)."""
+def _open_sinks(opened: list, path, viewer_path, live, on_live, metadata):
+    """The raw log, the viewer file and the live view that are asked for, each appended
+    to ``opened`` as it opens (the caller closes them, in that order, whatever fails);
+    returns (recorder, viewer file, the viewer feed into file and view)."""
     rec = view = None
     sinks: list = []
     if path is not None:
-        rec = closing.enter_context(contextlib.closing(McapRecorder(path, metadata=metadata)))
+        rec = McapRecorder(path, metadata=metadata)
+        opened.append(rec)
     if viewer_path is not None:
         md = dict(metadata or {})
         if path is not None:
             md["raw_log"] = str(path)
-        view = closing.enter_context(contextlib.closing(ViewerFile(viewer_path, metadata=md)))
+        view = ViewerFile(viewer_path, metadata=md)
+        opened.append(view)
         sinks.append(view)
     if live is not None:
         from swarm.log.viewer import channel_schemas, expected_topics
         from swarm.net.foxglove_ws import LiveView
 
-        server = closing.enter_context(contextlib.closing(
-            LiveView(live[0], live[1], channel_schemas,
-                     topics=expected_topics(metadata or {}))))
+        server = LiveView(live[0], live[1], channel_schemas,
+                          topics=expected_topics(metadata or {}))
+        opened.append(server)
         sinks.append(server)
         if on_live is not None:
             on_live(server.url)
