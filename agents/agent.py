@@ -14,6 +14,7 @@ from swarm.net.faults import link_faults_for
 from swarm.net.host import WallClock, open_clocked, run_node
 from swarm.net.security import Identity
 from swarm.net.signals import stop_on_signals
+from swarm.net.zenoh_bus import ONE_THREAD_RUNTIME, use_runtime
 from swarm.nodes.robot import RobotConfig, RobotNode
 
 __all__ = ["run_agent"]
@@ -48,6 +49,7 @@ def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
     stop = stop_on_signals(stop)
     net = net or NetFault()
     faults = link_faults_for(net, cfg.seed, cfg.rid)
+    use_runtime(ONE_THREAD_RUNTIME)
     bus, synced, sync = open_clocked(cfg.prefix, connect, identity, overrides,
                                      skew_ns=round(skew_ms * 1e6))
     clock = clock or synced

@@ -17,6 +17,7 @@ sender thread, so the loop never blocks on them.
 
 from __future__ import annotations
 
+import gc
 import heapq
 import logging
 import os
@@ -212,6 +213,11 @@ class _Host:
         bus.lower_io_priority(io_nice)
         threading.Thread(target=lambda: (stop.wait(), inp.wake.set()), name="stop-watch",
                          daemon=True).start()
+        # what start-up made (modules, the node, Zenoh's objects) lives as long as the
+        # process: out of the collector's way, so that a collection walks only what the
+        # ticks make (docs/architecture.md, "Cost of a robot")
+        gc.collect()
+        gc.freeze()
 
     def declare(self, sub: Subscription) -> None:
         inp, bus = self.inp, self.bus

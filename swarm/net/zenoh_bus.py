@@ -48,17 +48,38 @@ from swarm.wire import (
 )
 
 __all__ = ["Bus", "BusError", "zenoh_config", "DEFAULT_PORT", "HubRefused",
-           "ZenohConfigError", "load_zenoh_config", "run_hub"]
+           "ZenohConfigError", "load_zenoh_config", "run_hub", "use_runtime",
+           "ONE_THREAD_RUNTIME"]
 
 
 class BusError(HubRefused):
     """A session that could not open, in one line that says why and what to do."""
 
-# Zenoh's runtimes start two worker threads each for receiving and for application
-# tasks.  With dozens of robot processes on a few cores, one each costs less: about 20 %
-# less receive CPU measured at N = 20, 20 Hz (bench/bench_emulator.py).  The runtimes
-# read this when the first session opens; a ZENOH_RUNTIME set by the user wins.
-os.environ.setdefault("ZENOH_RUNTIME", "(rx: (worker_threads: 1), app: (worker_threads: 1))")
+#: Zenoh's runtimes start two worker threads each for receiving and for application
+#: tasks.  With dozens of processes on a few cores, one each costs less: about 20 % less
+#: receive CPU measured at N = 20, 20 Hz (bench/bench_emulator.py).
+DEFAULT_RUNTIME = "(rx: (worker_threads: 1), app: (worker_threads: 1))"
+
+#: A robot's runtime: one worker thread does all of Zenoh's work (rx, tx, acc and net
+#: handed over to app).  A robot sends one state a tick and reads a few dozen; one thread
+#: saves the hand-overs between pools, a wake-up each (docs/architecture.md, "Cost of a
+#: robot").
+ONE_THREAD_RUNTIME = ("(app: (worker_threads: 1), rx: (handover: app), "
+                      "tx: (handover: app), acc: (handover: app), net: (handover: app))")
+
+_OURS = "SWARM_ZENOH_RUNTIME"  # set beside ZENOH_RUNTIME when this module chose it
+
+
+def use_runtime(spec: str) -> None:
+    """Ask for Zenoh's runtime ``spec`` (zenoh-runtime's syntax) in this process and the
+    processes it starts, unless the user set ZENOH_RUNTIME (that wins).  Zenoh reads it
+    when the process's first session opens."""
+    if "ZENOH_RUNTIME" not in os.environ or os.environ.get(_OURS) == "1":
+        os.environ["ZENOH_RUNTIME"] = spec
+        os.environ[_OURS] = "1"
+
+
+use_runtime(DEFAULT_RUNTIME)
 
 #: Zenoh's runtime pools (zenoh-runtime's ZRuntime); their threads are named "{pool}-{i}".
 _ZENOH_POOLS = frozenset({"app", "acc", "tx", "rx", "net"})
