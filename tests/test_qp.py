@@ -316,28 +316,3 @@ def test_wrong_other_shapes_raise(which):
                    "u_star": np.array([1.0, 0.5, 7.0]), "a": np.array([1.0, 0.0, 2.0])}[which]
     with pytest.raises(ValueError):
         SafetyQP().solve(**args)
-
-
-def test_a_feasible_u_star_skips_piqp_and_agrees_with_it(monkeypatch):
-    """The shortcut (u* meets every row: u* is the answer, PIQP not called) gives what
-    PIQP gives, report included, on random instances of both kinds."""
-    import swarm.core.qp as qp_mod
-
-    rng = np.random.default_rng(7)
-    fast, slow = SafetyQP(max_rows=8), SafetyQP(max_rows=8)
-    shortcut = qp_mod._feasible
-    feasible = 0
-    for _ in range(400):
-        inst = list(random_instance(rng, 6))
-        inst[0] = inst[0] * rng.uniform(0.0, 0.4)  # many u* inside every row
-        u, rep = fast.solve(*inst)
-        monkeypatch.setattr(qp_mod, "_feasible", lambda *a: None)
-        u_ref, rep_ref = slow.solve(*inst)
-        monkeypatch.setattr(qp_mod, "_feasible", shortcut)
-        if rep.iterations == 0:
-            feasible += 1
-            assert np.array_equal(u, np.asarray(inst[0], dtype=float))
-        assert np.abs(u - u_ref).max() <= 1e-6, inst  # (PIQP: within 1e-6 of exact)
-        assert (rep.status, rep.convergence_active, rep.safety_active) == \
-            (rep_ref.status, rep_ref.convergence_active, rep_ref.safety_active), inst
-    assert 40 <= feasible <= 360  # both paths were exercised

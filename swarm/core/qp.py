@@ -194,13 +194,6 @@ class SafetyQP:
         u0, u1 = float(u_star[0]), float(u_star[1])
         if m > self.max_rows:
             m = self.max_rows
-        rows = [(float(safety_normals[j][0]), float(safety_normals[j][1]),
-                 float(safety_bounds[j])) for j in range(m)]
-        a0, a1 = (0.0, 0.0) if a is None else (float(a[0]), float(a[1]))
-        na = math.hypot(a0, a1)
-        unconstrained = _feasible(u0, u1, a0, a1, na, float(a_bound), rows, box_rows, box_half)
-        if unconstrained is not None:
-            return np.array([u0, u1]), unconstrained
         d = self._for(m)
         G, hl, hu, c = d.G, d.hl, d.hu, d.c
         # The objective is divided by sigma = max(1, |u*|) (same minimiser), so that the
@@ -214,6 +207,8 @@ class SafetyQP:
             d.P[0, 0] = d.P[1, 1] = 2.0 / sigma
         c[0] = -2.0 * u0 / sigma
         c[1] = -2.0 * u1 / sigma
+        a0, a1 = (0.0, 0.0) if a is None else (float(a[0]), float(a[1]))
+        na = math.hypot(a0, a1)
         if na > 1e-12:
             ca, sa = a0 / na, a1 / na
             G[0, 0] = ca
@@ -224,6 +219,8 @@ class SafetyQP:
             G[0, 0] = G[0, 1] = 0.0
             hl[0] = -1.0
         # safety rows 1..rows: real rows first, then padding 0 . z >= -1
+        rows = [(float(safety_normals[j][0]), float(safety_normals[j][1]),
+                 float(safety_bounds[j])) for j in range(m)]
         for j, (nx, ny, b) in enumerate(rows, 1):
             G[j, 0] = nx
             G[j, 1] = ny
@@ -285,32 +282,3 @@ class SafetyQP:
             s_s,
             int(res.info.iter),
         )
-
-
-def _feasible(u0: float, u1: float, a0: float, a1: float, na: float, a_bound: float,
-              rows: list[tuple[float, float, float]], box_rows, box_half) -> QPReport | None:
-    """The report of a QP whose unconstrained optimum u* meets every row, else None.
-
-    Then u* is the QP's solution, exactly, with both slacks at 0 (the objective is
-    |u - u*|^2 plus positive penalties on the slacks): PIQP is not called.  Most ticks
-    near a goal, and every tick of a robot with no neighbour in range and a slow u*, are
-    such (docs/architecture.md, "Cost of a robot").
-    """
-    (e0, e1), (n0, n1) = box_rows.tolist() if isinstance(box_rows, np.ndarray) else box_rows
-    if abs(e0 * u0 + e1 * u1) > float(box_half[0]) or \
-            abs(n0 * u0 + n1 * u1) > float(box_half[1]):
-        return None
-    conv_active = False
-    if na > 1e-12:
-        margin = (a0 * u0 + a1 * u1 - a_bound) / na
-        if margin < 0.0:
-            return None
-        conv_active = margin <= _ACTIVE_TOL
-    n_active = 0
-    for nx, ny, b in rows:
-        gap = nx * u0 + ny * u1 - b
-        if gap < 0.0:
-            return None
-        if gap <= _ACTIVE_TOL:
-            n_active += 1
-    return QPReport("solved", True, conv_active, False, n_active, False, 0.0, 0.0, 0)
