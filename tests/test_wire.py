@@ -445,3 +445,15 @@ def test_every_builder_makes_a_message_its_kind_accepts(kind):
     }[kind]()
     assert validate(built, kind) is built
     assert decode(encode(built), kind) == built
+
+
+def test_a_brief_kind_checks_the_optional_fields_its_reader_reads():
+    """A robot reads an abstract state's stress (and reach) from the brief kind too: a
+    malformed one is refused there, not handed to the control law."""
+    m = {k: v for k, v in VALID["abstract"].items() if k != "members"}
+    assert validate(dict(m, stress=[0.1, 0.0, 0.2]), "abstract_brief")
+    for bad in (["a", None, 1.0], [0.1, 0.2], [math.nan, 0.0, 0.0]):
+        with pytest.raises(WireError, match="stress"):
+            validate(dict(m, stress=bad), "abstract_brief")
+    with pytest.raises(WireError, match="reach"):
+        validate(dict(m, reach=-1.0), "abstract_brief")

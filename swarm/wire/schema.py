@@ -290,11 +290,12 @@ class Kind:
                                        "schema version of the payload"), **required},
                         optional)
 
-    def subset(self, name: str, title: str, fields: tuple[str, ...]) -> Kind:
-        """The kind restricted to ``fields`` (what a receiver that reads only those
-        checks)."""
+    def subset(self, name: str, title: str, fields: tuple[str, ...],
+               optional: tuple[str, ...] = ()) -> Kind:
+        """The kind restricted to ``fields`` and the ``optional`` fields (what a receiver
+        that reads only those checks: every field it reads must be among them)."""
         req = {k: self.body.required[k] for k in fields}
-        return Kind(name, title, req)
+        return Kind(name, title, req, {k: self.body.optional[k] for k in optional})
 
     def json(self) -> dict:
         s = self.body.json()
@@ -536,7 +537,7 @@ KINDS = ("robot_state", "estimate", "abstract", "goal", "trajectory", "members",
 ROBOT_STATE_BRIEF = ROBOT_STATE.subset("robot_state_brief", "the fields a neighbour reads",
                                        ("id", "t_ns", "group", "p", "u"))
 ABSTRACT_BRIEF = ABSTRACT.subset("abstract_brief", "the fields a robot reads",
-                                 ("group", "seq", "t_ns", "x", "n"))
+                                 ("group", "seq", "t_ns", "x", "n"), ("stress", "reach"))
 
 SPECS: dict[str, Kind] = {k.name: k for k in (*_KINDS, ROBOT_STATE_BRIEF, ABSTRACT_BRIEF)}
 
