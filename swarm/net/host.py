@@ -301,8 +301,7 @@ class _Host:
     def hand_over(self, sub: Subscription, ring: Drained, now_ns: int) -> None:
         node = self.node
         if sub.kind == "robot_state_brief":
-            on_brief = node.on_brief
-            ring.drain_briefs(lambda f: on_brief(f, now_ns))
+            ring.drain_briefs(node.on_brief, now_ns)
         else:
             on_message = node.on_message
             ring.drain(lambda k, m, _t: on_message(sub.kind or _kind(k), k, m, now_ns))

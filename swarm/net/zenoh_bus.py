@@ -46,6 +46,7 @@ from swarm.wire import (
     unpack_brief,
     validate,
 )
+from swarm.wire.compiled import decode_compiled
 
 __all__ = ["Bus", "BusError", "zenoh_config", "DEFAULT_PORT", "HubRefused",
            "ZenohConfigError", "load_zenoh_config", "run_hub", "use_runtime",
@@ -584,7 +585,7 @@ class Bus:
             if att is not None:
                 fields = unpack_brief(att.to_bytes(), key)
             else:
-                m = decode(sample.payload.to_bytes(), "robot_state_brief", key)
+                m = decode_compiled(sample.payload.to_bytes(), "robot_state_brief", key)
                 fields = (m["id"], m["group"], m["t_ns"], *m["p"], *m["u"])
         except Exception as err:  # WireError, or a payload that cannot even be read
             self.invalid.drop("robot_state_brief", err)
@@ -715,7 +716,7 @@ class Bus:
                 ok = reply.ok
                 if ok is None:
                     return
-                m = decode(ok.payload.to_bytes(), reply_kind, str(ok.key_expr))
+                m = decode_compiled(ok.payload.to_bytes(), reply_kind, str(ok.key_expr))
                 replies.append(m)
             except Exception as err:  # WireError, or a reply that cannot be read
                 self.invalid.drop(reply_kind, err)
@@ -738,12 +739,13 @@ class Bus:
 
 def _decode_sample(sample: zenoh.Sample, kind: str, key: str) -> dict:
     """Decode one sample; for ``robot_state_brief`` from its attachment when it has one
-    (49 bytes instead of the whole map, :data:`swarm.wire.BRIEF`)."""
+    (49 bytes instead of the whole map, :data:`swarm.wire.BRIEF`).  The payload's checks
+    are the compiled ones (:mod:`swarm.wire.compiled`: the same checks, straight-line)."""
     if kind == "robot_state_brief":
         att = sample.attachment
         if att is not None:
             return decode_brief(att.to_bytes(), key)
-    return decode(sample.payload.to_bytes(), kind, key)
+    return decode_compiled(sample.payload.to_bytes(), kind, key)
 
 
 class Drained:
@@ -786,22 +788,28 @@ class Drained:
                 callback(got[0], got[1], self.bus.clock())
         return n
 
-    def drain_briefs(self, callback: Callable[[tuple], None]) -> int:
+    def drain_briefs(self, callback: Callable[..., None], *args: Any) -> int:
         """Drain a robot-state subscription as neighbour briefs; returns how many samples.
 
-        ``callback(fields)`` gets ``(id, group, t_ns, px, py, ux, uy)``
+        ``callback(fields, *args)`` gets ``(id, group, t_ns, px, py, ux, uy)``
         (:func:`swarm.wire.unpack_brief`) of each valid sample, in arrival order: the
-        path of every agent's neighbour states, which builds no message dict.  A state
-        without a brief is decoded from its payload; what does not fit is dropped and
-        counted, as by :meth:`drain`.
+        path of every agent's neighbour states, which builds no message dict (a plain
+        loop: it runs for every ring of every robot, every tick).  A state without a
+        brief is decoded from its payload; what does not fit is dropped and counted, as
+        by :meth:`drain`.
         """
-        bus, n = self.bus, 0
-        for sample in self._queued():
+        brief, try_recv, n = self.bus._brief, self.sub.try_recv, 0
+        while True:
+            try:
+                sample = try_recv()
+            except Exception:  # the subscriber is gone (session closing)
+                return n
+            if sample is None:
+                return n
             n += 1
-            fields = bus._brief(sample)
+            fields = brief(sample)
             if fields is not None:
-                callback(fields)
-        return n
+                callback(fields, *args)
 
 
 def run_hub(port: int, host: str = "127.0.0.1", stop: threading.Event | None = None,
