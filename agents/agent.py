@@ -12,6 +12,7 @@ import threading
 from swarm.mission.faults import NetFault
 from swarm.net.faults import link_faults_for
 from swarm.net.host import WallClock, open_clocked, run_node
+from swarm.net.profile import install_from_env
 from swarm.net.security import Identity
 from swarm.net.signals import stop_on_signals
 from swarm.net.zenoh_bus import ONE_THREAD_RUNTIME, use_runtime
@@ -50,6 +51,7 @@ def run_agent(cfg: RobotConfig, connect: list[str], net: NetFault | None = None,
     net = net or NetFault()
     faults = link_faults_for(net, cfg.seed, cfg.rid)
     use_runtime(ONE_THREAD_RUNTIME)
+    install_from_env()  # where its CPU goes, for bench/bench_emulator.py --only profile
     bus, synced, sync = open_clocked(cfg.prefix, connect, identity, overrides,
                                      skew_ns=round(skew_ms * 1e6))
     clock = clock or synced

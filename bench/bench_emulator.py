@@ -2,6 +2,8 @@
 
     python bench/bench_emulator.py                 # the default set below
     python bench/bench_emulator.py --only cpu      # CPU per tick of a robot, N = 20, 20 Hz
+    python bench/bench_emulator.py --only profile  # where that CPU goes: by thread and by
+                                                   # function (swarm/net/profile.py)
     python bench/bench_emulator.py --only scale    # just the N scan at 10 Hz
     python bench/bench_emulator.py --only twin     # twin vs emulator, time to converge
                                                    # (--repeat K launches each, default 3)
@@ -186,7 +188,8 @@ HEAD = (f"{'run':22} {'procs':>5} {'r_min':>6} {'r_med':>6} {'r_max':>6} {'ontim
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=("latency", "cpu", "scale", "twin", "secure", "clock"))
+    ap.add_argument("--only", choices=("latency", "cpu", "profile", "scale", "twin", "secure",
+                                       "clock"))
     ap.add_argument("--window", type=float, default=20.0, help="seconds measured per run")
     ap.add_argument("--scan", type=int, nargs="+", default=[20, 50, 75, 100])
     ap.add_argument("--repeat", type=int, default=3, metavar="K",
@@ -215,6 +218,8 @@ def main() -> None:
             print(row(f"N=20 20Hz cells #{k + 1}", emulate(20, 20.0, args.window, "cells")),
                   flush=True)
         print()
+    if args.only == "profile":
+        profile_rows(args.window)
     if args.only == "secure":
         secure_rows(args.repeat, args.window)
     if args.only == "clock":
@@ -250,6 +255,54 @@ def main() -> None:
                 tw = tw or float("nan")
                 print(f"{name:18} {seed:>4} {tw:>7.2f} {med:>7.2f} {min(ems):>7.2f} "
                       f"{max(ems):>7.2f} {med / tw:>6.2f} {max(ems) / tw:>6.2f}", flush=True)
+
+def profile_rows(window: float) -> None:
+    """One launch of N = 20 at 20 Hz with every agent profiling itself
+    (swarm/net/profile.py): each thread's CPU and each measured function's, per control
+    tick, summed over the agents and divided by their ticks."""
+    import json
+    import tempfile
+
+    from swarm.net.profile import PROFILE_ENV
+
+    out = Path(tempfile.mkdtemp(prefix="bench-profile-"))
+    os.environ[PROFILE_ENV] = str(out)
+    try:
+        s = emulate(20, 20.0, window, "cells")
+    finally:
+        del os.environ[PROFILE_ENV]
+    docs = [json.loads(f.read_text()) for f in sorted(out.glob("*.json"))]
+    if not docs:
+        print("no agent wrote a profile")
+        return
+    ticks = sum(d["functions"]["RobotNode.step"][1] for d in docs)
+    hz = docs[0]["clock_ticks_per_s"]
+    main_ms = sum(d["main_thread_ns"] for d in docs) * 1e-6
+    threads: dict[str, float] = {}
+    for d in docs:
+        for name, t in d["threads"].items():
+            threads[name] = threads.get(name, 0.0) + t * 1e3 / hz
+    print(f"where a robot's CPU goes, per control tick: N = 20 at 20 Hz, cells, "
+          f"{len(docs)} agents, {ticks} ticks; the bench's own figure: "
+          f"{s['cpu_ms_per_tick']:.2f} ms a tick (machine busy "
+          f"{100 * s['machine_busy']:.0f} %, steal {100 * s['steal']:.1f} %)")
+    print(f"  {'thread':28} {'ms/tick':>8}")
+    labels = {"main": "main (the control loop)", "python": "other Python threads"}
+    for name, ms in sorted(threads.items(), key=lambda kv: -kv[1]):
+        print(f"  {labels.get(name, 'Zenoh ' + name):28} {ms / ticks:8.3f}")
+    print(f"  {'all threads':28} {sum(threads.values()) / ticks:8.3f}")
+    print(f"  {'function (inclusive)':28} {'us/tick':>8} {'calls/tick':>10} {'of main':>8}")
+    funcs: dict[str, list[int]] = {}
+    for d in docs:
+        for name, (ns, calls) in d["functions"].items():
+            f = funcs.setdefault(name, [0, 0])
+            f[0] += ns
+            f[1] += calls
+    for name, (ns, calls) in sorted(funcs.items(), key=lambda kv: -kv[1][0]):
+        print(f"  {name:28} {ns * 1e-3 / ticks:8.1f} {calls / ticks:10.2f} "
+              f"{100 * ns * 1e-6 / main_ms:7.1f}%")
+    print()
+
 
 def _keys(n: int) -> str:
     import tempfile

@@ -57,6 +57,30 @@ def test_four_robots_converge_as_separate_processes(tmp_path):
     assert 0 < s["tick_ms"]["median"] <= s["tick_ms"]["p99"] < 60
 
 
+def test_a_profiled_launch_writes_where_each_robots_cpu_went(tmp_path, monkeypatch):
+    """With SWARM_PROFILE_DIR set (bench/bench_emulator.py --only profile), every robot
+    writes its profile at exit: its control ticks, the functions measured in them, and
+    its threads, of which Zenoh's are the one runtime pool a robot asks for (app)."""
+    from swarm.net.profile import PROFILE_ENV
+
+    out = tmp_path / "profiles"
+    monkeypatch.setenv(PROFILE_ENV, str(out))
+    monkeypatch.setenv(PROFILE_ENV + "_WARMUP_S", "1")
+    rc, s = _launch(tmp_path, "paper-4-robots", "--duration", "8")
+    assert rc in (0, 1), s  # converged or not within 8 s: both write their profiles
+    docs = [json.loads(f.read_text()) for f in out.glob("*.json")]
+    assert len(docs) == 4
+    for d in docs:
+        f = d["functions"]
+        steps = f["RobotNode.step"][1]
+        assert steps > 20  # 8-15 Hz for several seconds
+        assert f["control_tick"][1] + 5 >= steps  # (a stopped tick makes no control tick)
+        assert f["SafetyQP.solve"][1] <= f["control_tick"][1]
+        assert 0 < f["control_tick"][0] <= f["RobotNode.step"][0] <= d["main_thread_ns"]
+        zenoh = {name.split("-")[0] for name in d["threads"]} - {"main", "python"}
+        assert zenoh == {"app"}, d["threads"]
+
+
 def test_only_latency_probes_time_the_abstract_state(tmp_path):
     from swarm.log.mcaplog import read_messages
 
