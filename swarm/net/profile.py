@@ -113,7 +113,10 @@ def install_from_env() -> bool:
         return False
     acc: dict[str, list[int]] = {}
     for mod_name, path in FUNCTIONS:
-        owner: Any = importlib.import_module(mod_name)
+        try:
+            owner: Any = importlib.import_module(mod_name)
+        except ImportError:  # (a module renamed since is left out, as a function is)
+            continue
         *parents, attr = path.split(".")
         for p in parents:
             owner = getattr(owner, p, None)
@@ -123,19 +126,19 @@ def install_from_env() -> bool:
     # first estimates of the clock), on the loop's own thread
     start: list[Any] = []
     open_at = time.monotonic() + float(os.environ.get(PROFILE_ENV + "_WARMUP_S", "3"))
-    host = importlib.import_module("swarm.net.host")
+    robot = importlib.import_module("swarm.nodes.robot").RobotNode
     main_tid = threading.get_native_id()
-    step = host._Host._step
+    step = robot.step
 
     @functools.wraps(step)
-    def windowed(self: Any, now: int) -> Any:
+    def windowed(self: Any, now_ns: int, clock: Any) -> Any:
         if not start and time.monotonic() >= open_at:
             for rec in acc.values():
                 rec[0] = rec[1] = 0
             start[:] = [time.thread_time_ns(), thread_ticks(main_tid=main_tid)]
-        return step(self, now)
+        return step(self, now_ns, clock)
 
-    host._Host._step = windowed
+    robot.step = windowed
 
     def write() -> None:
         if not start:
