@@ -251,8 +251,8 @@ def test_a_block_of_a_robots_size_on_the_way_stalls_the_group_without_the_detour
 
 @pytest.mark.slow
 def test_survivors_behind_dropped_robots_get_there_with_the_detour():
-    # seed 1 leaves a survivor in a pocket between two bodies: out of it by 70 s
-    sc = load_scenario(EXAMPLES_DIR / "paper-20-robots.toml").with_overrides(seed=1,
+    # seed 4 leaves survivors stuck beside the bodies, for good without the detour
+    sc = load_scenario(EXAMPLES_DIR / "paper-20-robots.toml").with_overrides(seed=4,
                                                                             duration_s=120.0)
     plan = parse_fault_args(sc.robots, sc.seed, drops=["random:4@5"])
     # without the detour the survivors stand still for good (60 s shows it)
@@ -270,6 +270,6 @@ def test_survivors_behind_dropped_robots_get_there_with_the_detour():
     assert on["collisions"] == 0 and on["collisions_true"] == 0
     stuck = {e["robot"] for e in events if e["kind"] == "stuck"}
     assert stuck - set(on["dropped"])  # survivors were stuck, and got out
-    # the group stood still for a while (the survivor in the pocket), and got out
+    # the stuck survivors are the ones the summary names, and every spell ended
     assert set(on["stalls"]["robots"]) == stuck and on["stalls"]["ended"]
     assert not on["stalled"]

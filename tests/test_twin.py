@@ -162,3 +162,36 @@ def test_sink_sees_every_published_message():
     assert len(states) == s["robot_ticks"]
     assert seen["abstract"] >= 3.0 * sc.observer_rate_hz
     assert seen["goal"] >= 1
+
+
+def test_robots_hear_no_tokens_at_start_with_cells_and_ask_about_silent_ones(monkeypatch):
+    """Liveliness scoped as the states are: with cells a robot watches no token (N = 60:
+    none of the 3,540 deliveries that watching every robot's token makes at start); it
+    asks about the neighbours it holds that fall silent, and only those (a drop)."""
+    from swarm.mission.faults import parse_fault_args
+    from swarm.nodes.robot import RobotNode
+
+    heard: list[tuple[int, str, bool]] = []
+    orig = RobotNode.on_alive
+
+    def counting(self, role, ident, up, now_ns):
+        heard.append((self.cfg.rid, ident, up))
+        return orig(self, role, ident, up, now_ns)
+
+    monkeypatch.setattr(RobotNode, "on_alive", counting)
+    base = load_scenario(EXAMPLES_DIR / "paper-20-robots.toml").with_overrides(
+        robots=60, duration_s=3.0, seed=2)
+    run_twin(base, stop_when_converged=False)
+    assert heard == []
+    run_twin(base, stop_when_converged=False, scope="all")
+    assert len(heard) == 60 * 59 and all(up for _, _, up in heard)
+
+    heard.clear()
+    plan = parse_fault_args(60, 2, drops=["7@1"])
+    s = run_twin(base.with_overrides(duration_s=4.0), faults=plan,
+                 stop_when_converged=False).summary
+    assert s["dropped"] == [7]
+    asked = {ident for _, ident, _ in heard}
+    assert asked == {"7"}  # only the silent one, by its neighbours
+    assert not any(up for _, _, up in heard)  # its token is gone
+    assert 1 <= len({rid for rid, _, _ in heard}) < 59  # its neighbours, not everyone

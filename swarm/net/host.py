@@ -30,7 +30,7 @@ from swarm.net.clock import ClockSync, WallClock
 from swarm.net.faults import FAULTED_KINDS, LinkFaults
 from swarm.net.security import Identity
 from swarm.net.zenoh_bus import Bus, Drained
-from swarm.nodes.base import NEVER, Node, Put, Query, Subscription
+from swarm.nodes.base import NEVER, AliveQuery, Node, Put, Query, Subscription
 from swarm.wire import brief_of, encode, encode_brief
 
 __all__ = ["WallClock", "Outbox", "run_node", "open_clocked", "LINK_EVERY_S",
@@ -322,11 +322,14 @@ class _Host:
             self._reconcile(now)
         return outs
 
-    def _send(self, outs: list[Put | Query]) -> None:
+    def _send(self, outs: list[Put | Query | AliveQuery]) -> None:
         inp = self.inp
         for o in outs:
             if isinstance(o, Put):
                 self.outbox.send(o)
+            elif isinstance(o, AliveQuery):  # answered as liveliness, at the next step
+                self.bus.alive_query_async(o.role, o.idents, lambda role, ident, up: (
+                    inp.alive.append((role, ident, up))))
             else:
                 self.pending += 1
                 self.bus.query_async(o.selector, o.request, o.reply_kind, o.timeout_s,

@@ -103,6 +103,7 @@ class MemoryBus:
         self._orders = 0
         self.endpoints: list[Endpoint] = []
         self._tokens: dict[tuple[str, str], int] = {}  # (role, ident) -> holders
+        self._watchers: dict[str, list[Endpoint]] = {}  # role -> endpoints watching it
         self._token_drops: list[tuple[int, int, tuple[str, str]]] = []  # (t, n, token)
         self._taps: list[Callable[[str, str, dict, int], None]] = []
         self._tap_heap: list = []
@@ -116,9 +117,12 @@ class MemoryBus:
         self.sync(ep)
         ep.queryables = dict(node.queryables())
         node.on_link(True, now_ns)
-        for (role, ident), holders in sorted(self._tokens.items()):
-            if holders > 0 and role in node.watches:
-                node.on_alive(role, ident, True, now_ns)
+        if node.watches:
+            for (role, ident), holders in sorted(self._tokens.items()):
+                if holders > 0 and role in node.watches:
+                    node.on_alive(role, ident, True, now_ns)
+        for role in node.watches:
+            self._watchers.setdefault(role, []).append(ep)
         ep.token = (node.role, str(node.ident))
         self._token(ep.token, True, now_ns)
         return ep
@@ -135,6 +139,9 @@ class MemoryBus:
         self._version += 1
         if ep in self.endpoints:
             self.endpoints.remove(ep)
+        for watching in self._watchers.values():
+            if ep in watching:
+                watching.remove(ep)
         if ep.token is not None:
             if token_until_ns is None or token_until_ns <= now_ns:
                 self._token(ep.token, False, now_ns)
@@ -147,9 +154,20 @@ class MemoryBus:
         n = self._tokens.get(token, 0) + (1 if up else -1)
         self._tokens[token] = n
         if (up and n == 1) or (not up and n == 0):
-            for ep in self.endpoints:
-                if token[0] in ep.node.watches and ep.token != token:
+            for ep in self._watchers.get(token[0], ()):
+                if ep.token != token:
                     ep.node.on_alive(token[0], token[1], up, now_ns)
+
+    def alive_now(self, role: str, idents) -> set[str]:
+        """Which of these idents of ``role`` hold a token now (a liveliness query)."""
+        tokens = self._tokens
+        return {i for i in idents if tokens.get((role, i), 0) > 0}
+
+    def answer_alive(self, node: Node, q, now_ns: int) -> None:
+        """Answer an :class:`swarm.nodes.base.AliveQuery` through ``node.on_alive``."""
+        held = self.alive_now(q.role, q.idents)
+        for ident in q.idents:
+            node.on_alive(q.role, ident, ident in held, now_ns)
 
     def expire_tokens(self, now_ns: int) -> None:
         """Tokens of frozen nodes whose lease ran out by ``now_ns``."""

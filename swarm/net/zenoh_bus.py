@@ -661,6 +661,33 @@ class Bus:
         self._keep.append(self.session.liveliness().declare_subscriber(
             keys.alive_of(self.prefix, role), on_sample, history=True))
 
+    def alive_query_async(self, role: str, idents: tuple[str, ...],
+                          on_answer: Callable[[str, str, bool], None],
+                          timeout_s: float = 1.0) -> None:
+        """Ask the hub whether each of ``idents`` of ``role`` holds its token now, without
+        blocking: ``on_answer(role, ident, held)`` for each, on Zenoh's thread, once its
+        query ends (held False if no token answered, or the hub did not)."""
+        for ident in idents:
+            held = [False]
+
+            def on_reply(reply: Any, held: list[bool] = held) -> None:
+                if reply.ok is not None:
+                    held[0] = True
+
+            def on_end(ident: str = ident, held: list[bool] = held) -> None:
+                try:
+                    on_answer(role, ident, held[0])
+                except Exception:
+                    _log.exception("liveliness answer failed")
+
+            try:
+                self.session.liveliness().get(keys.alive(self.prefix, role, ident),
+                                              zenoh.handlers.Callback(on_reply, on_end),
+                                              timeout=timeout_s)
+            except Exception as exc:  # no session (closing): no token
+                _log.debug("liveliness query %s: %s", ident, exc)
+                on_end()
+
     def alive_now(self, role: str, timeout_s: float = 1.0) -> list[str]:
         """The ids of ``role`` that hold a token now (a liveliness query; blocks)."""
         try:

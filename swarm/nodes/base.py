@@ -5,8 +5,9 @@ object, and it is driven from outside:
 
 * :meth:`Node.subscriptions` says what it listens to; :meth:`Node.on_message` and
   :meth:`Node.on_brief` hand it what arrived, with the receive time;
-* :meth:`Node.on_alive` hands it the liveliness of the roles it watches, and
-  :meth:`Node.on_link` whether its transport has the hub;
+* :meth:`Node.on_alive` hands it the liveliness of the roles it watches (or of the nodes
+  it asked about, :class:`AliveQuery`), and :meth:`Node.on_link` whether its transport has
+  the hub;
 * :meth:`Node.step` is called at :meth:`Node.next_step_ns`, with the time and the
   clock; it returns what to send: :class:`Put` (publish) and :class:`Query` (ask every
   matching queryable), whose replies come back through :meth:`Node.on_replies`;
@@ -25,7 +26,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-__all__ = ["Subscription", "Put", "Query", "Node", "Clock", "LinkStats", "NEVER"]
+__all__ = ["Subscription", "Put", "Query", "AliveQuery", "Node", "Clock", "LinkStats",
+           "NEVER"]
 
 #: A clock: the swarm's time now, in ns.
 Clock = Callable[[], int]
@@ -75,6 +77,19 @@ class Query:
     request: dict
     reply_kind: str
     timeout_s: float
+
+
+@dataclass(slots=True)
+class AliveQuery:
+    """Ask whether these nodes of ``role`` hold their liveliness token now: the answer
+    comes back through :meth:`Node.on_alive`, one call per ident, as if they were watched.
+
+    A robot asks only about the neighbours it holds that fell silent: liveliness scoped as
+    its states are, where watching every robot's token is N^2 deliveries at start
+    (docs/architecture.md, "Bodies")."""
+
+    role: str
+    idents: tuple[str, ...]
 
 
 @dataclass(slots=True)

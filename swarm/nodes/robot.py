@@ -28,7 +28,7 @@ from swarm.core.qp import SafetyQP
 from swarm.core.tick import Neighbours, TickResult, control_tick, segment_distances, stop_tick
 from swarm.core.trajectory import Trajectory
 from swarm.mission.auction import bid, slot_values, split_benefit, stochastic_choice
-from swarm.nodes.base import Clock, Node, Put, Subscription
+from swarm.nodes.base import AliveQuery, Clock, Node, Put, Subscription
 from swarm.nodes.bodies import GoneTracker
 from swarm.nodes.deadlock import ESCAPE_MARGIN_M, Deadlock
 from swarm.nodes.estimate import GroupEstimate
@@ -41,6 +41,10 @@ __all__ = ["RobotConfig", "RobotNode", "cell_of", "block_of", "GOAL_WATCHDOG_S"]
 #: goals five times a second, so this many seconds of silence mean it is gone.
 GOAL_WATCHDOG_S = 2.0
 _RENEW_BODIES_NS = 500_000_000  # how often rows whose token went are checked for bodies
+#: With cells, a neighbour silent this long is asked about (does it hold its token?) ...
+ASK_SILENT_S = 0.2
+#: ... at most this often.
+_ASK_EVERY_NS = 100_000_000
 #: A robot silent this long is kept when this robot moves to other cells (it may be
 #: frozen there, and will never say so) ...
 KEEP_SILENT_S = 0.5
@@ -94,7 +98,12 @@ class RobotNode(Node):
 
     def __init__(self, cfg: RobotConfig, start_ns: int = 0) -> None:
         super().__init__("agent", cfg.rid, cfg.prefix)
-        self.watches = ("agent",)
+        # liveliness scoped as the states are: with cells, a robot asks about the
+        # neighbours it holds that fell silent (AliveQuery), instead of hearing every
+        # robot's token (N^2 deliveries at start)
+        self.watches = ("agent",) if cfg.scope == "all" else ()
+        self._ask_at = start_ns
+        self._ask: tuple[str, ...] = ()
         self.cfg = cfg
         self.period_ns = max(1, round(cfg.period_s * 1e9))
         self.next_ns = start_ns + round(cfg.phase * self.period_ns)
@@ -224,6 +233,8 @@ class RobotNode(Node):
                 self.est.forget(rid)
             return
         self.table.update_fields(f)
+        if not self.watches and self.gone.gone(rid):
+            self.gone.token(rid, True, recv_ns * 1e-9)  # it speaks: its token is back
         if self.est is not None and len(f) > 7 and f[7] is not None:
             self.est.hear(rid, f[1], t_ns, f[3], f[4], f[5], f[6], f[7])
         if rid != self.cfg.rid and len(self._lat_neighbour) < 10000:
@@ -369,7 +380,7 @@ class RobotNode(Node):
             return bool(dist.min() <= eps)
         return False
 
-    def step(self, now_ns: int, clock: Clock) -> list[Put]:
+    def step(self, now_ns: int, clock: Clock) -> list[Put | AliveQuery]:
         if self._est_period_ns and now_ns < self.next_ns:
             return self._estimate_only(now_ns)
         dt_actual = self._advance(now_ns)
@@ -434,6 +445,9 @@ class RobotNode(Node):
             self.pose = unicycle_step(*self.pose, self.cmd[0], self.cmd[1], dt_actual)
         self.last_ns = now_ns
         self._last_seen_ns = now_ns
+        if not self.watches and now_ns >= self._ask_at:
+            self._ask = self.table.silent(now_ns, round(ASK_SILENT_S * 1e9))
+            self._ask_at = now_ns + _ASK_EVERY_NS
         if now_ns >= self._bodies_at:  # robots whose token went long enough ago: bodies
             self.table.confirm_bodies(self.gone.bodies(now_ns * 1e-9))
             if self._block:
@@ -488,7 +502,7 @@ class RobotNode(Node):
                                       robot=rid, group=self.group))
 
     def _publish(self, now_ns: int, clock: Clock, res: TickResult, dt_actual: float,
-                 age_abs: float) -> list[Put]:
+                 age_abs: float) -> list[Put | AliveQuery]:
         """The tick's state message (and the robot's events)."""
         cfg, robot = self.cfg, self.cfg.robot
         # the state is sent as of the moment of sending, not of the start of the tick: its
@@ -532,4 +546,7 @@ class RobotNode(Node):
             key = keys.robot_event(cfg.prefix, cfg.rid)
             out += [Put(key, e, "event") for e in self._events]
             self._events = []
+        if self._ask:
+            out.append(AliveQuery("agent", self._ask))
+            self._ask = ()
         return out

@@ -79,6 +79,12 @@ class NeighbourTable:
         for rid in drop:
             del rows[rid]
 
+    def silent(self, now_ns: int, silent_ns: int) -> tuple[str, ...]:
+        """Ids (as strings, sorted) of the live rows silent for ``silent_ns``: the robots to
+        ask about (:class:`swarm.nodes.base.AliveQuery`)."""
+        return tuple(str(rid) for rid, row in sorted(self._rows.items())
+                     if row[5] == self.LIVE and now_ns - row[4] >= silent_ns)
+
     def set_body(self, rid: int, px: float, py: float, t_ns: int) -> None:
         """A body the observer reports: a static obstacle at its last position, unless
         this robot holds a newer state of it."""

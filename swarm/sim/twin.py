@@ -39,7 +39,7 @@ from swarm.mission.faults import FaultError, FaultPlan, TimedFault
 from swarm.mission.scenario import Scenario
 from swarm.net.faults import link_faults_for
 from swarm.net.memory import Endpoint, MemoryBus
-from swarm.nodes.base import Node, Put, Query
+from swarm.nodes.base import AliveQuery, Node, Put, Query
 from swarm.nodes.from_scenario import observer_node, robot_configs, supervisor_node
 from swarm.nodes.robot import RobotNode
 from swarm.wire import event_msg, keys
@@ -119,6 +119,8 @@ class _World:
             for o in outs:
                 if isinstance(o, Put):
                     bus.publish(ep, o, t_ns)
+                elif isinstance(o, AliveQuery):
+                    bus.answer_alive(node, o, t_ns)
                 else:
                     node.on_replies(o.qid, bus.query(ep, o, t_ns), t_ns)
         raise RuntimeError(f"{node.role} stepped 100000 times at one instant")
@@ -144,6 +146,8 @@ class _World:
             for o in puts:
                 if isinstance(o, Put):
                     bus.publish(ep, o, t_ns)
+                elif isinstance(o, AliveQuery):
+                    bus.answer_alive(ep.node, o, t_ns)
         self.robot_ticks += len(due)
         return [self.robots[rid] for rid in due]
 
