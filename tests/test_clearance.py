@@ -163,3 +163,27 @@ def test_the_tick_adds_the_null_space_push_to_the_min_energy_law():
         assert with_.own_stress == pytest.approx(
             clearance_push(q[i, 0], q[i, 1], q[others], [0] * 6, [False] * 6, 0,
                            control.clearance_gain, reach)[2])
+
+
+@pytest.mark.parametrize("n", [64, 300, 1200])
+def test_grid_pairs_hold_every_close_pair_and_give_the_all_pairs_sums(n, monkeypatch):
+    """A large group's close pairs come from a grid (O(N)): every pair closer than the
+    reach is among them, each once with i < j, and the stress, the pushes and the
+    potential are those of all pairs."""
+    import swarm.core.clearance as cl
+
+    rng = np.random.default_rng(n)
+    q = rng.uniform(-0.4 * np.sqrt(n), 0.4 * np.sqrt(n), (n, 2))
+    i, j = cl.close_pairs(q, 0.9)
+    got = set(zip(i.tolist(), j.tolist(), strict=True))
+    assert len(got) == len(i) and bool(np.all(i < j))
+    ti, tj = np.triu_indices(n, 1)
+    close = np.hypot(*(q[ti] - q[tj]).T) < 0.9
+    assert set(zip(ti[close].tolist(), tj[close].tolist(), strict=True)) <= got
+    grid = (cl.stress_tensor(q, 1.5, 0.9), cl.pushes(q, 1.5, 0.9),
+            cl.clearance_potential(q, 1.5, 0.9))
+    monkeypatch.setattr(cl, "GRID_PAIRS_FROM", 10**9)  # every pair
+    every = (cl.stress_tensor(q, 1.5, 0.9), cl.pushes(q, 1.5, 0.9),
+             cl.clearance_potential(q, 1.5, 0.9))
+    for a, b in zip(grid, every, strict=True):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12)

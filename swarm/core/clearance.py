@@ -71,9 +71,57 @@ def clearance_push(qx: float, qy: float, positions, groups, static, group: int,
     return rx, ry, (txx, txy, tyy)
 
 
+#: Groups at least this large look for their close pairs on a grid (:func:`close_pairs`);
+#: smaller ones take every pair, as cheap there and the same to the last bit as before.
+GRID_PAIRS_FROM = 64
+
+#: The cells a cell's pairs are looked for in: itself and four of its eight neighbours
+#: (each pair of neighbouring cells once).
+_HALF_NEIGHBOURHOOD = ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1))
+
+
+def close_pairs(q: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j), i < j, of the points of ``q`` (N, 2) that may be closer than
+    ``reach``: every such pair, and others in neighbouring cells of a grid of cells of
+    side ``reach`` (O(N) for a group of bounded density, where all pairs are O(N^2)).
+
+    Pairs farther apart than ``reach`` add nothing to the pushes, the stress or the
+    potential (their force is 0), so the sums over these pairs are those over all pairs.
+    """
+    n = q.shape[0]
+    if n < GRID_PAIRS_FROM or not reach > 0.0:
+        return np.triu_indices(n, 1)
+    cell = np.floor(q / reach).astype(np.int64)
+    cy0 = cell[:, 1].min()
+    width = int(cell[:, 1].max() - cy0) + 3  # a column's keys never reach the next's
+    key = cell[:, 0] * width + (cell[:, 1] - cy0)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    ii, jj = [], []
+    for dx, dy in _HALF_NEIGHBOURHOOD:
+        target = key + dx * width + dy
+        lo = np.searchsorted(sorted_key, target, "left")
+        counts = np.searchsorted(sorted_key, target, "right") - lo
+        total = int(counts.sum())
+        if total == 0:
+            continue
+        first = np.repeat(lo - np.cumsum(counts) + counts, counts)
+        j = order[first + np.arange(total)]
+        i = np.repeat(np.arange(n), counts)
+        keep = i < j if (dx, dy) == (0, 0) else np.ones(total, dtype=bool)
+        ii.append(i[keep])
+        jj.append(j[keep])
+    if not ii:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    i, j = np.concatenate(ii), np.concatenate(jj)
+    swap = i > j
+    i[swap], j[swap] = j[swap], i[swap]
+    return i, j
+
+
 def _pair_terms(points: np.ndarray, gain: float, reach: float):
     q = np.asarray(points, dtype=float)
-    i, j = np.triu_indices(q.shape[0], 1)
+    i, j = close_pairs(q, reach)
     delta = q[i] - q[j]
     d = np.hypot(delta[:, 0], delta[:, 1])
     f = np.where(d < reach, gain * (reach - d), 0.0) / np.maximum(d, 1e-9)
