@@ -39,27 +39,7 @@ from swarm.net.zenoh_bus import Bus, load_zenoh_config
 from swarm.nodes.supervisor import START_TIMEOUT_S
 from swarm.wire import event_msg, keys, kind_of_key
 
-__all__ = ["LaunchOptions", "Launcher", "run_launch", "start_timeout_for", "starting_at_once",
-           "WAVE_STALL_S", "START_PER_ROBOT_S"]
-
-#: A wave of starting robots that makes no progress for this long is followed by the next.
-WAVE_STALL_S = 10.0
-#: What each robot adds to the start timeout: a paced start of N robots takes about
-#: N times 0.6 s of CPU over the machine's cores.
-START_PER_ROBOT_S = 0.5
-
-
-def starting_at_once() -> int:
-    """How many robots may be starting at once: two per core (at least 4)."""
-    return max(4, 2 * (os.cpu_count() or 2))
-
-
-def start_timeout_for(opts: LaunchOptions) -> float:
-    """The supervisor's start timeout for a launch: the option, or more for many robots
-    (their paced start, :meth:`Launcher.start_agents`)."""
-    if opts.start_timeout_s is not None:
-        return opts.start_timeout_s
-    return START_TIMEOUT_S + START_PER_ROBOT_S * opts.scenario.robots
+__all__ = ["LaunchOptions", "Launcher", "run_launch"]
 
 
 @dataclass
@@ -69,7 +49,7 @@ class LaunchOptions:
     port: int | None = None
     prefix: str = "swarm"
     headless: bool = False
-    start_timeout_s: float | None = None  # None: start_timeout_for(), longer for many robots
+    start_timeout_s: float = START_TIMEOUT_S
     extra_agent_args: list[str] = field(default_factory=list)
     log_dir: Path | None = None
     faults: FaultPlan = field(default_factory=FaultPlan)
@@ -157,41 +137,8 @@ class Launcher:
             wait_for_recorder(rec.proc, o.record, 15.0, live=o.live)
         self.spawn("observer", "0", ["observer", *o.scenario_args, *common])
         self.spawn("supervisor", "0", ["supervisor", *o.scenario_args, *common,
-                                       "--start-timeout", str(start_timeout_for(o))])
-
-    def start_agents(self, alive: Callable[[], int], stop: threading.Event,
-                     show: Callable[[int], None] | None = None) -> None:
-        """Start the robots, a wave at a time: at most :func:`starting_at_once` of them
-        starting (spawned, their token not seen yet) at any moment.
-
-        A robot's start-up (the interpreter, numpy, Zenoh, its session and clock) costs
-        about 0.6 s of CPU.  Two hundred at once left the hub without CPU for longer than
-        its lease: every token went, twice, and the start timed out (docs/architecture.md,
-        "Cost of a robot").  A wave that makes no progress for :data:`WAVE_STALL_S` is
-        followed by the next anyway.  ``alive()`` counts the robots' tokens; ``show(n)``
-        is told how many are alive.
-        """
-        o = self.opts
-        common = ["--connect", self.endpoint, "--prefix", o.prefix, *self.security_args()]
-        at_once = starting_at_once()
-        last = time.monotonic()
-        seen = given_up = 0  # robots alive; robots of stalled waves, no longer waited for
+                                       "--start-timeout", str(o.start_timeout_s)])
         for i in range(o.scenario.robots):
-            while i - alive() - given_up >= at_once and not stop.is_set():
-                n = alive()
-                if n != seen:
-                    seen, last = n, time.monotonic()
-                    if show is not None:
-                        show(n)
-                if self.dead_children():
-                    break
-                if time.monotonic() - last > WAVE_STALL_S:
-                    given_up += at_once
-                    last = time.monotonic()
-                    break
-                time.sleep(0.05)
-            if stop.is_set():
-                return
             probe = ["--latency-probe"] if i % max(1, o.probe_every) == 0 else []
             skew = o.faults.skew_for(i)
             self.spawn("agent", str(i), ["agent", *o.scenario_args, "--id", str(i), *common,
@@ -484,7 +431,6 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
         run.mon.clock = clock
         with contextlib.closing(bus):
             run.watch(bus, clock)
-            run.start_agents()
             reason = "duration"  # (what the stop event says if the run itself fails)
             try:
                 reason = run.await_start() or run.run()
@@ -547,20 +493,6 @@ class _Run:
                                              time.monotonic() - self.t_run_at[0]),
                                   refresh=True)
 
-    def start_agents(self) -> None:
-        """The robots, in waves (:meth:`Launcher.start_agents`), counted by their tokens."""
-        mon = self.mon
-
-        def alive() -> int:
-            with mon.lock:
-                return len(mon.alive)
-
-        show = None
-        if self.opts.headless:
-            def show(n: int) -> None:
-                self.line.show(f"starting: {n}/{self.sc.robots} robots alive")
-        self.launcher.start_agents(alive, self.stop, show)
-
     def await_start(self) -> str | None:
         """Wait for the supervisor's start; the reason the launch ends instead, or None."""
         t0 = time.monotonic()
@@ -569,7 +501,7 @@ class _Run:
                 return "interrupted"
             if self.launcher.dead_children():
                 return "a process died during start-up"
-            if time.monotonic() - t0 > start_timeout_for(self.opts) + 15:
+            if time.monotonic() - t0 > self.opts.start_timeout_s + 15:
                 return "start-up timed out"
             if self.opts.headless:
                 with self.mon.lock:
