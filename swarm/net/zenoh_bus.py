@@ -666,7 +666,9 @@ class Bus:
                           timeout_s: float = 1.0) -> None:
         """Ask the hub whether each of ``idents`` of ``role`` holds its token now, without
         blocking: ``on_answer(role, ident, held)`` for each, on Zenoh's thread, once its
-        query ends (held False if no token answered, or the hub did not)."""
+        query ends.  A query that ends at its timeout with no token says nothing (an
+        overloaded hub that did not answer in time is not a robot gone): no answer."""
+        t0 = time.monotonic()
         for ident in idents:
             held = [False]
 
@@ -675,6 +677,8 @@ class Bus:
                     held[0] = True
 
             def on_end(ident: str = ident, held: list[bool] = held) -> None:
+                if not held[0] and time.monotonic() - t0 >= 0.9 * timeout_s:
+                    return  # timed out: unknown
                 try:
                     on_answer(role, ident, held[0])
                 except Exception:

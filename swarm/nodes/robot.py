@@ -41,10 +41,14 @@ __all__ = ["RobotConfig", "RobotNode", "cell_of", "block_of", "GOAL_WATCHDOG_S"]
 #: goals five times a second, so this many seconds of silence mean it is gone.
 GOAL_WATCHDOG_S = 2.0
 _RENEW_BODIES_NS = 500_000_000  # how often rows whose token went are checked for bodies
-#: With cells, a neighbour silent this long is asked about (does it hold its token?) ...
-ASK_SILENT_S = 0.2
-#: ... at most this often.
+#: With cells, a neighbour silent this long is asked about (does it hold its token?):
+#: four periods of the slowest robots (8 Hz) ...
+ASK_SILENT_S = 0.5
+#: ... (silences are looked for this often) ...
 _ASK_EVERY_NS = 100_000_000
+#: ... and each neighbour at most once in this long: on an overloaded machine robots fall
+#: silent now and then, and must not answer with a storm of queries.
+ASK_AGAIN_S = 1.0
 #: A robot silent this long is kept when this robot moves to other cells (it may be
 #: frozen there, and will never say so) ...
 KEEP_SILENT_S = 0.5
@@ -104,6 +108,7 @@ class RobotNode(Node):
         self.watches = ("agent",) if cfg.scope == "all" else ()
         self._ask_at = start_ns
         self._ask: tuple[str, ...] = ()
+        self._asked: dict[str, int] = {}  # id -> when it may be asked about again
         self.cfg = cfg
         self.period_ns = max(1, round(cfg.period_s * 1e9))
         self.next_ns = start_ns + round(cfg.phase * self.period_ns)
@@ -446,7 +451,7 @@ class RobotNode(Node):
         self.last_ns = now_ns
         self._last_seen_ns = now_ns
         if not self.watches and now_ns >= self._ask_at:
-            self._ask = self.table.silent(now_ns, round(ASK_SILENT_S * 1e9))
+            self._ask = self._due_asks(now_ns)
             self._ask_at = now_ns + _ASK_EVERY_NS
         if now_ns >= self._bodies_at:  # robots whose token went long enough ago: bodies
             self.table.confirm_bodies(self.gone.bodies(now_ns * 1e-9))
@@ -454,6 +459,15 @@ class RobotNode(Node):
                 self._prune(now_ns)
             self._bodies_at = now_ns + _RENEW_BODIES_NS
         return dt_actual
+
+    def _due_asks(self, now_ns: int) -> tuple[str, ...]:
+        """The silent neighbours to ask about now (each :data:`ASK_AGAIN_S` apart)."""
+        asked, due = self._asked, []
+        for ident in self.table.silent(now_ns, round(ASK_SILENT_S * 1e9)):
+            if now_ns >= asked.get(ident, 0):
+                due.append(ident)
+                asked[ident] = now_ns + round(ASK_AGAIN_S * 1e9)
+        return tuple(due)
 
     def _group_view(self, now_ns: int, gl):
         """What the tick steers by: ``(abstract, age_s, seek, why_stopped)``.
