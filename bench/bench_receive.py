@@ -33,19 +33,15 @@ RECEIVED = 7
 PERIOD_S = 0.05
 
 
-def _session(endpoint: str):
-    import zenoh
+def _bus(endpoint: str):
+    from swarm.net.zenoh_bus import Bus
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    return zenoh.open(conf)
+    return Bus("bench", connect=[endpoint]).open()
 
 
 def publish(endpoint: str, mode: str, seconds: float) -> None:
-    s = _session(endpoint)
-    pubs = [s.declare_publisher(f"bench/robot/{i}/state") for i in range(KEYS)]
+    bus = _bus(endpoint)
+    keys = [f"bench/robot/{i}/state" for i in range(KEYS)]
     data, att = bytes(300), bytes(49)
     end = time.monotonic() + seconds
     due = [time.monotonic() + (0.0 if mode == "burst" else random.random() * PERIOD_S)
@@ -56,13 +52,13 @@ def publish(endpoint: str, mode: str, seconds: float) -> None:
         if wait > 0:
             time.sleep(wait)
         if mode == "burst":
-            for p in pubs:
-                p.put(data, attachment=att)
+            for k in keys:
+                bus.put_bytes(k, data, att)
             due = [d + PERIOD_S for d in due]
         else:
-            pubs[i].put(data, attachment=att)
+            bus.put_bytes(keys[i], data, att)
             due[i] += PERIOD_S
-    s.close()
+    bus.close()
 
 
 def receive(endpoint: str, window: float) -> None:
@@ -72,10 +68,8 @@ def receive(endpoint: str, window: float) -> None:
     from swarm.net.zenoh_bus import ONE_THREAD_RUNTIME, use_runtime
 
     use_runtime(ONE_THREAD_RUNTIME)
-    import zenoh
-
-    s = _session(endpoint)
-    subs = [s.declare_subscriber(f"bench/robot/{i}/state", zenoh.handlers.RingChannel(64))
+    bus = _bus(endpoint)
+    subs = [bus.subscribe_drained(f"bench/robot/{i}/state", None, 64).sub
             for i in range(RECEIVED)]
     time.sleep(2.0)  # the publisher's first samples, and the session settled
     for sub in subs:
@@ -92,7 +86,7 @@ def receive(endpoint: str, window: float) -> None:
     hz = os.sysconf("SC_CLK_TCK")
     parts = {k: (v - before.get(k, 0)) * 1e6 / hz / max(n, 1) for k, v in after.items()}
     print(f"{n} {' '.join(f'{k}={v:.1f}' for k, v in sorted(parts.items()))}", flush=True)
-    s.close()
+    bus.close()
 
 
 def run(mode: str, window: float) -> tuple[int, dict[str, float]]:

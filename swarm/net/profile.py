@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from swarm.net.sched import ZENOH_POOLS, thread_names
+
 __all__ = ["PROFILE_ENV", "FUNCTIONS", "install_from_env", "thread_ticks"]
 
 #: The environment variable that names the directory profiles are written to.
@@ -62,30 +64,21 @@ _TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 def thread_ticks(pid: int | str = "self", main_tid: int | None = None) -> dict[str, int]:
     """CPU clock ticks (utime + stime) of each thread of a process, summed by thread
-    name (Linux ``/proc``; empty elsewhere).  The thread ``main_tid`` counts apart, as
-    ``main``: Python's threads all bear the interpreter's name."""
+    name (Linux ``/proc``; empty elsewhere): Zenoh's pools by their thread names, the
+    thread ``main_tid`` as ``main``, and the other threads as ``python`` (Python's
+    threads all bear the interpreter's name)."""
     out: dict[str, int] = {}
-    base = Path(f"/proc/{pid}/task")
-    try:
-        tids = list(base.iterdir())
-    except OSError:
-        return out
-    for t in tids:
+    for tid, name in thread_names(pid).items():
         try:
-            name = (t / "comm").read_text().strip()
-            f = (t / "stat").read_text().rsplit(")", 1)[1].split()
+            f = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue  # the thread ended
-        if main_tid is not None and t.name == str(main_tid):
+        if tid == main_tid:
             name = "main"
-        elif name.split("-")[0] not in _ZENOH_POOLS:
+        elif name.split("-")[0] not in ZENOH_POOLS:
             name = "python"
         out[name] = out.get(name, 0) + int(f[11]) + int(f[12])
     return out
-
-
-#: Zenoh's runtime pools: their threads are named "{pool}-{i}".
-_ZENOH_POOLS = frozenset({"app", "acc", "tx", "rx", "net"})
 
 
 def _wrap(owner: Any, attr: str, label: str, acc: dict[str, list[int]]) -> None:

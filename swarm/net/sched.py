@@ -47,6 +47,10 @@ def nice_at_least(value: int, tid: int) -> bool:
         return False
 
 
+#: Zenoh's runtime pools (zenoh-runtime's ZRuntime); their threads are named "{pool}-{i}".
+ZENOH_POOLS = frozenset({"app", "acc", "tx", "rx", "net"})
+
+
 def thread_names(pid: int | str = "self") -> dict[int, str]:
     """Thread id -> name (``comm``) of the threads of a process (Linux /proc; else {})."""
     out: dict[int, str] = {}

@@ -31,7 +31,7 @@ from swarm.net import DEFAULT_PORT
 from swarm.net.clock import ClockSample, ClockSync, WallClock, best_offset
 from swarm.net.errors import HubRefused, ZenohConfigError
 from swarm.net.ports import parse_endpoint, port_open
-from swarm.net.sched import nice_at_least, nice_of, thread_names
+from swarm.net.sched import ZENOH_POOLS, nice_at_least, nice_of, thread_names
 from swarm.net.security import Identity
 from swarm.wire import (
     DecodeCounter,
@@ -82,8 +82,6 @@ def use_runtime(spec: str) -> None:
 
 use_runtime(DEFAULT_RUNTIME)
 
-#: Zenoh's runtime pools (zenoh-runtime's ZRuntime); their threads are named "{pool}-{i}".
-_ZENOH_POOLS = frozenset({"app", "acc", "tx", "rx", "net"})
 
 _ENCODING = zenoh.Encoding("application/msgpack")
 _log = logging.getLogger("swarm.net.zenoh_bus")
@@ -411,7 +409,7 @@ class Bus:
         n = 0
         for tid, name in thread_names().items():
             pool, _, idx = name.partition("-")
-            if pool in _ZENOH_POOLS and idx.isdigit() and nice_at_least(target, tid):
+            if pool in ZENOH_POOLS and idx.isdigit() and nice_at_least(target, tid):
                 n += 1
         return n
 
