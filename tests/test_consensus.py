@@ -17,10 +17,14 @@ from swarm.core.consensus import (
     MembershipFlood,
     abstract_of_moments,
     extrapolated,
+    frame_of,
+    into_frame,
     metropolis,
+    out_of_frame,
     phi,
     stable_gains,
 )
+from swarm.core.trajectory import Trajectory
 from swarm.nodes.estimate import GroupEstimate
 
 
@@ -98,7 +102,7 @@ def test_metropolis_weights_are_symmetric():
 # --- the estimator on a moving swarm ---------------------------------------------------
 
 def _simulate(params: EstimatorParams, radius: float, motion, t_end: float, seed: int = 1,
-              kill: tuple[set[int], float] | None = None):
+              kill: tuple[set[int], float] | None = None, frame=None):
     """20 robots tick at 8-15 Hz with random phases; each runs the robot node's own
     estimator (:class:`GroupEstimate`: its inbox, staleness, Metropolis weights, flood
     count) and sends its state with its estimator tail to the robots within ``radius``,
@@ -132,7 +136,7 @@ def _simulate(params: EstimatorParams, radius: float, motion, t_end: float, seed
             continue
         q, u = motion(q0, t)
         t_ns = round(t * 1e9)
-        x = est[i].step(t_ns, q[i], 0)
+        x = est[i].step(t_ns, q[i], 0, frame=frame)
         msg = (t_ns, q[i].copy(), u[i].copy(), est[i].tail())
         for j in range(n):
             if j != i and j not in dead and np.hypot(*(q[j] - q[i])) <= radius:
@@ -205,6 +209,67 @@ def test_dead_robots_leave_the_average():
     t, est, true = _simulate(p, 2.1, _still, 25.0, kill=({3, 11}, 8.0))
     e = _errors(t, est, true, 22.0)
     assert np.median(e[:, :2]) < 0.03 and np.median(e[:, 3:]) < 0.05
+
+
+# --- the moving frame of a trajectory (docs/consensus.md section 8) -------------------
+
+def test_moments_move_into_a_frame_and_back():
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(30, 2)) * [2.0, 0.7] + [3.0, -1.0]
+    x = abstract_state(q)
+    f = frame_of(x)
+    c, a = np.array(f[:2]), np.array(f[2:]).reshape(2, 2)
+    p = np.linalg.solve(a, (q - c).T).T
+    # in the frame of its own state a group has mean 0 and covariance I
+    assert np.allclose(p.mean(axis=0), 0.0, atol=1e-12)
+    assert np.allclose(np.cov(p.T), np.eye(2), atol=1e-9)
+    m = list(_moments(q)) + [7.0, 8.0, 9.0]  # the stress channels pass through
+    into = into_frame(m, f)
+    assert np.allclose(into[:5], _moments(p)) and into[5:] == [7.0, 8.0, 9.0]
+    assert np.allclose(out_of_frame(into, f)[:5], m[:5])
+    # the linear part maps differences of moments
+    m2 = _moments(q[:9])
+    d = np.array(into_frame(list(_moments(q) - m2), f, linear=True)[:5])
+    assert np.allclose(d, np.array(into[:5]) - _moments(p[:9]))
+    assert frame_of([0.0, 0.0, 0.0, 1.0, 0.0]) is None
+
+
+# a reference that translates, turns and breathes (10 s a leg)
+_TRAJ = Trajectory.through([0.0, 10.0, 20.0, 30.0],
+                           [[0.0, 0.0, 0.0, 1.5, 0.8], [2.0, 0.5, 0.6, 2.2, 0.8],
+                            [3.0, 2.0, 1.4, 1.6, 1.0], [2.0, 3.5, 2.0, 2.0, 0.8]])
+
+
+def _following(q0, t):
+    """Every robot keeps its coordinates in the frame of x_d(t): the group follows the
+    reference exactly."""
+    f0 = frame_of(abstract_state(q0))
+    c0, a0 = np.array(f0[:2]), np.array(f0[2:]).reshape(2, 2)
+    b = np.linalg.solve(a0, (q0 - c0).T).T
+
+    def at(tt):
+        f = frame_of(_TRAJ.at(tt)[0])
+        return np.array(f[:2]) + b @ np.array(f[2:]).reshape(2, 2).T
+
+    h = 1e-4
+    return at(t), (at(t + h) - at(t)) / h
+
+
+def _ref_frame(t_ns: int):
+    return frame_of(_TRAJ.at(t_ns * 1e-9)[0])
+
+
+def test_in_the_moving_frame_the_estimate_follows_a_reference_closely():
+    """A group that follows its reference stands still in the reference's frame, so an
+    estimator run there has only what the robots do besides to follow: against the same
+    run in the plane's own frame, the shape errors are several times smaller (3 to 4
+    times over seeds 1-3: the bound leaves room)."""
+    p = EstimatorParams.at_control_rate()
+    plane = _errors(*_simulate(p, 2.5, _following, 30.0), since=8.0)
+    moving = _errors(*_simulate(p, 2.5, _following, 30.0, frame=_ref_frame), since=8.0)
+    shape = [2, 3, 4]
+    assert np.percentile(moving[:, shape], 95) < 0.5 * np.percentile(plane[:, shape], 95)
+    assert np.percentile(moving, 95) < 0.04
 
 
 # --- GroupEstimate, the robot node's part, on fixed inputs -----------------------------

@@ -13,6 +13,7 @@ import pytest
 from swarm.core.abstraction import abstract_error, abstract_state
 from swarm.mission.faults import parse_fault_args
 from swarm.mission.scenario import ScenarioError, load_scenario, parse_scenario
+from swarm.nodes.base import Put
 from swarm.nodes.from_scenario import robot_configs
 from swarm.nodes.robot import RobotNode
 from swarm.nodes.supervisor import group_of_estimates
@@ -160,3 +161,38 @@ def test_estimator_options():
         parse_scenario({**base, "estimator": {"mode": "oracle"}})
     with pytest.raises(ScenarioError, match="estimator"):
         parse_scenario({**base, "estimator": {"modes": "consensus"}})
+
+
+def test_estimates_in_cells_of_their_own():
+    """``[estimator] cell_m`` (docs/consensus.md section 8): a robot publishes its
+    estimates in the estimator's own cells and hears them from the 3 x 3 of those around
+    it, while its states stay in the 1 m cells; a robot heard there but outside its 1 m
+    cells counts in the estimate and not in the safety rows."""
+    sc = _consensus("trajectory-circle")
+    assert sc.estimator_params.cell_m == 3.0 and sc.estimator_params.moving_frame
+    cfg = robot_configs(sc)[0]
+    r = RobotNode(cfg, start_ns=0)
+    subs = {s.key_expr for s in r.subscriptions()}
+    q = r.own_p
+    a0 = (math.floor(q[0] / 3.0), math.floor(q[1] / 3.0))
+    assert {keys.area_estimates("swarm", (a0[0] + i, a0[1] + j)) for i in (-1, 0, 1)
+            for j in (-1, 0, 1)} <= subs
+    assert not any(k.startswith("swarm/robot/*/*/cell/") for k in subs)  # states only
+    assert any(k.startswith("swarm/robot/*/state/cell/") for k in subs)
+    puts = []
+    t = 0
+    while not any(p.kind == "estimate" for p in puts):
+        t = r.next_step_ns()
+        puts = [o for o in r.step(t, lambda t=t: t) if isinstance(o, Put)]
+        assert t < 10**9
+    [est] = [p for p in puts if p.kind == "estimate"]
+    assert "/estimate/area/" in est.key and kind_of_key(est.key) == "estimate"
+    # a robot 2.2 m away: outside the 1 m cells, inside the estimator's
+    tail = (tuple(r.est.z), tuple(r.est.eta), 1, (7,), (3,))
+    far = (q[0] + 2.2, q[1])
+    r.on_brief((7, 0, t, far[0], far[1], 0.0, 0.0, tail), t)
+    assert 7 in r.est.inbox and 7 not in r.table
+    # and without cells of its own the same message is forgotten
+    plain = RobotNode(robot_configs(_consensus("paper-20-robots"))[0], start_ns=0)
+    plain.on_brief((7, 0, t, plain.own_p[0] + 2.2, plain.own_p[1], 0.0, 0.0, tail), t)
+    assert 7 not in plain.est.inbox

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["EstimatorParams", "phi", "extrapolated", "metropolis", "pi_ff_update",
-           "abstract_of_moments", "stable_gains", "MembershipFlood", "MOMENTS", "CHANNELS"]
+           "abstract_of_moments", "stable_gains", "MembershipFlood", "MOMENTS", "CHANNELS",
+           "Frame", "frame_of", "into_frame", "out_of_frame"]
 
 #: The number of averaged moments: x, y, x^2, x y, y^2.
 MOMENTS = 5
@@ -57,6 +58,10 @@ class EstimatorParams:
         rate_hz: how often a robot updates and publishes its estimate; 0: at its control
             ticks only, with its state.  Above the control rate it publishes estimate
             messages between its states (faster consensus, more messages).
+        moving_frame: while the group follows a trajectory, run the estimator in the
+            frame of its reference x_d(t) (docs/consensus.md section 8).
+        cell_m: the side of the cells the estimate messages are published in and heard
+            from (3 x 3 of them), m; 0: the robots' own cells (those of their states).
     """
 
     k_p: float = 33.0
@@ -68,6 +73,8 @@ class EstimatorParams:
     warmup_s: float = 1.0
     s_min: float = 0.01
     rate_hz: float = 30.0
+    moving_frame: bool = True
+    cell_m: float = 0.0
 
     @classmethod
     def at_control_rate(cls) -> EstimatorParams:
@@ -97,6 +104,57 @@ def extrapolated(z, q, u, age_s: float) -> list[float]:
     nx, ny = x + dx, y + dy
     return [z[0] + dx, z[1] + dy, z[2] + nx * nx - x * x, z[3] + nx * ny - x * y,
             z[4] + ny * ny - y * y, *z[MOMENTS:]]
+
+
+#: A frame of the plane, ``q = c + A p``: ``(c1, c2, a11, a12, a21, a22)``.
+Frame = tuple[float, float, float, float, float, float]
+
+
+def frame_of(x) -> Frame | None:
+    """The frame of the ellipse of abstract state ``x`` (docs/consensus.md section 8):
+    its centre, and ``A = R(theta) diag(sqrt s1, sqrt s2)``, so that a group in that
+    state has coordinates ``p`` of mean 0 and covariance I; None when s1 or s2 <= 0.
+
+    Args:
+        x: (5,) the abstract state (mu1, mu2, theta, s1, s2).
+    """
+    s1, s2 = float(x[3]), float(x[4])
+    if not (s1 > 0.0 and s2 > 0.0):
+        return None
+    c, s = math.cos(float(x[2])), math.sin(float(x[2]))
+    r1, r2 = math.sqrt(s1), math.sqrt(s2)
+    return (float(x[0]), float(x[1]), c * r1, -s * r2, s * r1, c * r2)
+
+
+def _affine(z, a: float, b: float, c: float, d: float, t1: float, t2: float,
+            linear: bool) -> list[float]:
+    """The moments of ``M q + t`` from those of q (M = [[a, b], [c, d]]); ``linear``:
+    the map's linear part only (for differences of moments, e.g. the integrator)."""
+    e1, e2, xx, xy, yy = (float(v) for v in z[:MOMENTS])
+    m1, m2 = a * e1 + b * e2, c * e1 + d * e2
+    nxx = a * a * xx + 2 * a * b * xy + b * b * yy + 2 * m1 * t1
+    nxy = a * c * xx + (a * d + b * c) * xy + b * d * yy + m1 * t2 + m2 * t1
+    nyy = c * c * xx + 2 * c * d * xy + d * d * yy + 2 * m2 * t2
+    if not linear:
+        m1, m2 = m1 + t1, m2 + t2
+        nxx, nxy, nyy = nxx + t1 * t1, nxy + t1 * t2, nyy + t2 * t2
+    return [m1, m2, nxx, nxy, nyy, *z[MOMENTS:]]
+
+
+def into_frame(z, f: Frame, linear: bool = False) -> list[float]:
+    """Moments of q (the first MOMENTS channels of ``z``) as moments of the frame's
+    coordinates ``p = A^-1 (q - c)``; the other channels as they are."""
+    c1, c2, a11, a12, a21, a22 = f
+    det = a11 * a22 - a12 * a21
+    b11, b12, b21, b22 = a22 / det, -a12 / det, -a21 / det, a11 / det
+    return _affine(z, b11, b12, b21, b22, -(b11 * c1 + b12 * c2), -(b21 * c1 + b22 * c2),
+                   linear)
+
+
+def out_of_frame(z, f: Frame, linear: bool = False) -> list[float]:
+    """The inverse of :func:`into_frame`: moments of ``q = c + A p`` from those of p."""
+    c1, c2, a11, a12, a21, a22 = f
+    return _affine(z, a11, a12, a21, a22, c1, c2, linear)
 
 
 def metropolis(d_i: int, d_j: int) -> float:

@@ -282,7 +282,7 @@ _SCHEMA: dict[str, dict[str, Any]] = {
     "observer": {"rate_hz": _NUM, "mode": str, "noise_m": _NUM},
     "estimator": {"mode": str, "k_p": _NUM, "k_i": _NUM, "gamma": _NUM, "dt_max_s": _NUM,
                   "stale_s": _NUM, "dead_s": _NUM, "warmup_s": _NUM, "s_min_m2": _NUM,
-                  "rate_hz": _NUM},
+                  "rate_hz": _NUM, "moving_frame": bool, "cell_m": _NUM},
     "goals": {"x": list, "after_s": _NUM},
     "convergence": {"position_m": _NUM, "angle_rad": _NUM, "shape_m2": _NUM, "hold_s": _NUM,
                     "waypoint_scale": _NUM, "stall_window_s": _NUM, "stall_fraction": _NUM},
@@ -654,6 +654,8 @@ def _estimator_params(es: dict) -> EstimatorParams:
         warmup_s=_positive(es.get("warmup_s", d.warmup_s), "estimator.warmup_s", True),
         s_min=_positive(es.get("s_min_m2", d.s_min), "estimator.s_min_m2"),
         rate_hz=rate,
+        moving_frame=bool(es.get("moving_frame", d.moving_frame)),
+        cell_m=_positive(es.get("cell_m", d.cell_m), "estimator.cell_m", True),
     )
     if not stable_gains(p.k_p, p.k_i, p.gamma, p.dt_max):
         raise ScenarioError(

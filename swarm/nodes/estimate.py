@@ -11,6 +11,7 @@ no clock: the robot node hands it the times.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,10 +19,13 @@ from swarm.core.consensus import (
     CHANNELS,
     MOMENTS,
     EstimatorParams,
+    Frame,
     MembershipFlood,
     abstract_of_moments,
     extrapolated,
+    into_frame,
     metropolis,
+    out_of_frame,
     phi,
     pi_ff_update,
 )
@@ -80,8 +84,8 @@ class GroupEstimate:
     def forget(self, rid: int) -> None:
         self.inbox.pop(rid, None)
 
-    def step(self, now_ns: int, q, group: int, cell_m: float | None = None
-             ) -> np.ndarray | None:
+    def step(self, now_ns: int, q, group: int, cell_m: float | None = None,
+             frame: Callable[[int], Frame | None] | None = None) -> np.ndarray | None:
         """One estimator step at the robot's tick: returns its abstract state, or None
         while it is unusable (fewer than 3 robots counted, or s2 below s_min).
 
@@ -90,6 +94,11 @@ class GroupEstimate:
         are next to each other: a relation both ends see alike, so that each link is
         used from both sides or from neither (a one-sided link moves the mean of the
         estimates: docs/consensus.md section 2).
+
+        With ``frame`` (the frame of the group's reference at a time, or None: the
+        plane's own), the step runs in the moving frame of the group's trajectory, where
+        a group that follows it stands still (docs/consensus.md section 8): every value
+        is moved into the frame of its own time, and the result out of the frame of now.
         """
         p = self.params
         t_s = now_ns * 1e-9
@@ -120,13 +129,28 @@ class GroupEstimate:
         flood = self.flood
         self.beats += 1
         flood.beat(self.beats, t_s)
+        f_now = None if frame is None else frame(now_ns)
         for t_j, _g, px, py, ux, uy, (zj, ej, dj, ids, beats) in used:
             age = max(0.0, (now_ns - t_j) * 1e-9)
-            nb.append((metropolis(d_i, dj), extrapolated(zj, (px, py), (ux, uy), age), ej))
+            w = metropolis(d_i, dj)
+            f_j = None if f_now is None else frame(t_j) or f_now
+            if f_j is None:
+                nb.append((w, extrapolated(zj, (px, py), (ux, uy), age), ej))
+            else:
+                nb.append((w, _moved_on(zj, (px, py), (ux, uy), age, f_j, f_now),
+                           into_frame(ej, f_j, linear=True)))
             flood.merge(zip(ids, beats, strict=True), t_s)
         ph = phi(float(q[0]), float(q[1])) + list(self.own_stress)
-        self.z, self.eta = pi_ff_update(self.z, self.eta, ph, self.phi_prev,
-                                        (now_ns - self.t_prev_ns) * 1e-9, nb, p)
+        dt_s = (now_ns - self.t_prev_ns) * 1e-9
+        f_prev = None if f_now is None else frame(self.t_prev_ns) or f_now
+        if f_now is None or f_prev is None:
+            self.z, self.eta = pi_ff_update(self.z, self.eta, ph, self.phi_prev, dt_s, nb, p)
+        else:
+            z, eta = pi_ff_update(into_frame(self.z, f_prev),
+                                  into_frame(self.eta, f_prev, linear=True),
+                                  into_frame(ph, f_now), into_frame(self.phi_prev, f_prev),
+                                  dt_s, nb, p)
+            self.z, self.eta = out_of_frame(z, f_now), out_of_frame(eta, f_now, linear=True)
         self.phi_prev = ph
         self.t_prev_ns = now_ns
         self.degree = d_i
@@ -153,3 +177,14 @@ class GroupEstimate:
         if self.x is not None:
             out["x"] = [float(v) for v in self.x]
         return out
+
+
+def _moved_on(z, q, u, age_s: float, f_then: Frame, f_now: Frame) -> list[float]:
+    """A neighbour's estimate sent ``age_s`` ago, in the frame of now: its value in the
+    frame of its send time, moved on by how far the neighbour itself moved in the frame
+    since (docs/consensus.md section 8; :func:`extrapolated` in the plane's own frame)."""
+    x, y = float(q[0]), float(q[1])
+    was = into_frame(phi(x, y), f_then)
+    now = into_frame(phi(x + float(u[0]) * age_s, y + float(u[1]) * age_s), f_now)
+    zf = into_frame(z, f_then)
+    return [zf[k] + now[k] - was[k] for k in range(MOMENTS)] + list(zf[MOMENTS:])

@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import math
 import statistics
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.core.consensus import EstimatorParams
+from swarm.core.consensus import EstimatorParams, Frame, frame_of
 from swarm.core.control import lyapunov
 from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
 from swarm.core.params import ControlParams, RobotParams
@@ -127,6 +128,8 @@ class RobotNode(Node):
         # g -> (t0_ns, Trajectory, t_ns of its newest message): a group's timed reference
         # (docs/math.md section 12)
         self.traj: dict[int, tuple[int, Trajectory, int]] = {}
+        self._frames: dict[int, Frame | None] = {}  # t_ns -> the reference's frame
+        self._frames_of: Trajectory | None = None
         self.bodies_told: list[tuple[int, float, float, int]] = []  # the observer's list
         self.gone = GoneTracker()
         self._bodies_at = start_ns
@@ -141,7 +144,16 @@ class RobotNode(Node):
         rate = cfg.estimator_params.rate_hz
         self._est_period_ns = round(1e9 / rate) if self.consensus and rate > 0 else 0
         self.next_est_ns = self.next_ns
-        self._est_cell_m = cfg.cell_m if cfg.scope == "cells" else None  # the cell rule
+        # estimate messages in cells of the estimator's own ([estimator] cell_m), heard
+        # from the 3 x 3 of them around this robot (docs/consensus.md section 8)
+        est_cell = cfg.estimator_params.cell_m
+        self._est_area = bool(self._est_period_ns) and cfg.scope == "cells" and \
+            est_cell > 0 and est_cell != cfg.cell_m
+        self._area: tuple[int, int] | None = None
+        self._area_block: set[tuple[int, int]] = set()
+        # the estimator's cell rule
+        self._est_cell_m = None if cfg.scope != "cells" else \
+            est_cell if self._est_area else cfg.cell_m
         # deadlock (docs/math.md section 5, "Deadlock"): stuck spells, detours, escapes
         self.deadlock = Deadlock(cfg.rid, cfg.control, cfg.robot)
         self._events: list[dict] = []  # this robot's own events, sent with its next state
@@ -210,10 +222,17 @@ class RobotNode(Node):
         self._cell = c
         self._block = block_of(c)
         p = self.cfg.prefix
-        # (with estimate messages: one subscription a cell for states and estimates)
-        cell_key = keys.cell_updates if self._est_period_ns else keys.cell_states
-        self._set_subs(tuple(Subscription(cell_key(p, cc), "robot_state_brief")
-                             for cc in sorted(self._block)))
+        # (with estimate messages in the same cells: one subscription a cell for both)
+        cell_key = keys.cell_updates if self._est_period_ns and not self._est_area \
+            else keys.cell_states
+        subs = tuple(Subscription(cell_key(p, cc), "robot_state_brief")
+                     for cc in sorted(self._block))
+        if self._est_area:
+            self._area = cell_of(q, self._est_cell_m)
+            self._area_block = block_of(self._area)
+            subs += tuple(Subscription(keys.area_estimates(p, a), "robot_state_brief")
+                          for a in sorted(self._area_block))
+        self._set_subs(subs)
         self._prune(self._last_seen_ns)
         self._apply_bodies()
 
@@ -234,7 +253,12 @@ class RobotNode(Node):
         rid, t_ns = f[0], f[2]
         if self._block and cell_of(f[3:5], self.cfg.cell_m) not in self._block:
             self.table.remove(rid)  # it left our cells (its last message says where to)
-            if self.est is not None:
+            if self.est is None:
+                return
+            if self._area_block and len(f) > 7 and f[7] is not None and \
+                    cell_of(f[3:5], self._est_cell_m) in self._area_block:
+                self.est.hear(rid, f[1], t_ns, f[3], f[4], f[5], f[6], f[7])
+            else:
                 self.est.forget(rid)
             return
         self.table.update_fields(f)
@@ -347,11 +371,36 @@ class RobotNode(Node):
         _, q, u = body_state_after(self.pose, self.cmd[0], self.cmd[1], cfg.robot.offset_m,
                                    since_s)
         est = self.est
-        est.step(now_ns, q, self.group, self._est_cell_m)
-        key = keys.robot_estimate(cfg.prefix, cfg.rid, None if self._est_cell_m is None
-                                  else cell_of(q, self._est_cell_m))
+        est.step(now_ns, q, self.group, self._est_cell_m, self._frame_fn())
+        if self._est_area:
+            key = keys.robot_estimate_area(cfg.prefix, cfg.rid, cell_of(q, self._est_cell_m))
+        else:
+            key = keys.robot_estimate(cfg.prefix, cfg.rid, None if self._est_cell_m is None
+                                      else cell_of(q, self._est_cell_m))
         return [Put(key, estimate_msg(cfg.rid, est.beats, now_ns, self.group, q, u,
                                       est.wire()), "estimate", brief=True)]
+
+    def _frame_fn(self) -> Callable[[int], Frame | None] | None:
+        """The frame of the group's reference at a time, on the swarm's clock
+        (docs/consensus.md section 8); None while the group has no trajectory, or with
+        ``[estimator] moving_frame = false``.  Frames are kept by time: an estimator step
+        asks for those of its neighbours' send times, which recur."""
+        tr = self.traj.get(self.group)
+        if tr is None or not self.cfg.estimator_params.moving_frame:
+            return None
+        t0_ns, traj, _ = tr
+        if self._frames_of is not traj:
+            self._frames_of, self._frames = traj, {}
+        cache = self._frames
+
+        def frame(t_ns: int) -> Frame | None:
+            f = cache.get(t_ns)
+            if f is None:
+                if len(cache) >= 256:
+                    cache.clear()
+                f = cache[t_ns] = frame_of(traj.at((t_ns - t0_ns) * 1e-9)[0])
+            return f
+        return frame
 
     def position_at(self, t_ns: int) -> tuple[float, float]:
         """P at ``t_ns`` (>= the last tick) under the command being driven."""
@@ -484,7 +533,8 @@ class RobotNode(Node):
             control.watchdog_s, GOAL_WATCHDOG_S)
         if self.est is not None:
             q_now = reference_point_of(self.pose, cfg.robot.offset_m)
-            x_est = self.est.step(now_ns, q_now, self.group, self._est_cell_m)
+            x_est = self.est.step(now_ns, q_now, self.group, self._est_cell_m,
+                                   self._frame_fn())
             ab = None if x_est is None else (x_est, self.est.n, now_ns, self.est.stress())
             since = self._member_t if self._member_t >= 0 else \
                 self._first_goal_ns.get(self.group, now_ns)
@@ -549,7 +599,8 @@ class RobotNode(Node):
         out = []
         if cfg.scope == "cells":
             c = cell_of(q, cfg.cell_m)
-            if c != self._cell:
+            if c != self._cell or (self._est_area and
+                                   cell_of(q, self._est_cell_m) != self._area):
                 # tell the robots of the old cell where we went (they drop us), then publish
                 # in the new one and listen around it
                 out.append(Put(self.state_key, msg, "robot_state", brief=True))

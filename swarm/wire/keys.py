@@ -47,6 +47,17 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return base if cell is None else f"{base}/cell/{cell[0]}/{cell[1]}"
 
     @staticmethod
+    def robot_estimate_area(prefix: str, rid: int | str, area: tuple[int, int]) -> str:
+        """``{prefix}/robot/{id}/estimate/area/{ax}/{ay}``: a robot's estimate when the
+        estimator has cells of its own (``[estimator] cell_m``), in one of those."""
+        return f"{prefix}/robot/{rid}/estimate/area/{area[0]}/{area[1]}"
+
+    @staticmethod
+    def area_estimates(prefix: str, area: tuple[int, int]) -> str:
+        """Every robot's estimates published in one of the estimator's own cells."""
+        return f"{prefix}/robot/*/estimate/area/{area[0]}/{area[1]}"
+
+    @staticmethod
     def robot_estimates(prefix: str) -> str:
         """Every robot's estimate messages, scoped by cell or not."""
         return f"{prefix}/robot/*/estimate/**"
@@ -178,9 +189,11 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
 
 def _key_parts(key: str) -> list[str]:
     """The levels of a key, without the cell suffix of a scoped robot state
-    (``.../robot/{id}/state/cell/{cx}/{cy}`` reads as ``.../robot/{id}/state``)."""
+    (``.../robot/{id}/state/cell/{cx}/{cy}`` reads as ``.../robot/{id}/state``; an
+    estimate's ``.../estimate/area/{ax}/{ay}`` likewise)."""
     parts = key.split("/")
-    if len(parts) >= 7 and parts[-4] in ("state", "estimate") and parts[-3] == "cell":
+    if len(parts) >= 7 and ((parts[-4] in ("state", "estimate") and parts[-3] == "cell")
+                            or (parts[-4] == "estimate" and parts[-3] == "area")):
         return parts[:-3]
     return parts
 
