@@ -291,3 +291,25 @@ def test_without_feed_forward_the_group_lags_behind(monkeypatch, circle_runs):
     ours = circle_runs["tracking_error"]
     assert lag["mu1"]["p95"] > 3 * ours["mu1"]["p95"]
     assert lag["theta"]["p95"] > 3 * ours["theta"]["p95"]
+
+
+def _consensus_circle(moving_frame: bool) -> dict:
+    sc = load_scenario("trajectory-circle").with_overrides(duration_s=40.0,
+                                                           estimator="consensus")
+    sc = dataclasses.replace(sc, estimator_params=dataclasses.replace(
+        sc.estimator_params, moving_frame=moving_frame))
+    return run_twin(sc, stop_when_converged=False).summary
+
+
+def test_in_consensus_mode_the_moving_frame_keeps_the_group_on_its_reference():
+    """Each robot estimates its group's state in the frame of x_d(t) (docs/consensus.md
+    section 8): the same run in the plane's own frame tracks the circle several times
+    worse in every component (its first 40 s; the medians: the p95 of so short a run is
+    the transient after the lead-in, the same in both)."""
+    ours = _consensus_circle(True)
+    plane = _consensus_circle(False)
+    assert ours["collisions_true"] == 0 and plane["collisions_true"] == 0
+    o, p = ours["tracking_error"], plane["tracking_error"]
+    for k in ("mu1", "mu2", "theta", "s1", "s2"):
+        assert o[k]["median"] <= 0.005, (k, o[k])
+        assert o[k]["median"] < 0.5 * p[k]["median"], (k, o[k], p[k])
