@@ -141,7 +141,8 @@ def run_emulated(name: str, seed: int, mode: str, duration: float | None, faults
     return {"seed": seed, "converged": bool(s["converged"]), "t": s["time_to_converge_s"],
             "min_sep": s["min_separation_m"], "collisions": s["collisions"],
             "stalls": st.get("count", 0), "detours": (s.get("detours") or {}).get("count", 0),
-            "final_error": s["final_error"]}
+            "final_error": s["final_error"], "tracking_error": s.get("tracking_error"),
+            "ticks_on_time": s.get("ticks_on_time")}
 
 
 def row(label: str, mode: str, runs: list[dict]) -> dict:

@@ -85,7 +85,8 @@ def run_emulated(seed: int, mode: str) -> dict:
 
     r = emulate(CIRCLE, seed, mode, None, "")
     return {"seed": seed, "converged": r["converged"], "t": r["t"],
-            "collisions": r["collisions"], "tracking": r.get("tracking_error")}
+            "collisions": r["collisions"], "tracking": r.get("tracking_error"),
+            "ticks_on_time": r.get("ticks_on_time")}
 
 
 def _p95(runs: list[dict]) -> dict[str, float] | None:
