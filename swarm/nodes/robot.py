@@ -599,13 +599,14 @@ class RobotNode(Node):
         out = []
         if cfg.scope == "cells":
             c = cell_of(q, cfg.cell_m)
-            if c != self._cell or (self._est_area and
-                                   cell_of(q, self._est_cell_m) != self._area):
+            if c != self._cell:
                 # tell the robots of the old cell where we went (they drop us), then publish
                 # in the new one and listen around it
                 out.append(Put(self.state_key, msg, "robot_state", brief=True))
                 self._rescope(q)
                 self.state_key = keys.robot_state(cfg.prefix, cfg.rid, self._cell)
+            elif self._est_area and cell_of(q, self._est_cell_m) != self._area:
+                self._rescope(q)  # a new cell of the estimator's, in the same 1 m cell
         out.append(Put(self.state_key, msg, "robot_state", brief=True))
         if self._events:
             key = keys.robot_event(cfg.prefix, cfg.rid)
