@@ -209,8 +209,8 @@ def net_fault_options(p) -> None:
 
 def fault_options(p: argparse.ArgumentParser, hub: bool = True) -> None:
     """The fault options of ``swarm launch`` and ``swarm sim`` (same meaning in both;
-    the twin has no hub, so ``hub=False`` leaves its option out of the help and
-    :func:`fault_plan` refuses it)."""
+    ``hub=False``, the twin's, leaves out of the help those it has no use for: the hub,
+    clock skews, a CPU load; it takes them and refuses them, in one line)."""
     f = p.add_argument_group("fault injection (times in seconds after the start)")
     net_fault_options(f)
     f.add_argument("--fault", action="append", metavar="ID:latency=MS[:J],loss=P",
@@ -220,6 +220,9 @@ def fault_options(p: argparse.ArgumentParser, hub: bool = True) -> None:
                         "stays where it stopped (repeatable)")
     f.add_argument("--freeze", action="append", metavar="ID@T",
                    help="freeze robot ID at T: alive but silent (repeatable)")
+    f.add_argument("--stall", action="append", metavar="ID@T:DUR",
+                   help="stop robot ID's process at T for DUR s, then let it go on (its "
+                        "body drives its last command meanwhile; repeatable)")
     f.add_argument("--kill-observer", action="append", metavar="T[:DOWN]",
                    help="kill the observer at T, restart it DOWN s later (no DOWN: for good)")
     f.add_argument("--kill-hub", action="append", metavar="T[:DOWN]",
@@ -229,6 +232,9 @@ def fault_options(p: argparse.ArgumentParser, hub: bool = True) -> None:
                    help="robot ID's wall clock is MS ms off (negative: behind), or K robots "
                         "drawn from the seed, +MS and -MS in turn; the swarm's clock must "
                         "undo it (repeatable)" if hub else argparse.SUPPRESS)
+    f.add_argument("--cpu-load", metavar="K",
+                   help="K busy processes (0..64) beside the robots for the whole run, "
+                        "each a loop that takes a core" if hub else argparse.SUPPRESS)
 
 
 def fault_plan(args: argparse.Namespace, sc: Scenario):
@@ -239,7 +245,9 @@ def fault_plan(args: argparse.Namespace, sc: Scenario):
     return parse_fault_args(sc.robots, sc.seed, latency=args.latency, loss=args.loss,
                             faults=args.fault, drops=args.drop, freezes=args.freeze,
                             kill_observer=args.kill_observer, kill_hub=args.kill_hub,
-                            clock_skew=getattr(args, "clock_skew", None))
+                            clock_skew=getattr(args, "clock_skew", None),
+                            stalls=getattr(args, "stall", None),
+                            cpu_load=getattr(args, "cpu_load", None))
 
 
 def scope_option(p: argparse.ArgumentParser) -> None:

@@ -171,8 +171,11 @@ class ReplayView:
         elif kind == "goal":
             self.goals[m["group"]] = m["x"]
         elif kind == "event":
-            if m["kind"] in ("drop", "freeze") and isinstance(m.get("robot"), int):
+            if m["kind"] in ("drop", "freeze", "stall-robot") and \
+                    isinstance(m.get("robot"), int):
                 self.gone[m["robot"]] = fault_status(m["kind"])
+            elif m["kind"] == "resume-robot" and self.gone.get(m.get("robot")) == "stalled":
+                del self.gone[m["robot"]]
         elif kind == "robot_state":
             self.robots[m["id"]] = m
 

@@ -105,13 +105,14 @@ SILENT_S = 1.0
 
 
 def fault_status(kind: str) -> str:
-    """The dashboards' word for a robot a fault event stopped ("drop", "freeze")."""
-    return "dropped" if kind == "drop" else "frozen"
+    """The dashboards' word for a robot a fault event stopped ("drop", "freeze", or
+    "stall-robot": for a while, until its "resume-robot")."""
+    return {"drop": "dropped", "stall-robot": "stalled"}.get(kind, "frozen")
 
 
 def robot_status(m: dict, now_ns: int, fault: str | None = None) -> str:
     """What a dashboard shows for a robot, from its last state ``m``: the fault that
-    stopped it ("dropped", "frozen"), "silent" if that state is older than SILENT_S at
+    stopped it ("dropped", "frozen", "stalled"), "silent" if that state is older than SILENT_S at
     ``now_ns`` (the same clock as its t_ns), else its mode (run, watchdog, detour, ...).
     The launch and the replay dashboards both use it, so a robot reads the same in
     each."""

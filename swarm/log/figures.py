@@ -135,17 +135,22 @@ def tracking_series(traces: Traces) -> dict[int, dict[str, np.ndarray]]:
     return out
 
 
+#: The marks' words for the faults of one robot.
+_ROBOT_VERBS = {"drop": "dropped", "freeze": "frozen", "stall-robot": "stalled",
+                "resume-robot": "resumed"}
+
+
 def fault_marks(traces: Traces) -> list[tuple[float, str]]:
-    """(time s, label) of what the error figure marks: faults (drops, freezes, the
-    observer or hub killed or restarted), splits and merges, in time order; robots that
-    one fault stopped at once share one mark ("dropped r0 r1 r17")."""
+    """(time s, label) of what the error figure marks: faults (drops, freezes, stalls
+    and their ends, the observer or hub killed or restarted), splits and merges, in time
+    order; robots that one fault stopped at once share one mark ("dropped r0 r1 r17")."""
     robots: dict[tuple[float, str], list[int]] = {}
     marks = []
     for m in traces.events:
         kind = m.get("kind")
         t = round((m["t_ns"] - traces.t0_ns) * 1e-9, 2)
-        if kind in ("drop", "freeze"):
-            verb = "dropped" if kind == "drop" else "frozen"
+        if kind in _ROBOT_VERBS:
+            verb = _ROBOT_VERBS[kind]
             ids = robots.setdefault((t, verb), [])
             if isinstance(m.get("robot"), int):
                 ids.append(m["robot"])

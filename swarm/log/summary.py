@@ -35,8 +35,10 @@ SUMMARY_KEYS = (
 )
 
 #: Event kinds that announce an injected fault (their text says which).
-FAULT_KINDS = ("net-fault", "drop", "freeze", "kill-observer", "restart-observer",
-               "kill-hub", "restart-hub", "clock-skew")
+#: A stalled robot ("stall-robot", then "resume-robot") comes back: it is neither dropped
+#: nor frozen.
+FAULT_KINDS = ("net-fault", "cpu-load", "drop", "freeze", "stall-robot", "resume-robot",
+               "kill-observer", "restart-observer", "kill-hub", "restart-hub", "clock-skew")
 
 _EXTRAPOLATE_CAP_S = 0.5
 _X_NAMES = ("mu1", "mu2", "theta", "s1", "s2")

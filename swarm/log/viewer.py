@@ -494,8 +494,10 @@ class Viewer:
             self.bodies = now
         elif kind == "event":
             ev = msg["kind"]
-            if ev in ("drop", "freeze") and "robot" in msg:
+            if ev in ("drop", "freeze", "stall-robot") and "robot" in msg:
                 self.stopped.add(msg["robot"])
+            elif ev == "resume-robot" and "robot" in msg:  # (and its next state says so)
+                self.stopped.discard(msg["robot"])
             level = "warning" if ev in _WARN_EVENTS else "info"
             outs.append(self._log(log_ns, msg["t_ns"], level, f"event/{ev}", msg["text"]))
         self.tick(log_ns, outs)

@@ -1,9 +1,11 @@
 """Fault injection for ``swarm launch``: parsing and the timed schedule.
 
 Network faults (latency, jitter, loss) are applied by each agent to the state
-messages it publishes; process faults (drop, freeze, kill the observer or the
-hub) are carried out by the launcher at their time.  Every fault is published
-as an event (``{prefix}/event/fault``) and so recorded.  A clock skew
+messages it publishes; process faults (drop, freeze, stall: stop a robot for a
+while and let it go on, kill the observer or the hub) are carried out by the
+launcher at their time; a CPU load (``--cpu-load``: busy processes beside the
+robots) lasts the whole run.  Every fault is published as an event
+(``{prefix}/event/fault``) and so recorded.  A clock skew
 (``--clock-skew``) makes chosen robots' wall clocks wrong from their start: the
 swarm's clock must undo it (docs/security.md, "One clock").
 """
@@ -16,7 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["NetFault", "TimedFault", "FaultPlan", "parse_fault_args", "FaultError"]
+__all__ = ["NetFault", "TimedFault", "FaultPlan", "parse_fault_args", "FaultError",
+           "MAX_CPU_LOAD"]
 
 
 class FaultError(ValueError):
@@ -46,15 +49,22 @@ class NetFault:
         return ", ".join(parts) or "none"
 
 
+#: The words of a fault's description where they are not its action's name.
+_VERBS = {"stall-robot": "stall", "resume-robot": "resume"}
+
+#: The most busy processes ``--cpu-load`` starts.
+MAX_CPU_LOAD = 64
+
+
 @dataclass(frozen=True, order=True)
 class TimedFault:
     t_s: float
-    action: str  # "drop", "freeze", "kill-observer", "restart-observer", "kill-hub", ...
-    target: int = -1  # robot id for drop/freeze
+    action: str  # "drop", "freeze", "stall-robot", "resume-robot", "kill-observer", ...
+    target: int = -1  # robot id for drop/freeze/stall-robot/resume-robot
 
     def describe(self) -> str:
         who = f" robot {self.target}" if self.target >= 0 else ""
-        return f"{self.action}{who} at {self.t_s:g} s"
+        return f"{_VERBS.get(self.action, self.action)}{who} at {self.t_s:g} s"
 
 
 @dataclass
@@ -63,6 +73,7 @@ class FaultPlan:
     per_robot: dict[int, NetFault] = field(default_factory=dict)
     timed: list[TimedFault] = field(default_factory=list)
     clock_skew: dict[int, float] = field(default_factory=dict)  # robot id -> ms
+    cpu_load: int = 0  # busy processes the launcher runs beside the robots (--cpu-load)
 
     def skew_for(self, rid: int) -> float:
         """The injected error of robot ``rid``'s wall clock, ms (0: none)."""
@@ -82,9 +93,20 @@ class FaultPlan:
             out.append(f"robot {rid}: clock skew {ms:+g} ms")
         return out
 
+    def start_events(self) -> list[tuple[str, str]]:
+        """(event kind, text) of the faults a run announces at its start: the network
+        faults and clock skews ("net-fault"), then the CPU load ("cpu-load")."""
+        out = [("net-fault", text) for text in self.net_descriptions()]
+        if self.cpu_load:
+            k = self.cpu_load
+            out.append(("cpu-load", f"cpu-load: {k} busy process{'' if k == 1 else 'es'}"))
+        return out
+
     def describe(self) -> list[str]:
-        """Every fault of the plan, one line each (network faults first, then by time)."""
-        return self.net_descriptions() + [f.describe() for f in sorted(self.timed)]
+        """Every fault of the plan, one line each (those of the start first, then by
+        time)."""
+        return [text for _, text in self.start_events()] + \
+            [f.describe() for f in sorted(self.timed)]
 
     @property
     def dropped_ids(self) -> list[int]:
@@ -123,12 +145,19 @@ def parse_fault_args(
     kill_observer: list[str] | None = None,
     kill_hub: list[str] | None = None,
     clock_skew: list[str] | None = None,
+    stalls: list[str] | None = None,
+    cpu_load: str | None = None,
 ) -> FaultPlan:
     """Turn the launch options into a FaultPlan (raises FaultError, one line).
 
     ``clock_skew``: ``ID:MS`` (robot ID's wall clock is MS ms off, negative: behind) or
     ``random:K:MS`` (K robots drawn from the seed, their skews alternating +MS and -MS in
-    the order drawn, so that both signs are there)."""
+    the order drawn, so that both signs are there).
+
+    ``stalls``: ``ID@T:DUR``, robot ID's process stopped at T for DUR s (SIGSTOP, then
+    SIGCONT): a "stall-robot" fault at T and a "resume-robot" one at T + DUR.  A stalled
+    robot comes back, so it does not count against the robots that must stay.
+    ``cpu_load``: K busy processes (0..:data:`MAX_CPU_LOAD`) for the whole run."""
     plan = FaultPlan()
     lat, jit = _latency(latency, "--latency") if latency else (0.0, 0.0)
     los = _num(loss, "--loss", 0, 1) if loss else 0.0
@@ -193,8 +222,41 @@ def parse_fault_args(
         else:
             plan.clock_skew[_robot(m.group(3), n, "--clock-skew")] = _num(
                 m.group(4), "--clock-skew MS", -60000, 60000)
+    _stalls(plan, stalls or [], n)
+    if cpu_load is not None:
+        if not cpu_load.strip().isdigit() or int(cpu_load) > MAX_CPU_LOAD:
+            raise FaultError(f"--cpu-load: must be a whole number in 0..{MAX_CPU_LOAD}, "
+                             f"got {cpu_load!r}")
+        plan.cpu_load = int(cpu_load)
     alive = n - len({f.target for f in plan.timed if f.action in ("drop", "freeze")})
     if alive < 3:
         raise FaultError(f"dropping and freezing leaves {alive} robots; at least 3 must stay")
     plan.timed.sort()
     return plan
+
+
+def _stalls(plan: FaultPlan, specs: list[str], n: int) -> None:
+    """Add the ``--stall ID@T:DUR`` faults to ``plan`` (after its freezes: a stall's
+    SIGCONT would let a frozen robot go on, so a robot frozen before its stall ends is
+    refused, and so are two stalls of one robot that overlap)."""
+    spans: dict[int, list[tuple[float, float, str]]] = {}
+    for spec in specs:
+        m = re.fullmatch(r"([^@]*)@([^:]*):(.*)", spec)
+        if not m:
+            raise FaultError(f"--stall must be ID@T:DUR (got {spec!r})")
+        rid = _robot(m.group(1), n, "--stall")
+        t = _num(m.group(2), "--stall time")
+        dur = _num(m.group(3), "--stall DUR")
+        if dur <= 0:
+            raise FaultError(f"--stall DUR: must be > 0 s, got {m.group(3)!r}")
+        for t1, end1, other in spans.get(rid, []):
+            if t < end1 and t1 < t + dur:
+                raise FaultError(f"--stall: two stalls of robot {rid} overlap "
+                                 f"({other} and {spec})")
+        for f in plan.timed:
+            if f.action == "freeze" and f.target == rid and f.t_s <= t + dur:
+                raise FaultError(f"--stall {spec}: robot {rid} is frozen at {f.t_s:g} s, "
+                                 f"before its stall ends")
+        spans.setdefault(rid, []).append((t, t + dur, spec))
+        plan.timed.append(TimedFault(t, "stall-robot", rid))
+        plan.timed.append(TimedFault(t + dur, "resume-robot", rid))

@@ -447,9 +447,10 @@ MEMBERS = Kind("members", "a group's members (empty: the group is retired)", {
 
 EVENT = Kind("event", "something that happened in the run", {
     "t_ns": _T_NS,
-    "kind": Str(desc="start, stop, net-fault, drop, freeze, kill-observer, restart-observer, "
-                     "kill-hub, restart-hub, split, split-rule, merge, stall, stall-end (a "
-                     "group), stuck, free, cut-off, rejoined (a robot)"),
+    "kind": Str(desc="start, stop, net-fault, cpu-load, drop, freeze, stall-robot, "
+                     "resume-robot, kill-observer, restart-observer, kill-hub, restart-hub, "
+                     "split, split-rule, merge, stall, stall-end (a group), stuck, free, "
+                     "cut-off, rejoined (a robot)"),
     "text": Str(maxlen=1000, desc="what happened, in words"),
 }, {
     "robot": Int(0, MAX_ID, "the robot concerned (a fault, a stall)"),
@@ -521,8 +522,8 @@ HUB_TIME = Kind("hub_time", "a hub's clock, the reply to a hub-time query (docs/
 #: The kinds of event each event key carries: ``{prefix}/event/{kind}`` carries events of
 #: that kind, and ``{prefix}/event/fault`` the faults.  A receiver drops any other pairing,
 #: so that the right to publish on a key (docs/security.md) is the right to one kind.
-FAULT_EVENTS = ("drop", "freeze", "kill-observer", "restart-observer", "kill-hub",
-                "restart-hub", "net-fault")
+FAULT_EVENTS = ("drop", "freeze", "stall-robot", "resume-robot", "kill-observer",
+                "restart-observer", "kill-hub", "restart-hub", "net-fault", "cpu-load")
 #: The events a robot publishes under its own key ``{prefix}/robot/{id}/event``.
 ROBOT_EVENTS = ("stuck", "free", "cut-off", "rejoined")
 
