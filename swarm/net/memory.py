@@ -5,8 +5,10 @@ It behaves like the Zenoh bus as a node sees it: subscriptions by key expression
 (``*`` and ``**``), messages handed over in the order they arrive (a stable order for
 one time: the order they were sent), queries answered by every matching queryable,
 liveliness tokens that come and go.  It adds what the twin needs to emulate a network:
-per-sender latency, jitter and loss (:class:`swarm.net.faults.LinkFaults`), and tokens
-that outlive a frozen process until its lease expires.  Messages are the senders' dicts,
+per-sender latency, jitter and loss (:class:`swarm.net.faults.LinkFaults`), tokens
+that outlive a frozen process until its lease expires, and suspended nodes (a stalled
+process: what is sent to it waits, its token lapses with its lease and comes back when
+it goes on).  Messages are the senders' dicts,
 not copies and not encoded: a node never changes what it received or sent.
 
 Nothing here sleeps or reads a clock: the caller (the twin) says what time it is.
@@ -89,6 +91,12 @@ class Endpoint:
     subs_version: int = -1
     queryables: dict[str, str] = field(default_factory=dict)
     token: tuple[str, str] | None = None
+    # suspended (MemoryBus.suspend): when its token lapses (None: it has lapsed), the
+    # queryables it answers again and the liveliness changes it hears when it goes on
+    suspended: bool = False
+    lapse_ns: int | None = None
+    held_queryables: dict[str, str] = field(default_factory=dict)
+    held_alive: list = field(default_factory=list)  # (role, ident, up)
 
 
 class MemoryBus:
@@ -107,6 +115,7 @@ class MemoryBus:
         self._token_drops: list[tuple[int, int, tuple[str, str]]] = []  # (t, n, token)
         self._taps: list[Callable[[str, str, dict, int], None]] = []
         self._tap_heap: list = []
+        self._suspended: list[Endpoint] = []  # in the order they were suspended
 
     # -- nodes -------------------------------------------------------------------------
     def attach(self, node: Node, now_ns: int, faults: LinkFaults | None = None) -> Endpoint:
@@ -131,6 +140,11 @@ class MemoryBus:
         """The node is gone: it hears nothing more and answers nothing.  Its token goes
         now (a killed process's socket closes at once), or at ``token_until_ns`` (a
         frozen process, whose lease the hub waits out)."""
+        if ep.suspended:  # (a stalled process killed or frozen: its token may be gone)
+            self._suspended.remove(ep)
+            ep.suspended, ep.held_queryables, ep.held_alive = False, {}, []
+            if ep.lapse_ns is None:
+                ep.token = None
         for sub, order in ep.subs.items():
             self._trie.remove(sub.key_expr.split("/"), order)
         ep.subs.clear()
@@ -150,12 +164,45 @@ class MemoryBus:
                 heapq.heappush(self._token_drops, (token_until_ns, self._n, ep.token))
             ep.token = None
 
+    def suspend(self, ep: Endpoint, now_ns: int, token_until_ns: int) -> None:
+        """The node's process is stopped for a while (SIGSTOP, later SIGCONT): it keeps
+        its subscriptions, so that what is sent to it waits in its inbox (as in Zenoh's
+        buffers) until it steps again; it answers no query, and the liveliness changes it
+        watches wait for :meth:`resume`; its token lapses at ``token_until_ns`` (the lease
+        the hub waits out), unless it is resumed before."""
+        if ep.suspended:
+            return
+        ep.suspended = True
+        ep.lapse_ns = token_until_ns
+        ep.held_queryables, ep.queryables = ep.queryables, {}
+        self._suspended.append(ep)
+        self.expire_tokens(now_ns)
+
+    def resume(self, ep: Endpoint, now_ns: int) -> None:
+        """A suspended node goes on: it answers queries again, hears the liveliness
+        changes it missed (now), and its token, if it had lapsed, comes back."""
+        if not ep.suspended:
+            return
+        self._suspended.remove(ep)
+        ep.suspended = False
+        ep.queryables, ep.held_queryables = ep.held_queryables, {}
+        held, ep.held_alive = ep.held_alive, []
+        for role, ident, up in held:
+            ep.node.on_alive(role, ident, up, now_ns)
+        if ep.lapse_ns is None and ep.token is not None:
+            self._token(ep.token, True, now_ns)
+        ep.lapse_ns = None
+
     def _token(self, token: tuple[str, str], up: bool, now_ns: int) -> None:
         n = self._tokens.get(token, 0) + (1 if up else -1)
         self._tokens[token] = n
         if (up and n == 1) or (not up and n == 0):
             for ep in self._watchers.get(token[0], ()):
-                if ep.token != token:
+                if ep.token == token:
+                    continue
+                if ep.suspended:
+                    ep.held_alive.append((token[0], token[1], up))
+                else:
                     ep.node.on_alive(token[0], token[1], up, now_ns)
 
     def alive_now(self, role: str, idents) -> set[str]:
@@ -170,13 +217,21 @@ class MemoryBus:
             node.on_alive(q.role, ident, ident in held, now_ns)
 
     def expire_tokens(self, now_ns: int) -> None:
-        """Tokens of frozen nodes whose lease ran out by ``now_ns``."""
+        """Tokens of frozen and suspended nodes whose lease ran out by ``now_ns``."""
         while self._token_drops and self._token_drops[0][0] <= now_ns:
             _, _, token = heapq.heappop(self._token_drops)
             self._token(token, False, now_ns)
+        for ep in self._suspended:
+            if ep.lapse_ns is not None and ep.lapse_ns <= now_ns:
+                ep.lapse_ns = None
+                if ep.token is not None:
+                    self._token(ep.token, False, now_ns)
 
     def next_token_drop_ns(self) -> int | None:
-        return self._token_drops[0][0] if self._token_drops else None
+        out = [ep.lapse_ns for ep in self._suspended if ep.lapse_ns is not None]
+        if self._token_drops:
+            out.append(self._token_drops[0][0])
+        return min(out, default=None)
 
     def sync(self, ep: Endpoint) -> None:
         """Bring an endpoint's declared subscriptions in line with its node's."""

@@ -13,7 +13,9 @@ scenario, its seed and its faults.
 Faults have the meaning they have for ``swarm launch``: latency, jitter and loss of the
 robots' states (the bus draws them from each robot's own generator), dropped robots
 (their node leaves the bus, their token goes, their body stays), frozen robots (their node
-stops; their token goes when its lease of 2 s runs out), and the observer killed and
+stops; their token goes when its lease of 2 s runs out), stalled robots (their node stops
+for a while, its body driving on, and goes on: what was sent to it meanwhile waits for
+it, its token lapses with its lease and comes back), and the observer killed and
 restarted.  The summary is computed from the messages the nodes publish
 (:class:`swarm.log.summary.SummaryBuilder`, as for the emulator and the analysis), plus
 what only the twin knows: the true closest approach.
@@ -181,6 +183,22 @@ class _World:
             self.robot_ep[f.target] = None
             until = None if f.action == "drop" else t_ns + round(LEASE_S * 1e9)
             self.bus.detach(ep, t_ns, until)
+        elif f.action == "stall-robot":
+            ep = self.robot_ep[f.target]
+            if ep is None or ep.suspended:  # (dropped or frozen already)
+                return
+            # out of the tick schedule until it resumes; its body drives on with the
+            # command it had (the node integrates it at its next tick), what is sent to
+            # it waits, its token lapses with its lease
+            self.heap = [e for e in self.heap if e[1] != f.target]
+            heapq.heapify(self.heap)
+            self.bus.suspend(ep, t_ns, t_ns + round(LEASE_S * 1e9))
+        elif f.action == "resume-robot":
+            ep = self.robot_ep[f.target]
+            if ep is None or not ep.suspended:
+                return
+            self.bus.resume(ep, t_ns)
+            heapq.heappush(self.heap, (t_ns, f.target))  # its next tick: now
         elif f.action == "kill-observer" and self.observer_ep is not None:
             self.bus.detach(self.observer_ep, t_ns)
             self.observer_ep = None
@@ -233,6 +251,9 @@ def run_twin(
     if plan.clock_skew:
         raise FaultError("--clock-skew has no meaning in the twin: its nodes share one "
                          "simulated clock")
+    if plan.cpu_load:
+        raise FaultError("--cpu-load has no meaning in the twin: its nodes run in one "
+                         "process, on a simulated clock")
     world = _World(sc, prefix, t0_ns, scope, plan)
     robot = sc.robot
     walls = obstacle_edges(sc.obstacles)
