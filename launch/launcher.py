@@ -75,8 +75,21 @@ class Child:
     killed_at_stop: bool = False  # it did not end within the grace time after SIGTERM
 
 
+#: The loop of a ``--cpu-load`` process (its argument: the launcher's PID): it takes a
+#: core, and ends on its own once the launcher that started it is gone (a launcher killed
+#: by SIGKILL ends no child).
+BUSY_CODE = ("import os, sys  # swarm --cpu-load\n"
+             "parent = int(sys.argv[1])\n"
+             "while os.getppid() == parent:\n"
+             "    for _ in range(1_000_000):\n"
+             "        pass\n")
+
+
 class Launcher:
     """Owns the child processes of one launch."""
+
+    #: The ``--cpu-load`` processes (:meth:`start_busy`), ended by :meth:`stop_busy`.
+    busy: tuple[subprocess.Popen, ...] = ()
 
     def __init__(self, opts: LaunchOptions) -> None:
         self.opts = opts
@@ -175,6 +188,45 @@ class Launcher:
             wait_for_port("127.0.0.1", self.port, 15.0)
         return new
 
+    def pause_child(self, role: str, ident: str, pause: bool) -> bool:
+        """SIGSTOP (``pause``) or SIGCONT a child: a stall, not an end on purpose as a
+        freeze is (the child goes on; if it dies after, that is a crash)."""
+        c = self.find(role, ident)
+        if c is None or c.proc is None or c.proc.poll() is not None:
+            return False
+        try:
+            c.proc.send_signal(signal.SIGSTOP if pause else signal.SIGCONT)
+        except ProcessLookupError:
+            return False
+        return True
+
+    def start_busy(self, k: int) -> list[int]:
+        """Start ``k`` busy processes (``--cpu-load``), each a loop that takes a core, at
+        the launcher's own priority (as another program of the machine would run); the
+        PIDs of all of them."""
+        procs = list(self.busy)
+        try:
+            for _ in range(k):
+                procs.append(subprocess.Popen([sys.executable, "-c", BUSY_CODE,
+                                               str(os.getpid())],
+                                              stdin=subprocess.DEVNULL,
+                                              stdout=subprocess.DEVNULL,
+                                              stderr=subprocess.DEVNULL))
+        finally:
+            self.busy = tuple(procs)
+        return [p.pid for p in procs]
+
+    def stop_busy(self) -> None:
+        """End the busy processes by PID: SIGKILL, then wait for each."""
+        procs, self.busy = self.busy, ()
+        for p in procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
+        for p in procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=5)
+
     def agent_pids(self) -> list[int]:
         return [c.proc.pid for c in self.children if c.role == "agent" and c.proc]
 
@@ -182,8 +234,10 @@ class Launcher:
         return [c for c in self.children if c.proc is not None and c.proc.poll() is not None]
 
     def stop_all(self, grace_s: float = 5.0) -> None:
-        """SIGTERM every child (agents first, hub last), then SIGKILL what remains."""
+        """End the busy processes, then SIGTERM every child (agents first, hub last),
+        then SIGKILL what remains."""
         self._stopping = True
+        self.stop_busy()
         for c in self.children:  # a frozen (SIGSTOPped) child must run to handle SIGTERM
             if c.proc is not None and c.proc.poll() is None:
                 try:
@@ -351,6 +405,8 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -
         launcher.signal_child("agent", str(f.target), signal.SIGKILL)
     elif f.action == "freeze":
         launcher.signal_child("agent", str(f.target), signal.SIGSTOP)
+    elif f.action in ("stall-robot", "resume-robot"):
+        launcher.pause_child("agent", str(f.target), f.action == "stall-robot")
     elif f.action in ("kill-observer", "kill-hub"):
         launcher.signal_child(f.action[5:], "0", signal.SIGKILL)
     elif f.action in ("restart-observer", "restart-hub"):
@@ -515,26 +571,35 @@ class _Run:
         opts, mon, sc = self.opts, self.mon, self.sc
         t_run = time.monotonic()
         self.t_run_at.append(t_run)
-        for text in opts.faults.net_descriptions():  # recorded with the run
+        for kind, text in opts.faults.start_events():  # recorded with the run
             self.bus.put(keys.event(opts.prefix, "fault"),
-                         event_msg(self.clock(), "net-fault", text))
+                         event_msg(self.clock(), kind, text))
         schedule = list(opts.faults.timed)
-        while True:
-            if self.stop.wait(0.25):
-                return "interrupted"
-            elapsed = time.monotonic() - t_run
-            with mon.lock:
-                done = mon.builder is not None and mon.builder.converged()
-            if opts.sampler is not None:
-                opts.sampler(self.launcher, elapsed)
-            if done and opts.stop_when_converged:
-                return "converged"
-            if elapsed >= sc.duration_s:
-                return "duration"
-            while schedule and schedule[0].t_s <= elapsed:
-                _inject(schedule.pop(0), self.launcher, self.bus, opts.prefix, self.console)
-            if self.dashboard is None:  # (else the monitor thread draws the dashboard)
-                self._progress(elapsed)
+        try:
+            # the CPU load, from the start (every robot is alive: it did not slow their
+            # start-up) to the end of the run, however it ends (stop_all too ends it)
+            if opts.faults.cpu_load:
+                pids = self.launcher.start_busy(opts.faults.cpu_load)
+                logging.getLogger("swarm.launch").info("cpu-load: busy processes %s", pids)
+            while True:
+                if self.stop.wait(0.25):
+                    return "interrupted"
+                elapsed = time.monotonic() - t_run
+                with mon.lock:
+                    done = mon.builder is not None and mon.builder.converged()
+                if opts.sampler is not None:
+                    opts.sampler(self.launcher, elapsed)
+                if done and opts.stop_when_converged:
+                    return "converged"
+                if elapsed >= sc.duration_s:
+                    return "duration"
+                while schedule and schedule[0].t_s <= elapsed:
+                    _inject(schedule.pop(0), self.launcher, self.bus, opts.prefix,
+                            self.console)
+                if self.dashboard is None:  # (else the monitor thread draws the dashboard)
+                    self._progress(elapsed)
+        finally:
+            self.launcher.stop_busy()
 
     def _progress(self, elapsed: float) -> None:
         mon = self.mon
