@@ -17,7 +17,8 @@ _log = logging.getLogger("swarm.observer")
 
 
 def run_observer(prefix: str, connect: list[str], rate_hz: float = 20.0, noise_m: float = 0.0,
-                 seed: int = 0, stale_s: float = 1.0, stop: threading.Event | None = None,
+                 seed: int = 0, stale_s: float | None = None,
+                 stop: threading.Event | None = None,
                  duration_s: float | None = None, identity: Identity | None = None,
                  overrides: dict | None = None,
                  clearance: tuple[float, float] = (0.0, 1.0)) -> dict:

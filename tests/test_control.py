@@ -369,10 +369,13 @@ def test_tick_backs_away_inside_the_footprint(spread_configuration):
 
 
 def test_safety_rows_activation_radius():
-    reach = ROBOT.epsilon + 2 * ROBOT.top_speed_mps * DT  # docs/math.md section 6, note (b)
+    # docs/math.md section 6, note (b): what a pair can close while a command runs, for
+    # as long as the drive watchdog lets it
+    run = RECIPROCAL.drive_watchdog_periods * DT
+    reach = ROBOT.epsilon + 2 * ROBOT.top_speed_mps * run
     assert ROBOT.top_speed_mps >= ROBOT.v_max_mps
     q = np.array([1.0, -2.0])
-    dists = np.array([0.3, ROBOT.epsilon, ROBOT.epsilon + 2 * ROBOT.v_max_mps * DT,
+    dists = np.array([0.3, ROBOT.epsilon, ROBOT.epsilon + 2 * ROBOT.v_max_mps * run,
                       reach - 1e-9, reach + 1e-9, 2.0, 50.0])
     ang = np.linspace(0, 2 * np.pi, dists.size, endpoint=False)
     pos = q + dists[:, None] * np.column_stack((np.cos(ang), np.sin(ang)))

@@ -4,6 +4,7 @@ out; no network, no thread, no clock but the one given (swarm/nodes)."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -120,11 +121,35 @@ def test_a_robot_that_crosses_into_another_cell_tells_the_old_one_and_listens_ar
     assert block_of(cell_of(new.msg["p"], 1.0)) == block_of((1, 0))
 
 
-def test_a_late_tick_skips_the_ticks_it_missed():
+def test_a_late_tick_skips_the_ticks_it_missed_and_the_next_waits_its_gap():
     r = _robot(period_s=0.1)
+    assert r.min_gap_ns == round(0.1 * S)  # (a config of its own: W/2 = 0.5 s > the period)
     r.step(0, lambda: 0)
     [m] = _states(r.step(round(0.55 * S), lambda: round(0.55 * S)))
-    assert m["missed"] == 4 and r.next_step_ns() == round(0.6 * S)
+    # 0.1 to 0.5 missed; the grid's next tick, 0.6 s, is only 50 ms after this state: the
+    # velocity sent must be driven for min_gap_ns (docs/math.md section 6, "Under any load")
+    assert m["missed"] == 4 and r.next_step_ns() == round(0.65 * S)
+    # one that is sent late within its tick (a busy machine) holds the next one back too
+    [m] = _states(r.step(round(0.65 * S), lambda: round(0.72 * S)))
+    assert r.next_step_ns() == round(0.82 * S) and m["t_ns"] == round(0.72 * S)
+    # on time, the grid stands: the next tick a period later
+    [m] = _states(r.step(round(0.82 * S), lambda: round(0.82 * S)))
+    assert r.next_step_ns() == round(0.92 * S)
+
+
+def test_the_drive_watchdog_stops_the_wheels_of_a_late_robot():
+    # a robot driving straight on at v_max: its tick 1 s late drives 1.25 periods, no more
+    r = _robot(period_s=0.1)
+    r.step(0, lambda: 0)
+    r.cmd = (0.3, 0.0)  # as if its tick had chosen full speed ahead
+    x0, y0, psi0 = r.pose
+    limit = r.cfg.control.drive_watchdog_periods * 0.1
+    assert r.pose_at(round(1.0 * S)) == pytest.approx(
+        (x0 + 0.3 * limit * math.cos(psi0), y0 + 0.3 * limit * math.sin(psi0), psi0))
+    r.step(round(1.0 * S), lambda: round(1.0 * S))
+    assert r.pose[:2] == pytest.approx((x0 + 0.3 * limit * math.cos(psi0),
+                                        y0 + 0.3 * limit * math.sin(psi0)))
+    assert r.cut == 1  # said in its state ("cut")
 
 
 def test_the_bid_handler_bids_for_the_best_slot_holds_or_stays_out():
@@ -177,7 +202,7 @@ def _observe(obs: ObserverNode, pts: dict[int, tuple[float, float]], t: int, gro
         obs.on_brief((rid, group, t, x, y, 0.0, 0.0), t)
 
 
-def test_the_observer_publishes_the_abstract_state_of_live_fresh_members():
+def test_the_observer_publishes_the_abstract_state_of_its_live_members():
     obs = ObserverNode(rate_hz=20.0)
     pts = {0: (0.0, 0.0), 1: (1.0, 0.2), 2: (0.3, 1.5), 3: (2.0, 2.0)}
     _observe(obs, pts, 0)
@@ -190,10 +215,25 @@ def test_the_observer_publishes_the_abstract_state_of_live_fresh_members():
     obs.on_brief((0, 0, S // 20, 0.0, 0.0, 0.0, 0.0), S // 20)
     [put] = [o for o in obs.step(S // 20, lambda: S // 20) if o.kind == "abstract"]
     assert put.msg["members"] == [0, 1, 2]
-    # 1.5 s later only robot 0 spoke again: fewer than 3 fresh, no abstract state
+    # 1.5 s later only robot 0 spoke again: 1 and 2 are late (an overloaded machine),
+    # but their tokens stand, so they are still counted, at their last positions
     t = S // 20 + 3 * S // 2
     obs.on_brief((0, 0, t, 0.0, 0.0, 0.0, 0.0), t)
+    [put] = [o for o in obs.step(t, lambda: t) if o.kind == "abstract"]
+    assert put.msg["members"] == [0, 1, 2]
+    assert np.allclose(put.msg["x"], abstract_state(np.array([pts[0], pts[1], pts[2]])),
+                       atol=1e-12)
+    # their tokens go (killed, or frozen past their lease): fewer than 3, no state
+    obs.on_alive("agent", "1", False, t)
+    obs.on_alive("agent", "2", False, t)
+    t += S // 20
     assert [o for o in obs.step(t, lambda: t) if o.kind == "abstract"] == []
+    # an observer asked to, still leaves out the robots silent for its stale_s
+    old = ObserverNode(rate_hz=20.0, stale_s=1.0)
+    _observe(old, pts, 0)
+    t = 3 * S // 2
+    old.on_brief((0, 0, t, 0.0, 0.0, 0.0, 0.0), t)
+    assert [o for o in old.step(t, lambda: t) if o.kind == "abstract"] == []
 
 
 def test_the_observer_tells_where_bodies_are_and_asks_the_robots_when_it_starts():

@@ -57,12 +57,13 @@ def test_the_summary_says_what_was_injected_and_what_it_did():
     assert s["dropped"] == dropped and len(dropped) == 2 and s["frozen"] == [5]
     assert s["faults"] == plan.describe()
     # a killed robot leaves the observer's next abstract state (50 ms), a frozen one once
-    # its last state, up to a period (1/8 s) before the freeze, is older than the
-    # observer's 1 s (its token outlives it by the 2 s lease)
+    # its token lapses with the 2 s lease (a late robot is never counted gone): at 6 s,
+    # while the observer is down (6 to 7 s), so its first state after the restart is the
+    # first without robot 5
     detected = s["drop_detected_s"]
     assert set(detected) == {str(r) for r in dropped} | {"5"}
     assert all(0 < detected[str(r)] <= 0.051 for r in dropped)
-    assert 1.0 - 0.125 - 0.05 <= detected["5"] <= 1.0 + 0.05
+    assert 3.0 <= detected["5"] <= 3.0 + 0.1
     # 5 % of the states of the robots that kept publishing were lost, and counted
     ticks = s["robot_ticks"]
     assert 0.03 * ticks < s["messages_lost"] < 0.07 * ticks

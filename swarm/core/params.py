@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RobotParams", "ControlParams", "PAPER_GAINS", "SAFETY_RULES", "clearance_reach"]
+__all__ = ["RobotParams", "ControlParams", "PAPER_GAINS", "SAFETY_RULES", "clearance_reach",
+           "drive_limit_s"]
 
 #: The safety rules of the QP (docs/math.md section 6): ControlParams.safety.
 SAFETY_RULES = ("barrier", "reciprocal", "paper")
@@ -74,7 +75,18 @@ class ControlParams:
     watchdog_s: float = 0.5
     max_neighbours: int = 16
     recovery_gain: float = 1.0
+    #: how long a neighbour's last state is dead-reckoned by its velocity (s); the
+    #: scenario lowers it to two periods of its fastest robot
+    #: (:func:`swarm.nodes.from_scenario.robot_configs`), so that the disc of what it may
+    #: have moved unseen stays exact (docs/math.md section 6, "Under any load")
     max_extrapolation_s: float = 1.0
+    #: the drive watchdog: a body drives a command for at most this many of its robot's
+    #: periods after the tick that chose it, then its wheels stop; the safety rows are
+    #: built for a command that runs this long (docs/math.md section 6, "Under any load")
+    drive_watchdog_periods: float = 1.25
+    #: a robot whose every live neighbour's newest state is older than this stops (it
+    #: hears nothing fresh: its own loop or its link was stalled)
+    deaf_s: float = 1.0
     # deadlock (docs/math.md section 5, "Deadlock"): a robot that wants to move
     # (|u*| >= stuck_min_speed) but moves at less than stuck_ratio |u*| with rows active
     # for stuck_after_s, while its group's L fell by less than stuck_progress of itself,
@@ -92,6 +104,12 @@ class ControlParams:
     def gain_matrix(self) -> np.ndarray:
         """K as a (5, 5) array."""
         return np.diag(np.asarray(self.gains, dtype=float))
+
+
+def drive_limit_s(control: ControlParams, period_s: float) -> float:
+    """The drive watchdog's limit for a robot of period ``period_s``: how long its body
+    drives one command (s; docs/math.md section 6, "Under any load")."""
+    return control.drive_watchdog_periods * period_s
 
 
 def clearance_reach(robot: RobotParams, control: ControlParams) -> float:

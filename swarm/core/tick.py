@@ -130,15 +130,19 @@ def safety_rows(
 
     A tuned hot path (every robot, every tick, every neighbour): kept in one piece.
 
-    The neighbour's position is extrapolated by its age (q_j + u_j * age, age capped at
-    ``max_extrapolation_s``; static bodies are not extrapolated); m = v_top * age is what
-    it may have moved unseen.  By ``control.safety``:
+    A live neighbour's position is dead-reckoned by its age (q_j + u_j * w, w = age
+    capped at ``max_extrapolation_s``), and m = v_top * age, uncapped, is what it may have
+    moved unseen: however late its state, the disc of radius m about that point holds it
+    (docs/math.md section 6, "Under any load").  A body (its token gone) is static where
+    it stopped: no extrapolation, no margin.  T = ``drive_watchdog_periods`` * dt is the
+    longest a command may run (the drive watchdog).  By ``control.safety``:
 
     - "barrier" (the default): b_j = -alpha (d - D) with D = max(epsilon, 2 rho +
-      2 v_top dt) + m: a pair may approach, ever more slowly, down to its safety
+      2 v_top T) + m: a pair may approach, ever more slowly, down to its safety
       distance, and is pushed apart inside it, at most at l omega_max (alpha:
-      :func:`barrier_rate`).  Active within D + v_top / alpha, where it can bind;
-    - "reciprocal": b_j = 0 within epsilon + 2 v_top dt + m, the paper's (10) taken by
+      :func:`barrier_rate`, from the period dt).  Active within D + v_top / alpha,
+      where it can bind;
+    - "reciprocal": b_j = 0 within epsilon + 2 v_top T + m, the paper's (10) taken by
       both robots of a pair (note (a)): no approach at all there;
     - "paper": b_j = n_j . u_j there, eq. (15) with the neighbour's broadcast velocity.
 
@@ -151,7 +155,8 @@ def safety_rows(
         q: (2,) own reference point.
         neighbours: states of the others.
         robot, control: parameters.
-        dt: own control period (s).
+        dt: own control period (s); its body drives a command for at most
+            ``drive_watchdog_periods`` of it.
 
     Returns:
         (normals [(nx, ny)], bounds [b], selected [indices into ``neighbours``]), sorted
@@ -165,26 +170,28 @@ def safety_rows(
     qx, qy = float(q[0]), float(q[1])
     cap = control.max_extrapolation_s
     top = robot.top_speed_mps
+    run = control.drive_watchdog_periods * dt  # the longest a command may run
     barrier = control.safety == "barrier"
     if barrier:
         alpha = barrier_rate(control, dt)
-        dist0 = max(robot.epsilon, 2.0 * robot.rho + 2.0 * top * dt)
+        dist0 = max(robot.epsilon, 2.0 * robot.rho + 2.0 * top * run)
         reach = dist0 + top / alpha
     else:
-        reach = robot.epsilon + 2.0 * top * dt
+        reach = robot.epsilon + 2.0 * top * run
     hypot = math.hypot
     found = []
     for k in range(len(ids)):
         if static[k]:
-            w = 0.0
+            w = age = 0.0
         else:
-            w = ages[k]
-            w = 0.0 if w < 0.0 else (cap if w > cap else w)
+            age = ages[k]
+            age = 0.0 if age < 0.0 else age
+            w = cap if age > cap else age
         p, v = pos[k], vel[k]
         dx = qx - (p[0] + v[0] * w)
         dy = qy - (p[1] + v[1] * w)
         d = hypot(dx, dy)
-        margin = top * w
+        margin = top * age
         if d <= margin + reach:
             found.append((d, k, dx, dy, margin))
     if not found:

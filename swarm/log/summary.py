@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.core.abstraction import abstract_error, abstract_state, error_within
+from swarm.core.params import ControlParams
 from swarm.core.tick import segment_distances
 from swarm.core.trajectory import Trajectory
 
@@ -41,6 +42,9 @@ FAULT_KINDS = ("net-fault", "cpu-load", "drop", "freeze", "stall-robot", "resume
                "kill-observer", "restart-observer", "kill-hub", "restart-hub", "clock-skew")
 
 _EXTRAPOLATE_CAP_S = 0.5
+#: A body drives a command this many of its periods at most (the drive watchdog,
+#: swarm.core.params.ControlParams.drive_watchdog_periods).
+_DRIVE_PERIODS = ControlParams().drive_watchdog_periods
 _X_NAMES = ("mu1", "mu2", "theta", "s1", "s2")
 
 
@@ -150,6 +154,7 @@ class SummaryBuilder:
         cap = 64
         self._p = np.zeros((cap, 2))
         self._u = np.zeros((cap, 2))
+        self._cap = np.full(cap, _EXTRAPOLATE_CAP_S)  # how long each is dead-reckoned, s
         self._t = np.zeros(cap)
         self.min_sep = math.inf
         self.min_sep_pair: tuple[int, int] | None = None
@@ -218,6 +223,7 @@ class SummaryBuilder:
                 grow = self._p.shape[0]
                 self._p = np.vstack((self._p, np.zeros((grow, 2))))
                 self._u = np.vstack((self._u, np.zeros((grow, 2))))
+                self._cap = np.concatenate((self._cap, np.full(grow, _EXTRAPOLATE_CAP_S)))
                 self._t = np.concatenate((self._t, np.zeros(grow)))
                 self._gid = np.concatenate((self._gid, np.full(grow, -1, dtype=np.int64)))
             self._slot[rid] = s
@@ -247,6 +253,7 @@ class SummaryBuilder:
         self._p[s] = p
         self._u[s] = (0.0, 0.0) if rid in self.dropped or rid in self.frozen else m["u"]
         self._t[s] = t_ns * 1e-9
+        self._cap[s] = min(_EXTRAPOLATE_CAP_S, _DRIVE_PERIODS * m["period_s"])
         self._gid[s] = m["group"]
         est = m.get("est")
         if est is not None and "x" in est and t_ns >= self.t0_ns:
@@ -311,8 +318,9 @@ class SummaryBuilder:
 
     def _closest(self, rid: int, s: int, n: int, p, t: float) -> None:
         """This state against every other robot's newest, extrapolated by its velocity
-        to this state's time (capped): the closest approach and the collisions."""
-        age = np.clip(t - self._t[:n], 0.0, _EXTRAPOLATE_CAP_S)
+        to this state's time (capped, and for no longer than its drive watchdog let its
+        body drive): the closest approach and the collisions."""
+        age = np.clip(t - self._t[:n], 0.0, self._cap[:n])
         q = self._p[:n] + self._u[:n] * age[:, None]
         d = np.hypot(q[:, 0] - p[0], q[:, 1] - p[1])
         d[s] = np.inf

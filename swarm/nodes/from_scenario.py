@@ -5,21 +5,22 @@ the walls; the observer's rate and noise; the supervisor's planned goals)."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
 from swarm.core.abstraction import abstract_state
 from swarm.core.drive import reference_point
-from swarm.core.params import clearance_reach
+from swarm.core.params import ControlParams, clearance_reach
 from swarm.core.tick import obstacle_edges
 from swarm.mission.groups import planned_goals
 from swarm.mission.scenario import Goal, Scenario, initial_poses, robot_rates
 from swarm.nodes.observer import ObserverNode
-from swarm.nodes.robot import RobotConfig
+from swarm.nodes.robot import MIN_GAP_PERIODS, RobotConfig
 from swarm.nodes.supervisor import START_TIMEOUT_S, SupervisorNode
 
-__all__ = ["robot_configs", "robot_config", "first_goals", "observer_node", "supervisor_node",
-           "observer_clearance"]
+__all__ = ["robot_configs", "robot_config", "dead_reckoning_control", "first_goals",
+           "observer_node", "supervisor_node", "observer_clearance"]
 
 
 def robot_configs(sc: Scenario, scope: str = "cells", cell_m: float = 1.0,
@@ -44,6 +45,7 @@ def robot_configs(sc: Scenario, scope: str = "cells", cell_m: float = 1.0,
     rates, phases = robot_rates(sc, rng)
     walls = obstacle_edges(sc.obstacles)
     group_of = {r: g for g, spec in enumerate(sc.group_specs()) for r in spec.robots}
+    control = dead_reckoning_control(sc, rates)
     out = []
     for i in range(sc.robots):
         period, phase = 1.0 / float(rates[i]), float(phases[i])
@@ -52,11 +54,22 @@ def robot_configs(sc: Scenario, scope: str = "cells", cell_m: float = 1.0,
             period, phase = steps * dt_s, math.floor(phase * steps) / steps
         out.append(RobotConfig(
             rid=i, pose=tuple(float(v) for v in poses[i]), period_s=period, phase=phase,
-            robot=sc.robot, control=sc.control, group=group_of[i], prefix=prefix,
+            robot=sc.robot, control=control, group=group_of[i], prefix=prefix,
             walls=walls, scope=scope, cell_m=cell_m,
             latency_probe=probe_every > 0 and i % probe_every == 0, seed=sc.seed,
             estimator=sc.estimator, estimator_params=sc.estimator_params))
     return out
+
+
+def dead_reckoning_control(sc: Scenario, rates: np.ndarray) -> ControlParams:
+    """The scenario's control parameters with the dead-reckoning horizon at most twice the
+    shortest time a robot drives the velocity it reported (:data:`MIN_GAP_PERIODS` of a
+    period of the fastest robot, the fastest the range allows or of the rates drawn):
+    dead reckoned that long, a neighbour stays within v_top * age of the point reckoned
+    (docs/math.md section 6, "Under any load")."""
+    fastest = max(float(sc.rate_hz[1]), float(np.max(rates)) if len(rates) else 0.0)
+    horizon = min(sc.control.max_extrapolation_s, 2.0 * MIN_GAP_PERIODS / fastest)
+    return replace(sc.control, max_extrapolation_s=horizon)
 
 
 def robot_config(sc: Scenario, rid: int, **kw) -> RobotConfig:

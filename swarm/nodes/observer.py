@@ -45,14 +45,16 @@ class ObserverNode(Node):
         rate_hz: how often it publishes the abstract states.
         noise_m: standard deviation of Gaussian tracking noise on each position.
         seed: seed of the noise.
-        stale_s: a robot whose newest state is older than this is left out.
+        stale_s: a robot whose newest state is older than this is left out, if its token
+            is gone too (None, the default: only a robot whose token went is left out; a
+            live robot is never counted gone, however late its states come).
         start_ns: the time of its first step.
         clearance: (gain 1/s, reach m) of the robots' clearance pushes
             (:func:`swarm.core.params.clearance_reach`); a gain of 0: no stress published.
     """
 
     def __init__(self, prefix: str = "swarm", rate_hz: float = 20.0, noise_m: float = 0.0,
-                 seed: int = 0, stale_s: float = 1.0, start_ns: int = 0,
+                 seed: int = 0, stale_s: float | None = None, start_ns: int = 0,
                  clearance: tuple[float, float] = (0.0, 1.0)) -> None:
         super().__init__("observer", 0, prefix)
         self.watches = ("agent",)
@@ -61,7 +63,7 @@ class ObserverNode(Node):
         self.noise_m = noise_m
         self.clearance = clearance
         self.rng = np.random.default_rng([seed, 2])
-        self.stale_ns = round(stale_s * 1e9)
+        self.stale_ns = None if stale_s is None else round(stale_s * 1e9)
         self.states: dict[int, tuple[float, float, int, int]] = {}  # id -> (x, y, group, t_ns)
         self.alive: set[int] = set()
         self.tracker = GoneTracker()
@@ -122,15 +124,16 @@ class ObserverNode(Node):
     # -- the step ----------------------------------------------------------------------
     def abstract_states(self, now_ns: int
                         ) -> dict[int, tuple[np.ndarray, list[int], tuple | None, float]]:
-        """Each group's abstract state from its live, fresh members (3 or more), their ids,
+        """Each group's abstract state from its live members (3 or more), their ids,
         the group's clearance stress (None without clearance) and how far out its
         farthest robot is, in standard deviations (:func:`reach_sigmas`)."""
         groups: dict[int, list[tuple[int, float, float]]] = {}
         alive, stale = self.alive, self.stale_ns
         for rid, (x, y, g, t_ns) in self.states.items():
-            # only live robots (a token) with a fresh state: a spoofed id without a
-            # token, a dead or a frozen robot is left out
-            if g < 0 or rid not in alive or now_ns - t_ns > stale:
+            # only live robots (a token): a spoofed id without a token, a dead robot or one
+            # frozen past its lease is left out; a late one is not (on an overloaded
+            # machine every state is late: the group would fall apart)
+            if g < 0 or rid not in alive or (stale is not None and now_ns - t_ns > stale):
                 continue
             groups.setdefault(g, []).append((rid, x, y))
         out = {}

@@ -24,7 +24,7 @@ import numpy as np
 from swarm.core.consensus import EstimatorParams, Frame, frame_of
 from swarm.core.control import lyapunov
 from swarm.core.drive import body_state_after, reference_point_of, unicycle_step
-from swarm.core.params import ControlParams, RobotParams
+from swarm.core.params import ControlParams, RobotParams, drive_limit_s
 from swarm.core.qp import SafetyQP
 from swarm.core.tick import Neighbours, TickResult, control_tick, segment_distances, stop_tick
 from swarm.core.trajectory import Trajectory
@@ -56,6 +56,15 @@ KEEP_SILENT_S = 0.5
 #: ... until it has been silent this long with its token up: then it lives, elsewhere
 #: (a frozen robot loses its token when its lease of 2 s runs out).
 FORGET_SILENT_S = 4.0
+#: A robot's next tick comes at least this many periods of the swarm's fastest robot
+#: after it sent its state: so that every state's velocity is driven for at least that
+#: long, which bounds the error of dead reckoning it (docs/math.md section 6, "Under any
+#: load").  On time, a robot's next tick is a whole period away: this only holds back a
+#: tick after a late one, on an overloaded machine.
+MIN_GAP_PERIODS = 0.95
+#: A robot that moves to another cell says so in the old one with this many states (the
+#: one of the move and the next ones): each could be lost.
+LEAVE_REPEATS = 3
 
 
 @dataclass
@@ -70,7 +79,6 @@ class RobotConfig:
     control: ControlParams = field(default_factory=ControlParams)
     group: int = 0
     prefix: str = "swarm"
-    stale_s: float = 1.0  # a neighbour silent for this long is a static body
     walls: np.ndarray | None = None  # (E, 4) obstacle edges: safety rows of their own
     scope: str = "cells"  # "cells": the 3 x 3 cells around; "all": every robot's state
     cell_m: float = 1.0  # cell size (>= the activation reach, about 0.85 m)
@@ -112,6 +120,12 @@ class RobotNode(Node):
         self._asked: dict[str, int] = {}  # id -> when it may be asked about again
         self.cfg = cfg
         self.period_ns = max(1, round(cfg.period_s * 1e9))
+        # the drive watchdog: the body drives a command this long at most, then stops
+        self.drive_ns = max(1, round(drive_limit_s(cfg.control, cfg.period_s) * 1e9))
+        self.cut = 0  # ticks that came after the watchdog had stopped the wheels
+        # the least time from a state sent to the next tick: half the dead-reckoning horizon
+        self.min_gap_ns = min(self.period_ns,
+                              round(cfg.control.max_extrapolation_s * 0.5e9))
         self.next_ns = start_ns + round(cfg.phase * self.period_ns)
         self.qp = SafetyQP(cfg.control.max_neighbours)
         self.pose = tuple(float(v) for v in cfg.pose)  # (x, y, psi) of the axle
@@ -163,6 +177,7 @@ class RobotNode(Node):
         self._drain_ns = start_ns
         self._block: frozenset[tuple[int, int]] = frozenset()
         self._cell: tuple[int, int] | None = None
+        self._left_keys: list[tuple[str, int]] = []  # (old cell's key, states still to say)
         self._subs: tuple[Subscription, ...] = ()
         self._subs_version = 0
         p = cfg.prefix
@@ -237,9 +252,11 @@ class RobotNode(Node):
         self._apply_bodies()
 
     def _prune(self, now_ns: int) -> None:
-        self.table.prune_outside(self._inside, now_ns, round(KEEP_SILENT_S * 1e9),
-                                 lambda rid: not self.gone.gone(rid),
+        token_up = lambda rid: not self.gone.gone(rid)  # noqa: E731
+        self.table.prune_outside(self._inside, now_ns, round(KEEP_SILENT_S * 1e9), token_up,
                                  round(FORGET_SILENT_S * 1e9))
+        self.table.forget_ghosts(now_ns, round(FORGET_SILENT_S * 1e9),
+                                 round(ASK_SILENT_S * 1e9), token_up)
 
     def _apply_bodies(self) -> None:
         """Keep the silent bodies in our cells as obstacles (on each list, and after each
@@ -252,7 +269,7 @@ class RobotNode(Node):
     def on_brief(self, f: tuple, recv_ns: int) -> None:
         rid, t_ns = f[0], f[2]
         if self._block and cell_of(f[3:5], self.cfg.cell_m) not in self._block:
-            self.table.remove(rid)  # it left our cells (its last message says where to)
+            self.table.remove(rid, t_ns)  # it left our cells (its last state says where to)
             if self.est is None:
                 return
             if self._area_block and len(f) > 7 and f[7] is not None and \
@@ -367,7 +384,7 @@ class RobotNode(Node):
         self.next_est_ns = max(self.next_est_ns + self._est_period_ns, now_ns + 1)
         self._last_seen_ns = now_ns
         cfg = self.cfg
-        since_s = 0.0 if self.last_ns is None else (now_ns - self.last_ns) * 1e-9
+        since_s = 0.0 if self.last_ns is None else self._driven_s(now_ns)
         _, q, u = body_state_after(self.pose, self.cmd[0], self.cmd[1], cfg.robot.offset_m,
                                    since_s)
         est = self.est
@@ -402,12 +419,16 @@ class RobotNode(Node):
             return f
         return frame
 
+    def _driven_s(self, t_ns: int) -> float:
+        """How long the body has driven its command at ``t_ns`` (>= the last tick): the
+        time since the tick, up to the drive watchdog's limit (then its wheels stopped)."""
+        return min(t_ns - self.last_ns, self.drive_ns) * 1e-9
+
     def position_at(self, t_ns: int) -> tuple[float, float]:
         """P at ``t_ns`` (>= the last tick) under the command being driven."""
         if self.last_ns is None:
             return reference_point_of(self.pose, self.cfg.robot.offset_m)
-        x, y, psi = unicycle_step(*self.pose, self.cmd[0], self.cmd[1],
-                                  (t_ns - self.last_ns) * 1e-9)
+        x, y, psi = unicycle_step(*self.pose, self.cmd[0], self.cmd[1], self._driven_s(t_ns))
         off = self.cfg.robot.offset_m
         return x + off * math.cos(psi), y + off * math.sin(psi)
 
@@ -415,7 +436,7 @@ class RobotNode(Node):
         """The axle pose at ``t_ns`` (>= the last tick)."""
         if self.last_ns is None:
             return self.pose
-        return unicycle_step(*self.pose, self.cmd[0], self.cmd[1], (t_ns - self.last_ns) * 1e-9)
+        return unicycle_step(*self.pose, self.cmd[0], self.cmd[1], self._driven_s(t_ns))
 
     def _near_obstacle(self, nb: Neighbours) -> bool:
         """A body (a dead or silent robot) or a wall within epsilon (and the escape's
@@ -441,18 +462,20 @@ class RobotNode(Node):
         cfg, control, robot = self.cfg, self.cfg.control, self.cfg.robot
         gl = self.goal.get(self.group)
         ab, age_abs, seek, why = self._group_view(now_ns, gl)
-        nb = self.table.snapshot(now_ns, cfg.stale_s)
+        nb = self.table.snapshot(now_ns)
+        if why is None and self._deaf(now_ns):
+            why = "watchdog"  # nothing fresh from the robots around: no driving on old news
         if why is not None:
             res = stop_tick(why)
         else:
             prev = self.last_tick
             wish = prev.u_star if prev is not None else (0.0, 0.0)
             steer = self.deadlock.steer(now_ns, self.own_p, wish, nb)
-            # the rows must cover the time until the next tick: a loop that runs late (an
-            # overloaded machine) drives its last command for longer than a period
+            # the rows cover the longest the command may run: the drive watchdog's limit,
+            # however late the next tick comes (docs/math.md section 6, "Under any load")
             goal, rate = self._reference(now_ns, gl)
             res = control_tick(self.pose, ab[0], ab[1], goal, gl[1], nb, robot, control,
-                               self.qp, max(self.period_ns * 1e-9, dt_actual), cfg.walls,
+                               self.qp, self.period_ns * 1e-9, cfg.walls,
                                steer, self.group, ab[3], seek, rate)
 
         # the group's L, for the stuck rule (None: detour at once, next to a body or a wall)
@@ -496,7 +519,10 @@ class RobotNode(Node):
         dt_actual = 0.0
         if self.last_ns is not None:
             dt_actual = (now_ns - self.last_ns) * 1e-9
-            self.pose = unicycle_step(*self.pose, self.cmd[0], self.cmd[1], dt_actual)
+            if now_ns - self.last_ns > self.drive_ns and self.cmd != (0.0, 0.0):
+                self.cut += 1  # the watchdog stopped the wheels before this tick
+            self.pose = unicycle_step(*self.pose, self.cmd[0], self.cmd[1],
+                                      self._driven_s(now_ns))
         self.last_ns = now_ns
         self._last_seen_ns = now_ns
         if not self.watches and now_ns >= self._ask_at:
@@ -508,6 +534,13 @@ class RobotNode(Node):
                 self._prune(now_ns)
             self._bodies_at = now_ns + _RENEW_BODIES_NS
         return dt_actual
+
+    def _deaf(self, now_ns: int) -> bool:
+        """True when the robot holds live neighbours and the newest state of any of them is
+        older than ``deaf_s``: its own loop or its link was stalled, and what it knows of
+        the robots around is old news (docs/math.md section 6, "Under any load")."""
+        newest = self.table.newest_live_ns()
+        return newest is not None and now_ns - newest > self.cfg.control.deaf_s * 1e9
 
     def _due_asks(self, now_ns: int) -> tuple[str, ...]:
         """The silent neighbours to ask about now (each :data:`ASK_AGAIN_S` apart)."""
@@ -573,7 +606,9 @@ class RobotNode(Node):
         # t_ns is the time of the state it carries, and receive minus t_ns is the
         # network's latency alone
         sent_ns = max(now_ns, clock())
-        busy_s = (sent_ns - now_ns) * 1e-9
+        busy_s = min(sent_ns - now_ns, self.drive_ns) * 1e-9
+        # the velocity sent is driven until the next tick: at least min_gap_ns from now
+        self.next_ns = max(self.next_ns, sent_ns + self.min_gap_ns)
         pose_s, q, u_s = body_state_after(self.pose, res.v, res.omega, robot.offset_m, busy_s)
         self.own_p = q
         la, ln = self._lat_abstract, self._lat_neighbour
@@ -583,7 +618,8 @@ class RobotNode(Node):
                  "detours": self.deadlock.detours,
                  "lat_abstract_ms": float(statistics.median(la)) if la else -1.0,
                  "lat_neighbour_ms": float(statistics.median(ln)) if ln else -1.0,
-                 "missed": self.missed, "invalid": link.invalid, "lost": link.lost}
+                 "missed": self.missed, "cut": self.cut, "invalid": link.invalid,
+                 "lost": link.lost}
         if link.pid:
             extra["pid"] = link.pid
         if self.est is not None:
@@ -601,12 +637,18 @@ class RobotNode(Node):
             c = cell_of(q, cfg.cell_m)
             if c != self._cell:
                 # tell the robots of the old cell where we went (they drop us), then publish
-                # in the new one and listen around it
-                out.append(Put(self.state_key, msg, "robot_state", brief=True))
+                # in the new one and listen around it; the old cell hears it again with the
+                # next LEAVE_REPEATS states (a lost one would leave a ghost there)
+                self._left_keys = [(self.state_key, LEAVE_REPEATS)] + [
+                    (k, n) for k, n in self._left_keys if k != self.state_key]
                 self._rescope(q)
                 self.state_key = keys.robot_state(cfg.prefix, cfg.rid, self._cell)
             elif self._est_area and cell_of(q, self._est_cell_m) != self._area:
                 self._rescope(q)  # a new cell of the estimator's, in the same 1 m cell
+        if self._left_keys:
+            out += [Put(k, msg, "robot_state", brief=True) for k, _ in self._left_keys
+                    if k != self.state_key]
+            self._left_keys = [(k, n - 1) for k, n in self._left_keys if n > 1]
         out.append(Put(self.state_key, msg, "robot_state", brief=True))
         if self._events:
             key = keys.robot_event(cfg.prefix, cfg.rid)

@@ -27,6 +27,10 @@ class NeighbourTable:
         self.own_id = own_id
         # id -> (px, py, ux, uy, t_ns, LIVE | GONE | BODY, group)
         self._rows: dict[int, tuple[float, float, float, float, int, int, int]] = {}
+        # id -> t_ns of the state that said it left our cells: an older state that comes
+        # after it (latency reorders) must not bring back a row nobody will clear, a
+        # ghost whose margin grows with its silence
+        self._left: dict[int, int] = {}
 
     @property
     def n(self) -> int:
@@ -51,11 +55,18 @@ class NeighbourTable:
         old = self._rows.get(rid)
         if old is not None and t_ns <= old[4]:
             return
+        if old is None and rid in self._left:
+            if t_ns <= self._left[rid]:
+                return  # older than the state that said it left
+            del self._left[rid]
         self._rows[rid] = (f[3], f[4], f[5], f[6], t_ns, 0, f[1])
 
-    def remove(self, rid: int) -> None:
-        """Forget a robot (it left the cells this robot listens to)."""
-        self._rows.pop(rid, None)
+    def remove(self, rid: int, t_ns: int | None = None) -> None:
+        """Forget a robot (it left the cells this robot listens to, said its state of
+        ``t_ns``: older states of it that still come are ignored)."""
+        row = self._rows.pop(rid, None)
+        if t_ns is not None and (row is None or row[4] <= t_ns):
+            self._left[rid] = max(t_ns, self._left.get(rid, t_ns))
 
     def prune_outside(self, inside: Callable[[tuple[float, float]], bool], now_ns: int,
                       keep_silent_ns: int, token_up: Callable[[int], bool] | None = None,
@@ -78,6 +89,23 @@ class NeighbourTable:
                 drop.append(rid)
         for rid in drop:
             del rows[rid]
+
+    def forget_ghosts(self, now_ns: int, silent_ns: int, fresh_ns: int,
+                      token_up: Callable[[int], bool]) -> list[int]:
+        """Forget the live robots silent for ``silent_ns`` with their token up, while another
+        live robot was heard within ``fresh_ns``: such a robot is alive and this robot
+        hears the others, so it publishes in cells this robot does not hear (the state
+        that said it left was lost).  Kept, its margin would grow with its silence.  A
+        frozen robot is not one: its token lapses with its lease, shorter than
+        ``silent_ns``.  Returns the ids forgotten."""
+        newest = self.newest_live_ns()
+        if newest is None or now_ns - newest > fresh_ns:
+            return []
+        ghosts = [rid for rid, row in self._rows.items()
+                  if row[5] == self.LIVE and now_ns - row[4] >= silent_ns and token_up(rid)]
+        for rid in ghosts:
+            del self._rows[rid]
+        return ghosts
 
     def silent(self, now_ns: int, silent_ns: int) -> tuple[str, ...]:
         """Ids (as strings, sorted) of the live rows silent for ``silent_ns``: the robots to
@@ -120,15 +148,24 @@ class NeighbourTable:
         return [(rid, row[0], row[1], row[4]) for rid, row in sorted(self._rows.items())
                 if row[5] == self.BODY or (gone_too and row[5] == self.GONE)]
 
-    def snapshot(self, now_ns: int, stale_s: float) -> Neighbours:
-        """The neighbours (as lists, what the tick reads one by one); a dead robot or one
-        silent for ``stale_s`` is static."""
+    def newest_live_ns(self) -> int | None:
+        """The newest ``t_ns`` of the live rows (None: no live row): how fresh the news of
+        the robots around is."""
+        best = None
+        for r in self._rows.values():
+            if r[5] == self.LIVE and (best is None or r[4] > best):
+                best = r[4]
+        return best
+
+    def snapshot(self, now_ns: int) -> Neighbours:
+        """The neighbours (as lists, what the tick reads one by one).  Only a robot whose
+        token went is static; a live robot, however long silent, is a moving body whose
+        age grows the margin the safety rows keep from it (docs/math.md section 6, "Under
+        any load")."""
         rows = self._rows
         if not rows:
             return NO_NEIGHBOURS
-        stale_ns = stale_s * 1e9
         vals = rows.values()
         return Neighbours(list(rows), [(r[0], r[1]) for r in vals],
                           [(r[2], r[3]) for r in vals], [(now_ns - r[4]) * 1e-9 for r in vals],
-                          [r[5] != 0 or now_ns - r[4] > stale_ns for r in vals],
-                          [r[6] for r in vals])
+                          [r[5] != 0 for r in vals], [r[6] for r in vals])

@@ -93,6 +93,7 @@ class _World:
         self._pose = np.array([r.pose for r in self.robots], dtype=float).reshape(n, 3)
         self._cmd = np.zeros((n, 2))
         self._since = np.full(n, float(t0_ns))
+        self._drive_ns = np.array([float(r.drive_ns) for r in self.robots]).reshape(n)
         self._offset = sc.robot.offset_m
 
     def _keep(self, r: RobotNode) -> None:
@@ -103,8 +104,9 @@ class _World:
 
     def positions(self, t_ns: int) -> np.ndarray:
         """(N, 2) true reference points of every robot at ``t_ns`` (the exact arc of each
-        body's command since its last tick, docs/math.md section 8)."""
-        dt = (t_ns - self._since) * 1e-9
+        body's command since its last tick, docs/math.md section 8, for as long as its
+        drive watchdog lets it run)."""
+        dt = np.minimum(t_ns - self._since, self._drive_ns) * 1e-9
         return reference_point(integrate_unicycle(self._pose, self._cmd[:, 0], self._cmd[:, 1],
                                                   dt), self._offset)
 

@@ -39,7 +39,8 @@ EST_CHANNELS = 8
 _MAX_LIST = 100_000
 
 #: A robot's mode (the ``mode`` of its state): "run" (the control law drove it),
-#: "watchdog" (its abstract state or goal was stale: it stopped), "no-group" (nothing to
+#: "watchdog" (its abstract state, its goal or every live neighbour's state was stale: it
+#: stopped), "no-group" (nothing to
 #: steer by yet), "fallback" (the QP failed: it stopped), "detour" (stuck behind a body or
 #: a neighbour, it leaves by the detour rule of docs/math.md section 5), "warmup" (its own
 #: estimate of the abstract state is still settling: it holds still), "rejoin" (consensus
@@ -368,6 +369,8 @@ ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
                                        "the tick, since the previous tick (-1: none)"),
     "tick_ms": Num(-1.0, 1e9, "the tick's computation, from its start to sending"),
     "missed": Int(desc="ticks skipped so far (too late for them)"),
+    "cut": Int(desc="ticks so far that came after the drive watchdog had stopped the wheels "
+                    "(docs/math.md section 6, \"Under any load\")"),
     "invalid": Int(desc="malformed messages this process dropped so far"),
     "pid": Int(desc="the robot process's id"),
     "lost": Int(desc="outgoing states dropped so far by an injected loss"),
