@@ -185,8 +185,8 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from swarm.launch.launcher import LaunchOptions, run_launch
-    from swarm.launch.report import print_summary
+    from swarm.launch.launcher import LaunchOptions, launch_failed, run_launch
+    from swarm.launch.report import print_load_verdict, print_summary
 
     sc = resolve_scenario(args)
     check_prefix(args.prefix)
@@ -232,10 +232,15 @@ def cmd_launch(args: argparse.Namespace) -> int:
     summary["scope"] = scope
     write_json(args.json, summary)
     shown = {k: v for k, v in summary.items() if k != "crash_output"}
+    if isinstance(shown.get("load"), dict):  # (its verdict: a line of its own, below)
+        shown["load"] = {k: v for k, v in shown["load"].items() if k != "verdict"}
     print_summary(shown, title=f"swarm launch: {sc.name} ({sc.robots} robots, seed {sc.seed})")
+    print_load_verdict(summary.get("load"))
     _print_crash_output(summary.get("crash_output", {}))
     if summary.get("stopped_because") == "interrupted":
         return EXIT_INTERRUPTED
+    if launch_failed(summary):
+        return EXIT_FAIL
     return EXIT_OK if run_ok(summary) and not summary.get("crashed") else EXIT_FAIL
 
 

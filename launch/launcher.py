@@ -25,15 +25,19 @@ import numpy as np
 
 from swarm.core.abstraction import abstract_error
 from swarm.core.tick import obstacle_edges
+from swarm.launch.common import UsageError
+from swarm.launch.load import SAMPLE_S as LOAD_SAMPLE_S
+from swarm.launch.load import LoadMeter, LoadStats, empty_summary
 from swarm.launch.report import ProgressLine, error_text, fault_status, robot_status
 from swarm.log.summary import SummaryBuilder, stopped_because, truth_of
-from swarm.mission.faults import FaultPlan, TimedFault
-from swarm.mission.scenario import Scenario
+from swarm.mission.faults import FaultError, FaultPlan, TimedFault
+from swarm.mission.scenario import Scenario, ScenarioError
 from swarm.net.clock import WallClock
+from swarm.net.errors import ZenohConfigError
 from swarm.net.host import open_clocked
 from swarm.net.ports import free_port, wait_for_port
 from swarm.net.sched import lower_priority
-from swarm.net.security import KeyDir
+from swarm.net.security import KeyDir, SecurityError
 from swarm.net.signals import install_stop_handlers
 from swarm.net.zenoh_bus import Bus, load_zenoh_config
 from swarm.nodes.supervisor import START_TIMEOUT_S
@@ -85,6 +89,17 @@ BUSY_CODE = ("import os, sys  # swarm --cpu-load\n"
              "        pass\n")
 
 
+#: How many nice levels below the hub, the observer, the supervisor and the recorder the
+#: robots run (Linux; swarm/net/sched.py).  The shared processes serve every robot: when
+#: the machine holds fewer robots than were started, a starved hub lets the tokens' leases
+#: run out and delays every state, and a starved observer or supervisor every group.  So
+#: the robots wait first.  A robot lowers its Zenoh threads 5 more below its loop
+#: (``swarm agent --io-nice``, relative to the loop's value): they run at 10, the level of
+#: the launcher's bookkeeping, and no lower, so that their keep-alives still go out
+#: (docs/architecture.md, "Priorities").
+ROBOT_NICE = 5
+
+
 class Launcher:
     """Owns the child processes of one launch."""
 
@@ -122,6 +137,12 @@ class Launcher:
         env.setdefault("PYTHONUNBUFFERED", "1")
         child.proc = subprocess.Popen(child.argv, stdin=subprocess.DEVNULL, stdout=out,
                                       stderr=subprocess.STDOUT, env=env)
+        if role == "agent":
+            # The robots run ROBOT_NICE below the shared processes.  Popen returns once
+            # the child has exec'd, before its interpreter has made a thread: each thread
+            # it makes, Zenoh's among them, starts from this value (no preexec_fn: that
+            # runs Python in a forked child, unsafe once the launcher has threads).
+            lower_priority(ROBOT_NICE, child.proc.pid)
         self.children.append(child)
         return child
 
@@ -313,6 +334,29 @@ class _Monitor:
         #: ``swarm analyze`` reads the log, so that the two agree).
         self.stop_ns: int | None = None
         self.after_stop: set = set()  # robot ids and kinds heard from after the stop
+        #: What the machine holds (launch/load.py): fed with every robot state of the run
+        #: up to the stop, sampled by the monitor thread (:meth:`sample_load`).
+        self.load = LoadMeter()
+        #: The processes whose CPU the load counts, as (role, pid): set by the launch.
+        self.processes: Callable[[], list[tuple[str, int]]] = list
+        self._load_due = 0.0
+
+    def sample_load(self, force: bool = False) -> None:
+        """Sample the processes' CPU and the machine, at most every
+        :data:`swarm.launch.load.SAMPLE_S` (``force``: now); cheap, a /proc read a
+        process."""
+        now = time.monotonic()
+        if not force and now < self._load_due:
+            return
+        self._load_due = now + LOAD_SAMPLE_S
+        cpu = self.load.cpu_by_role(self.processes())  # (outside the lock: file reads)
+        with self.lock:
+            self.load.sample(time.monotonic(), cpu)
+
+    def load_now(self) -> LoadStats | None:
+        """The load of the last few seconds (None before two samples)."""
+        with self.lock:
+            return self.load.latest
 
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
         kind = kind_of_key(key)
@@ -330,8 +374,11 @@ class _Monitor:
                         self.builder.feed(k, pm)
                 self.pending.clear()
                 self.started.set()
+                self.load.mark_start()
             if kind == "robot_state":
                 self.robots[m["id"]] = m
+                if self.stop_ns is None or m["t_ns"] <= self.stop_ns:
+                    self.load.on_state(m)
             elif kind == "abstract":
                 self.groups[m["group"]] = m
             elif kind == "goal":
@@ -362,6 +409,7 @@ class _Monitor:
 def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
     from rich.console import Group
     from rich.table import Table
+    from rich.text import Text
 
     gt = Table(title=f"{sc.name}: t = {elapsed:5.1f} s    groups: error x_des - x",
                title_justify="left")
@@ -392,7 +440,11 @@ def _dashboard(mon: _Monitor, sc: Scenario, elapsed: float):
                    f"{m['age_abstract_s'] * 1e3:5.0f}" if m["age_abstract_s"] >= 0 else "-")
     if len(robots) > 40:
         rt.caption = f"{len(robots) - 40} more robots not shown"
-    return Group(gt, rt)
+    load = mon.load_now()
+    if load is None:
+        return Group(gt, rt)
+    # said plainly when the rate asked is not held (launch/load.py)
+    return Group(gt, Text(load.line(), style="bold red" if load.overloaded else ""), rt)
 
 
 def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -> None:
@@ -439,6 +491,7 @@ def _monitor(inbox, mon: _Monitor, halt: threading.Event,
             # the robots' estimate messages (consensus mode, 30 a second each) are for
             # their neighbours: their states carry the same estimate for the summary
             inbox.drain(mon.on_message, budget_s=0.5, skip=ESTIMATE_PART)
+            mon.sample_load()  # (what the machine holds: launch/load.py)
             if render is not None:
                 render()
         except Exception as exc:  # a bug in the bookkeeping: say so, keep monitoring
@@ -446,6 +499,17 @@ def _monitor(inbox, mon: _Monitor, halt: threading.Event,
             mon.monitor_last_error = f"{type(exc).__name__}: {exc}"
         if halt.wait(0.25):
             return
+
+
+def _load_summary(meter: LoadMeter, t_s: float, cpu: dict[str, float]) -> dict:
+    """The summary's ``load`` (docs/summary.md): the whole run's, up to the stop (``t_s``,
+    the processes' ``cpu`` then); the last window's if the run never started."""
+    try:
+        meter.final(t_s, cpu)
+        stats = meter.whole() or meter.recent()
+        return stats.summary() if stats is not None else empty_summary(meter.cores)
+    except Exception as exc:  # (a bug: the rest of the summary must not be lost)
+        return {**empty_summary(meter.cores), "error": f"{type(exc).__name__}: {exc}"}
 
 
 def _clock_report(robots: dict[int, dict], faults: FaultPlan) -> dict:
@@ -470,7 +534,14 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     The phases: start the processes and the launcher's own session (the monitor, the
     dashboard), wait for the run's start, run it (faults, the stop test, the progress
     line), stop it (the stop event, the monitor halted), drain what was still on its way,
-    and report (the summary with what only the launcher knows)."""
+    and report (the summary with what only the launcher knows).
+
+    A launch that falls apart still returns the summary of what it saw, with its
+    ``load``: a start that times out or loses a process (``stopped_because`` says so), or
+    an exception while starting, running or stopping (``failed: TYPE: what``, logged
+    with its traceback; :func:`launch_failed`).  Only the errors a command line tells in
+    one line, raised before the launcher's session opened (:data:`_TOLD_AT_START`), are
+    raised as they are."""
     from rich.console import Console
 
     console = console or Console(stderr=True)
@@ -478,27 +549,30 @@ def run_launch(opts: LaunchOptions, console=None) -> dict:
     restore_signals = install_stop_handlers(stop)
     run = _Run(opts, console, stop)
     try:
-        run.launcher.start_all()
-        if opts.live is not None:
-            console.print(f"live view: open ws://{opts.live[0]}:{opts.live[1]} in Foxglove or "
-                          "Lichtblick", highlight=False)
-        bus, clock, sync = open_clocked(opts.prefix, [run.launcher.endpoint],
-                                        run.launcher.identity, run.launcher.zenoh_overrides)
-        run.mon.clock = clock
-        with contextlib.closing(bus):
-            run.watch(bus, clock)
-            reason = "duration"  # (what the stop event says if the run itself fails)
-            try:
-                reason = run.await_start() or run.run()
-            finally:
-                run.stop_run(reason)
-            run.drain()
+        try:
+            summary = run.go()
+        except Exception as exc:
+            if run.bus is None and isinstance(exc, _TOLD_AT_START):
+                raise  # (told in one line, exit status 2, as any start that cannot be)
+            run.failed(exc)  # the launch fell apart: the summary of what it saw
+            run.halt_monitor()  # (the monitor and the dashboard may still run)
             summary = run.summary()
-            sync.stop()
     finally:
+        run.halt_monitor()
         run.launcher.stop_all()
         restore_signals()
     return run.report(summary)
+
+
+def launch_failed(summary: dict) -> bool:
+    """The launch fell apart (an exception, :func:`run_launch`): its exit status is 1."""
+    return str(summary.get("stopped_because", "")).startswith("failed")
+
+
+#: Errors the command line tells in one line (exit status 2) when they stop a launch
+#: before its session opens: a key, a refused hub, a Zenoh setting, a bad option.
+_TOLD_AT_START = (ConnectionError, SecurityError, ZenohConfigError, ScenarioError, FaultError,
+                  UsageError)
 
 
 class _Run:
@@ -515,6 +589,63 @@ class _Run:
         self.line = ProgressLine()
         self.dashboard = None  # rich's Live, unless headless
         self.t_run_at: list[float] = []  # when the run began (the dashboard's clock)
+        self.bus: Bus | None = None  # the launcher's session, once open (watch)
+        self.halt: threading.Event | None = None  # halts the monitor thread
+        self.failure: str | None = None  # what made the launch fall apart (failed)
+        self.cpu_at_stop: tuple[float, dict[str, float]] | None = None  # (the load's)
+        # the processes whose CPU the load counts (launch/load.py)
+        self.mon.processes = lambda: [(c.role, c.proc.pid) for c in list(self.launcher.children)
+                                      if c.proc is not None]
+
+    def go(self) -> dict:
+        """Start, run, stop and drain; the summary (:func:`run_launch`).  An exception in
+        the run, or in the stop, still stops the run and drains it: the summary says
+        ``failed: ...``."""
+        opts = self.opts
+        self.launcher.start_all()
+        if opts.live is not None:
+            self.console.print(f"live view: open ws://{opts.live[0]}:{opts.live[1]} in "
+                               "Foxglove or Lichtblick", highlight=False)
+        bus, clock, sync = open_clocked(opts.prefix, [self.launcher.endpoint],
+                                        self.launcher.identity, self.launcher.zenoh_overrides)
+        self.mon.clock = clock
+        with contextlib.closing(bus):
+            self.watch(bus, clock)
+            reason = "duration"  # (what the stop event says if the run is interrupted)
+            try:
+                reason = self.await_start() or self.run()
+            except Exception as exc:  # the run fell apart: stopped, drained, summed all the same
+                reason = self.failed(exc)
+            finally:
+                # the processes' CPU at the stop, for the load (the ticks: up to the stop)
+                self.cpu_at_stop = (time.monotonic(),
+                                    self.mon.load.cpu_by_role(self.mon.processes()))
+                self.stop_run(reason)
+            self.drain()
+            summary = self.summary()
+            sync.stop()
+        return summary
+
+    def failed(self, exc: BaseException) -> str:
+        """An exception made the launch fall apart: logged with its traceback; the reason
+        the summary gives (``failed: TYPE: what``), the first one if there were several."""
+        text = " ".join(f"{type(exc).__name__}: {exc}".split())
+        logging.getLogger("swarm.launch").error("the launch failed: %s", text, exc_info=exc)
+        if self.failure is None:
+            self.failure = f"failed: {text}"
+        self.reason = self.failure
+        return self.failure
+
+    def halt_monitor(self) -> None:
+        """Halt the monitor thread and close the dashboard (idempotent)."""
+        if self.halt is not None and not self.halt.is_set():
+            self.line.done()
+            self.halt.set()
+            self.monitor.join(5.0)
+        if self.dashboard is not None:
+            with contextlib.suppress(Exception):
+                self.dashboard.stop()
+            self.dashboard = None
 
     # -- start ----------------------------------------------------------------------
     def watch(self, bus, clock) -> None:
@@ -562,7 +693,11 @@ class _Run:
             if self.opts.headless:
                 with self.mon.lock:
                     n = len(self.mon.alive)
-                self.line.show(f"starting: {n}/{self.sc.robots} robots alive")
+                    load = self.mon.load.latest
+                # (a start too big for the machine: said as the run's progress says it)
+                self.line.show(f"starting: {n}/{self.sc.robots} robots alive"
+                               + (f"  {load.verdict}" if load is not None and load.overloaded
+                                  else ""))
         return None
 
     # -- run ------------------------------------------------------------------------
@@ -609,11 +744,14 @@ class _Run:
             goal = mon.goals.get(gid)
             n = len(mon.alive)
             stalled = bool(mon.stalled)
+            load = mon.load.latest
         txt = "waiting for the abstract state"
         if g is not None and goal is not None:
             txt = error_text(abstract_error(np.asarray(goal), np.asarray(g["x"])))
+        # the rate asked not held: said plainly (launch/load.py)
         self.line.show(f"t={elapsed:6.1f} s  {n} robots  {txt}"
-                       + ("  STALLED" if stalled else ""))
+                       + ("  STALLED" if stalled else "")
+                       + (f"  {load.verdict}" if load is not None and load.overloaded else ""))
 
     # -- stop -----------------------------------------------------------------------
     def stop_run(self, reason: str) -> None:
@@ -648,14 +786,24 @@ class _Run:
 
     # -- report ---------------------------------------------------------------------
     def summary(self) -> dict:
-        """The monitor's summary of the messages, with what the launcher dropped."""
+        """The monitor's summary of the messages, with what the launcher dropped and what
+        the machine held (``load``).  After a failure too: what was seen (or, if even the
+        summary fails, the same keys, all empty)."""
         mon, sc, bus = self.mon, self.sc, self.bus
+        # the load's last sample: the CPU read at the stop, or now if the run fell apart
+        t_cpu = self.cpu_at_stop or (time.monotonic(), mon.load.cpu_by_role(mon.processes()))
         with mon.lock:
             builder = mon.builder
             if builder is None:  # the run never started: the same keys, all empty
                 builder = SummaryBuilder(sc.robot.rho, sc.tolerance, sc.hold_s, time.time_ns())
-            summary = builder.summary()
-            if bus.invalid.total:  # what the launcher itself dropped, and why
+            try:
+                summary = builder.summary()
+            except Exception as exc:  # (a bug: say so, and keep what the launcher knows)
+                self.failed(exc)
+                summary = SummaryBuilder(sc.robot.rho, sc.tolerance, sc.hold_s,
+                                         time.time_ns()).summary()
+            summary["load"] = _load_summary(mon.load, *t_cpu)
+            if bus is not None and bus.invalid.total:  # what the launcher itself dropped
                 by = summary.setdefault("messages_invalid_by", {})
                 by["launcher"] = bus.invalid.total
                 by["launcher_last"] = bus.invalid.last_error

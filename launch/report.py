@@ -11,7 +11,7 @@ from rich.table import Table
 
 from swarm.mission.scenario import Scenario
 
-__all__ = ["print_summary", "progress_printer", "format_value"]
+__all__ = ["print_summary", "print_load_verdict", "progress_printer", "format_value"]
 
 _ERR_NAMES = ("mu1", "mu2", "theta", "s1", "s2")
 
@@ -42,6 +42,16 @@ def print_summary(summary: dict, title: str, console: Console | None = None) -> 
             continue
         table.add_row(k, format_value(v))
     console.print(table)
+
+
+def print_load_verdict(load: dict | None, console: Console | None = None) -> None:
+    """The load's verdict under the summary table (stdout): in bold red when the machine
+    did not hold the rate asked (launch/load.py), plain otherwise."""
+    if not isinstance(load, dict) or not load.get("verdict") or load.get("overloaded") is None:
+        return  # (too little measured to judge)
+    console = console or Console(file=sys.stdout, soft_wrap=True)
+    console.print(load["verdict"], style="bold red" if load.get("overloaded") else None,
+                  highlight=False)
 
 
 class ProgressLine:
