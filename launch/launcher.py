@@ -337,8 +337,8 @@ class _Monitor:
         #: What the machine holds (launch/load.py): fed with every robot state of the run
         #: up to the stop, sampled by the monitor thread (:meth:`sample_load`).
         self.load = LoadMeter()
-        #: The processes whose CPU the load counts, as (role, pid): set by the launch.
-        self.processes: Callable[[], list[tuple[str, int]]] = list
+        #: The processes whose CPU the load counts, as (role, id, pid): set by the launch.
+        self.processes: Callable[[], list[tuple[str, str, int]]] = list
         self._load_due = 0.0
 
     def sample_load(self, force: bool = False) -> None:
@@ -594,7 +594,8 @@ class _Run:
         self.failure: str | None = None  # what made the launch fall apart (failed)
         self.cpu_at_stop: tuple[float, dict[str, float]] | None = None  # (the load's)
         # the processes whose CPU the load counts (launch/load.py)
-        self.mon.processes = lambda: [(c.role, c.proc.pid) for c in list(self.launcher.children)
+        self.mon.processes = lambda: [(c.role, c.ident, c.proc.pid)
+                                      for c in list(self.launcher.children)
                                       if c.proc is not None]
 
     def go(self) -> dict:

@@ -80,7 +80,7 @@ def is_overloaded(ticks_on_time: float | None, rate_ratio: float | None) -> bool
 
 def verdict(overloaded: bool | None, requested_hz: float | None, achieved_hz: float | None,
             ticks_on_time: float | None, state_age_ms: float | None,
-            held: int | None) -> str:
+            held: int | None, states: str = "states") -> str:
     """The one line a person reads: ``OVERLOAD: robots tick at 6.1 Hz of 20 Hz asked
     (31 % late), states 640 ms old; this machine holds about 45 robots at 20 Hz``."""
     if overloaded is None or requested_hz is None or achieved_hz is None:
@@ -92,7 +92,7 @@ def verdict(overloaded: bool | None, requested_hz: float | None, achieved_hz: fl
     asked = f"{requested_hz:.3g} Hz"
     txt = f"{head}: robots tick at {achieved_hz:.1f} Hz of {asked} asked ({late})"
     if state_age_ms is not None:
-        txt += f", states {state_age_ms:.0f} ms old"
+        txt += f", {states} {state_age_ms:.0f} ms old"
     if held is not None:
         txt += f"; this machine holds about {held} robots at {asked}"
     return txt
@@ -107,6 +107,7 @@ class LoadSample:
     began; ``ages``: the neighbour-state ages (s) counted since the previous sample;
     ``cpu``: CPU seconds by role since each process began (``agent``, ``hub``, ...,
     ``launcher``); ``machine``: (idle, steal, total) jiffies of the whole machine;
+    ``abs_ages``: the same for the ages of the group states the robots used;
     ``first``: each robot's first (seq, t_ns) seen, the start of the window of a robot
     that was not yet heard of at the earlier sample."""
 
@@ -119,6 +120,7 @@ class LoadSample:
     machine: tuple[int, int, int] | None = None
     loadavg: float | None = None
     first: dict[int, tuple[int, int]] = field(default_factory=dict)
+    abs_ages: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -132,7 +134,7 @@ class LoadStats:
     achieved_rate_hz: float | None  # median over robots
     rate_ratio: float | None  # median over robots of achieved / asked
     ticks_on_time: float | None
-    state_age_ms: dict | None  # median, p99
+    state_age_ms: dict | None  # of the neighbours' states: median, p99
     cpu_cores: dict[str, float]  # each role's CPU, in cores (1 = one core all the time)
     cpu_per_robot_tick_ms: dict | None  # robots, all
     cores: int
@@ -141,12 +143,19 @@ class LoadStats:
     loadavg_1m: float | None
     robots_held: int | None
     overloaded: bool | None
+    abstract_age_ms: dict | None = None  # of the group (abstract) states: median, p99
+    other_cores: float | None = None  # what the rest of the machine ran meanwhile, cores
 
     @property
     def verdict(self) -> str:
-        age = None if self.state_age_ms is None else self.state_age_ms["median"]
+        # the neighbours' states, or (none in reach, or the robots stopped) the groups'
+        age, what = None, "states"
+        if self.state_age_ms is not None:
+            age = self.state_age_ms["median"]
+        elif self.abstract_age_ms is not None:
+            age, what = self.abstract_age_ms["median"], "group states"
         return verdict(self.overloaded, self.requested_rate_hz, self.achieved_rate_hz,
-                       self.ticks_on_time, age, self.robots_held)
+                       self.ticks_on_time, age, self.robots_held, what)
 
     def line(self) -> str:
         """The verdict and where the CPU goes: the dashboard's load line."""
@@ -166,11 +175,13 @@ class LoadStats:
                 "rate_ratio": self.rate_ratio,
                 "ticks_on_time": self.ticks_on_time,
                 "state_age_ms": self.state_age_ms,
+                "abstract_age_ms": self.abstract_age_ms,
                 "hub_cpu": self.cpu_cores.get("hub"),
                 "cpu_cores": dict(self.cpu_cores),
                 "cpu_per_robot_tick_ms": self.cpu_per_robot_tick_ms,
                 "cores": self.cores,
                 "machine_busy": self.machine_busy,
+                "other_cores": self.other_cores,
                 "steal": self.steal,
                 "loadavg_1m": self.loadavg_1m,
                 "robots": self.robots,
@@ -185,12 +196,27 @@ def _r(v: float | None, nd: int) -> float | None:
     return None if v is None else round(float(v), nd)
 
 
+def _age_stats(ages) -> dict | None:
+    if ages is None or not len(ages):
+        return None
+    arr = np.asarray(ages, dtype=float) * 1e3
+    return {"median": round(float(np.median(arr)), 1),
+            "p99": round(float(np.percentile(arr, 99)), 1)}
+
+
 def window_stats(a: LoadSample, b: LoadSample, ages: np.ndarray | list[float] | None,
-                 n_cores: int, age_ms: dict | None = None) -> LoadStats:
+                 n_cores: int, age_ms: dict | None = None, abs_ages=None,
+                 abs_age_ms: dict | None = None) -> LoadStats:
     """The load between samples ``a`` and ``b`` (``b`` later): pure, on their numbers.
 
-    ``ages``: the neighbour-state ages (s) of the window (or ``age_ms``, their median and
-    p99 in ms, already computed)."""
+    ``ages``, ``abs_ages``: the ages (s) of the neighbour states and of the group states
+    of the window (or ``age_ms``, ``abs_age_ms``: their median and p99 in ms, already
+    computed).
+
+    The CPU of a robot tick is the CPU rate (cores, over the time between the samples)
+    over the robots' tick rate (the sum of their rates, each over its own states'
+    times): so a monitor that reads the states late, on a machine too busy for it, does
+    not skew it."""
     span = max(0.0, b.t_s - a.t_s)
     rates, ratios, asked = [], [], []
     ticks = 0
@@ -208,10 +234,10 @@ def window_stats(a: LoadSample, b: LoadSample, ages: np.ndarray | list[float] | 
             ratios.append(rate * period)
     timed = b.timed - a.timed
     on_time = (b.on_time - a.on_time) / timed if timed > 0 else None
-    if age_ms is None and ages is not None and len(ages):
-        arr = np.asarray(ages, dtype=float) * 1e3
-        age_ms = {"median": round(float(np.median(arr)), 1),
-                  "p99": round(float(np.percentile(arr, 99)), 1)}
+    if age_ms is None:
+        age_ms = _age_stats(ages)
+    if abs_age_ms is None:
+        abs_age_ms = _age_stats(abs_ages)
     cpu_cores: dict[str, float] = {}
     d_cpu: dict[str, float] = {}
     for role, v in b.cpu.items():
@@ -220,14 +246,18 @@ def window_stats(a: LoadSample, b: LoadSample, ages: np.ndarray | list[float] | 
         if span > 0:
             cpu_cores[role] = round(d / span, 3)
     per_tick = None
-    if ticks > 0 and d_cpu:
-        per_tick = {"robots": round(d_cpu.get("agent", 0.0) / ticks * 1e3, 3),
-                    "all": round(sum(d_cpu.values()) / ticks * 1e3, 3)}
+    tick_rate = sum(rates)  # robot ticks a second
+    if tick_rate > 0 and d_cpu and span > 0:
+        per_tick = {"robots": round(d_cpu.get("agent", 0.0) / span / tick_rate * 1e3, 3),
+                    "all": round(sum(d_cpu.values()) / span / tick_rate * 1e3, 3)}
     busy = steal = None
     if a.machine is not None and b.machine is not None and b.machine[2] > a.machine[2]:
         total = b.machine[2] - a.machine[2]
         busy = round(1.0 - (b.machine[0] - a.machine[0]) / total, 3)
         steal = round((b.machine[1] - a.machine[1]) / total, 3)
+    other = None
+    if busy is not None and span > 0:
+        other = round(max(0.0, busy * n_cores - sum(d_cpu.values()) / span), 3)
     requested = float(np.median(asked)) if asked else None
     achieved = float(np.median(rates)) if rates else None
     ratio = float(np.median(ratios)) if ratios else None
@@ -240,7 +270,8 @@ def window_stats(a: LoadSample, b: LoadSample, ages: np.ndarray | list[float] | 
                      rate_ratio=_r(ratio, 3), ticks_on_time=_r(on_time, 4),
                      state_age_ms=age_ms, cpu_cores=cpu_cores,
                      cpu_per_robot_tick_ms=per_tick, cores=n_cores, machine_busy=busy,
-                     steal=steal, loadavg_1m=b.loadavg, robots_held=held, overloaded=over)
+                     steal=steal, loadavg_1m=b.loadavg, robots_held=held, overloaded=over,
+                     abstract_age_ms=abs_age_ms, other_cores=other)
 
 
 def empty_summary(n_cores: int) -> dict:
@@ -325,14 +356,17 @@ class LoadMeter:
         self.timed = 0
         self.on_time = 0
         self.ages: list[float] = []
+        self.abs_ages: list[float] = []
         self.samples: list[LoadSample] = []  # the last few seconds'
         self.first: LoadSample | None = None  # the anchor of :meth:`whole`
-        self._hist = np.zeros(len(_AGE_EDGES) + 1, dtype=np.int64)
+        # the whole run's ages, binned: the neighbours' states [0], the groups' [1]
+        self._hist = np.zeros((2, len(_AGE_EDGES) + 1), dtype=np.int64)
         self._hist_at_first = self._hist.copy()
         self._start_pending = False
         self._started = False
-        self._last_cpu: dict[int, tuple[str, float]] = {}  # pid -> (role, its last CPU s)
+        self._last_cpu: dict[tuple[str, int], tuple[str, float]] = {}  # its last CPU s
         self._cpu_lock = threading.Lock()  # (read by the monitor thread and at the stop)
+        self._cpu_base: dict[int, float] = {}  # a robot's CPU when it was first heard of
         self.latest: LoadStats | None = None  # of the last WINDOW_S, after each sample
 
     def on_state(self, m: dict) -> None:
@@ -345,22 +379,31 @@ class LoadMeter:
             period = m["period_s"]
             self.timed += 1
             self.on_time += abs(dt - period) <= 0.1 * period
-        if m["neighbours"] > 0 and m["age_neighbour_s"] >= 0:
+        if m["age_neighbour_s"] >= 0:
             self.ages.append(m["age_neighbour_s"])
+        if m["age_abstract_s"] >= 0:
+            self.abs_ages.append(m["age_abstract_s"])
 
     def mark_start(self) -> None:
         """The run began: the whole run's stats start at the next sample."""
         self._start_pending = True
 
-    def cpu_by_role(self, processes: list[tuple[str, int]]) -> dict[str, float]:
-        """CPU seconds by role of ``processes`` ((role, pid)), with the launcher's own;
-        a process that ended keeps the CPU it was last seen with."""
+    def cpu_by_role(self, processes: list[tuple[str, str, int]]) -> dict[str, float]:
+        """CPU seconds by role of ``processes`` ((role, id, pid)), with the launcher's own;
+        a process that ended keeps the CPU it was last seen with.  A robot counts from
+        its first state on: its start-up (about 0.6 s of CPU) is no tick's cost."""
         out: dict[str, float] = {}
         with self._cpu_lock:
-            for role, pid in processes:
+            for role, ident, pid in processes:
+                robot = role == "agent"
+                if robot and not (ident.isdigit() and int(ident) in self.first_seen):
+                    continue  # (still starting)
                 v = proc_cpu_s(pid)
-                if v is not None:
-                    self._last_cpu[pid] = (role, v)
+                if v is None:
+                    continue
+                if robot:
+                    v -= self._cpu_base.setdefault(pid, v)
+                self._last_cpu[(role, pid)] = (role, v)
             for role, v in self._last_cpu.values():
                 out[role] = out.get(role, 0.0) + v
         me = proc_cpu_s()
@@ -371,11 +414,14 @@ class LoadMeter:
     def sample(self, t_s: float, cpu: dict[str, float]) -> LoadSample:
         """Take a sample now (``t_s``: monotonic), with ``cpu`` (:meth:`cpu_by_role`)."""
         ages, self.ages = self.ages, []
-        if ages:
-            self._hist += np.bincount(np.searchsorted(_AGE_EDGES, ages),
-                                      minlength=len(self._hist))[:len(self._hist)]
+        abs_ages, self.abs_ages = self.abs_ages, []
+        nb = self._hist.shape[1]
+        for row, v in ((0, ages), (1, abs_ages)):
+            if v:
+                self._hist[row] += np.bincount(np.searchsorted(_AGE_EDGES, v),
+                                               minlength=nb)[:nb]
         s = LoadSample(t_s, dict(self.robots), self.timed, self.on_time, ages, cpu,
-                       machine_jiffies(), loadavg_1m(), self.first_seen)
+                       machine_jiffies(), loadavg_1m(), self.first_seen, abs_ages)
         self.samples.append(s)
         while len(self.samples) > 2 and self.samples[1].t_s <= t_s - WINDOW_S:
             self.samples.pop(0)
@@ -391,10 +437,12 @@ class LoadMeter:
         """The last sample: the CPU read at the stop (``t_s``), the states counted up to
         the stop (fed since); a sample the monitor took after ``t_s`` is left out."""
         carried: list[float] = []  # (their ages are in the run's histogram already)
+        carried_abs: list[float] = []
         while self.samples and self.samples[-1].t_s > t_s and self.samples[-1] is not self.first:
-            carried = self.samples.pop().ages + carried
+            late = self.samples.pop()
+            carried, carried_abs = late.ages + carried, late.abs_ages + carried_abs
         s = self.sample(t_s, cpu)
-        s.ages = carried + s.ages
+        s.ages, s.abs_ages = carried + s.ages, carried_abs + s.abs_ages
         self.latest = self.recent()
         return s
 
@@ -404,11 +452,13 @@ class LoadMeter:
             return None
         a, b = self.samples[0], self.samples[-1]
         ages = [v for s in self.samples[1:] for v in s.ages]
-        return window_stats(a, b, ages, self.cores)
+        abs_ages = [v for s in self.samples[1:] for v in s.abs_ages]
+        return window_stats(a, b, ages, self.cores, abs_ages=abs_ages)
 
     def whole(self) -> LoadStats | None:
         """The stats of the whole run (see the class)."""
         if self.first is None or not self.samples or self.samples[-1] is self.first:
             return None
+        d = self._hist - self._hist_at_first
         return window_stats(self.first, self.samples[-1], None, self.cores,
-                            age_ms=_hist_stats(self._hist - self._hist_at_first))
+                            age_ms=_hist_stats(d[0]), abs_age_ms=_hist_stats(d[1]))

@@ -57,6 +57,11 @@ def test_the_verdict_says_it_plainly():
     assert verdict(True, 20.0, 6.1, 0.69, None, None) == \
         "OVERLOAD: robots tick at 6.1 Hz of 20 Hz asked (31 % late)"
     assert "too little" in verdict(None, 20.0, 6.1, 0.69, 1.0, 1)
+    # the robots stopped, no neighbour state used: the age of their group states
+    a, b = _samples(150, 6.0, 0.05, 5.0, 0.69, {}, {})
+    st = window_stats(a, b, [], 2, abs_ages=[0.9, 0.9, 1.0])
+    assert st.state_age_ms is None and st.abstract_age_ms["median"] == 900.0
+    assert "(31 % late), group states 900 ms old" in st.verdict
 
 
 def _samples(n_robots: int, rate_hz: float, period_s: float, secs: float,
@@ -87,6 +92,7 @@ def test_window_stats_of_an_overloaded_machine():
     assert st.cpu_cores == {"agent": 1.8, "hub": 0.4, "observer": 0.05}
     assert st.cpu_per_robot_tick_ms == {"robots": 2.0, "all": 2.5}
     assert st.machine_busy == 0.99 and st.steal == 0.02 and st.loadavg_1m == 150.0
+    assert st.other_cores == 0.0  # (ours, 2.25 cores, more than the 1.98 seen busy: 0)
     # 2 cores * 0.8 / (0.0025 s * 20 Hz) = 32
     assert st.robots_held == 32
     assert st.overloaded is True
@@ -105,6 +111,7 @@ def test_window_stats_of_a_machine_that_holds_the_rate():
     assert st.achieved_rate_hz == 20.0 and st.ticks_on_time == 0.99
     assert st.cpu_per_robot_tick_ms == {"robots": 1.0, "all": 1.25}
     assert st.robots_held == 64  # 2 * 0.8 / (0.00125 * 20)
+    assert st.other_cores == 1.48  # 2 * 0.99 busy, 0.5 of it ours
     assert st.overloaded is False and st.verdict.startswith("rate held")
 
 
@@ -137,7 +144,7 @@ def test_the_meter_counts_states_and_keeps_a_whole_run():
 
     def state(rid: int, seq: int, t_s: float, dt: float) -> dict:
         return {"id": rid, "seq": seq, "t_ns": int(t_s * S), "period_s": 0.1, "dt_s": dt,
-                "neighbours": 3, "age_neighbour_s": 0.05}
+                "neighbours": 3, "age_neighbour_s": 0.05, "age_abstract_s": 0.2}
 
     meter.sample(0.0, {"agent": 0.0})
     meter.mark_start()
@@ -151,6 +158,7 @@ def test_the_meter_counts_states_and_keeps_a_whole_run():
     assert whole.robot_ticks == 300 and whole.achieved_rate_hz == 10.0
     assert whole.ticks_on_time == 0.9 and whole.overloaded is True
     assert whole.state_age_ms["median"] == pytest.approx(50.0, rel=0.02)
+    assert whole.abstract_age_ms["median"] == pytest.approx(200.0, rel=0.02)
     assert whole.cpu_per_robot_tick_ms["robots"] == 1.0
     # the last sample at the stop: the monitor's later one is left out
     meter.sample(10.0, {"agent": 5.0})
@@ -284,3 +292,31 @@ def test_the_dashboard_says_overload_plainly():
     assert "OVERLOAD: robots tick at 6.0 Hz of 20 Hz asked (31 % late), states 640 ms old; " \
            "this machine holds about 32 robots at 20 Hz" in text
     assert "hub 45 % of a core" in text
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
+def test_a_robot_counts_its_cpu_from_its_first_state():
+    import os
+
+    meter = LoadMeter(n_cores=2)
+    me = os.getpid()
+    procs = [("agent", "0", me), ("hub", "0", me)]
+    first = meter.cpu_by_role(procs)
+    assert "agent" not in first and first["hub"] > 0  # robot 0 is still starting
+    meter.on_state({"id": 0, "seq": 0, "t_ns": 0, "period_s": 0.1, "dt_s": 0.0,
+                    "neighbours": 0, "age_neighbour_s": -1.0, "age_abstract_s": -1.0})
+    then = meter.cpu_by_role(procs)
+    assert then["agent"] == 0.0  # its start-up is not counted
+    assert meter.cpu_by_role(procs)["agent"] >= 0.0
+
+
+def test_a_monitor_that_reads_the_states_late_does_not_skew_the_cost_of_a_tick():
+    # the samples are 5 s apart, but the monitor, behind, read only 1 s of the robots'
+    # states in between (20 ticks each, at 20 Hz): the cost is the CPU rate over the tick
+    # rate, 1 core / (50 robots * 20 Hz) = 1 ms
+    a = LoadSample(0.0, {i: (10, 50 * S, 0.05) for i in range(50)}, cpu={"agent": 0.0})
+    b = LoadSample(5.0, {i: (30, 51 * S, 0.05) for i in range(50)}, cpu={"agent": 5.0})
+    st = window_stats(a, b, None, n_cores=2)
+    assert st.robot_ticks == 1000 and st.achieved_rate_hz == 20.0
+    assert st.cpu_per_robot_tick_ms == {"robots": 1.0, "all": 1.0}
+    assert st.robots_held == 80  # 2 * 0.8 / (0.001 * 20)

@@ -8,7 +8,10 @@ would inherit its value).
 
 Who runs lower, and why (docs/limitations.md, "Scale"): a robot's Zenoh threads run 5 below its
 control loop, the launcher's bookkeeping 10 below the processes it starts.  On a busy
-machine the control loops then get the CPU first; on an idle one nothing changes.
+machine the control loops then get the CPU first; on an idle one nothing changes.  The
+launcher starts the robots themselves 5 below the hub, the observer, the supervisor and
+the recorder (``swarm.launch.launcher.ROBOT_NICE``), which serve them all
+(docs/architecture.md, "Priorities and load").
 """
 
 from __future__ import annotations
