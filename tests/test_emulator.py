@@ -202,17 +202,24 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
         assert wait_until(lambda: len(children_of(proc.pid)) >= 7, 60.0), children_of(proc.pid)
         kids = children_of(proc.pid)
         assert all(pid_running(k) for k in kids)
-        # the launcher's bookkeeping runs on a thread 10 nice levels down; the processes
-        # it started, and the thread that starts them, keep the launcher's priority
+        # the launcher's bookkeeping runs on a thread 10 nice levels down; the shared
+        # processes it started, and the thread that starts them, keep the launcher's
+        # priority; the robots run ROBOT_NICE below them
+        from swarm.launch.launcher import ROBOT_NICE
+
         base = _nice(proc.pid)
         if base <= 9:
             assert wait_until(lambda: base + 10 in _thread_nices(proc.pid), 30.0), \
                 _thread_nices(proc.pid)
-            assert all(_nice(k) == base for k in kids), [_nice(k) for k in kids]
-            # in each robot, Zenoh's workers (rx-0, tx-0, ...) run 5 below its control loop
-            # (its blocking threads come and go, and are lowered every 2 s)
             agents = [k for k in kids if b"agent" in Path(f"/proc/{k}/cmdline").read_bytes()]
             assert len(agents) == 4
+            assert all(_nice(k) == base for k in kids if k not in agents), \
+                [_nice(k) for k in kids]
+            assert all(_nice(a) == base + ROBOT_NICE for a in agents), \
+                [_nice(a) for a in agents]
+            base += ROBOT_NICE  # (a robot's control loop)
+            # in each robot, Zenoh's workers (rx-0, tx-0, ...) run 5 below its control loop
+            # (its blocking threads come and go, and are lowered every 2 s)
 
             def zenoh_nices(pid: int) -> list[int]:
                 return [_nice(t) for t, name in thread_names(pid).items()
