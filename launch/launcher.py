@@ -93,11 +93,16 @@ BUSY_CODE = ("import os, sys  # swarm --cpu-load\n"
 #: robots run (Linux; swarm/net/sched.py).  The shared processes serve every robot: when
 #: the machine holds fewer robots than were started, a starved hub lets the tokens' leases
 #: run out and delays every state, and a starved observer or supervisor every group.  So
-#: the robots wait first.  A robot lowers its Zenoh threads 5 more below its loop
-#: (``swarm agent --io-nice``, relative to the loop's value): they run at 10, the level of
-#: the launcher's bookkeeping, and no lower, so that their keep-alives still go out
-#: (docs/architecture.md, "Priorities").
+#: the robots wait first (docs/architecture.md, "Priorities and load").
 ROBOT_NICE = 5
+#: How many nice levels below its control loop a launched robot runs its Zenoh threads
+#: (``swarm agent --io-nice``, relative to the loop: 5 when started alone).  Not 5 on top
+#: of ROBOT_NICE: those threads send the robot's states and its keep-alives, and need
+#: about 0.42 of the robot's CPU (0.70 of 1.65 ms a tick, docs/architecture.md, "Cost of
+#: a robot"); on a saturated machine a thread 5 levels below its loop gets about 0.25 of
+#: it, falls behind, and the robot's token can lapse.  One level below gets 0.45, and
+#: keeps the loop first when both wait (set from that arithmetic, not measured yet).
+ROBOT_IO_NICE = 1
 
 
 class Launcher:
@@ -125,6 +130,9 @@ class Launcher:
         return [sys.executable, "-m", "swarm", *args]
 
     def spawn(self, role: str, ident: str, args: list[str]) -> Child:
+        if role == "agent" and args[:1] == ["agent"]:
+            # its Zenoh threads ROBOT_IO_NICE below its loop (a later --io-nice wins)
+            args = [args[0], "--io-nice", str(ROBOT_IO_NICE), *args[1:]]
         child = Child(role, ident, self._cmd(*args))
         out = subprocess.DEVNULL
         if self.opts.log_dir is not None:

@@ -205,7 +205,7 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
         # the launcher's bookkeeping runs on a thread 10 nice levels down; the shared
         # processes it started, and the thread that starts them, keep the launcher's
         # priority; the robots run ROBOT_NICE below them
-        from swarm.launch.launcher import ROBOT_NICE
+        from swarm.launch.launcher import ROBOT_IO_NICE, ROBOT_NICE
 
         base = _nice(proc.pid)
         if base <= 9:
@@ -218,14 +218,15 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
             assert all(_nice(a) == base + ROBOT_NICE for a in agents), \
                 [_nice(a) for a in agents]
             base += ROBOT_NICE  # (a robot's control loop)
-            # in each robot, Zenoh's workers (rx-0, tx-0, ...) run 5 below its control loop
-            # (its blocking threads come and go, and are lowered every 2 s)
+            # in each robot, Zenoh's workers (rx-0, tx-0, ...) run ROBOT_IO_NICE below its
+            # control loop (its blocking threads come and go, and are lowered every 2 s)
 
             def zenoh_nices(pid: int) -> list[int]:
                 return [_nice(t) for t, name in thread_names(pid).items()
                         if name in ("rx-0", "tx-0", "app-0", "net-0")]
 
-            assert wait_until(lambda: all(zenoh_nices(a) and set(zenoh_nices(a)) == {base + 5}
+            zenoh = base + ROBOT_IO_NICE
+            assert wait_until(lambda: all(zenoh_nices(a) and set(zenoh_nices(a)) == {zenoh}
                                           for a in agents), 30.0), \
                 [zenoh_nices(a) for a in agents]
         os.kill(proc.pid, signal.SIGINT)

@@ -170,7 +170,7 @@ def test_the_meter_counts_states_and_keeps_a_whole_run():
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="nice values per thread: Linux")
 def test_a_launchs_robots_run_below_its_hub(tmp_path):
-    from swarm.launch.launcher import ROBOT_NICE
+    from swarm.launch.launcher import ROBOT_IO_NICE, ROBOT_NICE
     from swarm.net.ports import free_port
     from swarm.net.sched import nice_of, thread_names
 
@@ -215,11 +215,12 @@ def test_a_launchs_robots_run_below_its_hub(tmp_path):
         for pid in r["agent"]:
             loop = nice_of(pid)
             assert loop == min(19, hub + ROBOT_NICE), (pid, loop, hub)
-            # every thread of the robot starts from its loop's value; Zenoh's, 5 more below
-            # once the robot has lowered them (it does so at start, and every few seconds)
+            # every thread of the robot starts from its loop's value; Zenoh's, ROBOT_IO_NICE
+            # more below once the robot has lowered them (at start, and every few seconds)
             assert wait_until(lambda p=pid, lp=loop: all(
                 nice(t) in (None, *range(lp, 20)) for t in thread_names(p)) and all(
-                nice(t) in (None, min(19, lp + 5)) for t, n in thread_names(p).items()
+                nice(t) in (None, min(19, lp + ROBOT_IO_NICE))
+                for t, n in thread_names(p).items()
                 if n.partition("-")[0] in ("app", "rx", "tx", "acc", "net")
                 and n.partition("-")[2].isdigit()), 30.0), pid
     finally:

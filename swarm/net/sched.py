@@ -10,8 +10,9 @@ Who runs lower, and why (docs/limitations.md, "Scale"): a robot's Zenoh threads 
 control loop, the launcher's bookkeeping 10 below the processes it starts.  On a busy
 machine the control loops then get the CPU first; on an idle one nothing changes.  The
 launcher starts the robots themselves 5 below the hub, the observer, the supervisor and
-the recorder (``swarm.launch.launcher.ROBOT_NICE``), which serve them all
-(docs/architecture.md, "Priorities and load").
+the recorder (``swarm.launch.launcher.ROBOT_NICE``), which serve them all, and with
+their Zenoh threads 1 below their loop instead (``ROBOT_IO_NICE``; docs/architecture.md,
+"Priorities and load").
 """
 
 from __future__ import annotations
