@@ -321,3 +321,28 @@ def test_a_monitor_that_reads_the_states_late_does_not_skew_the_cost_of_a_tick()
     assert st.robot_ticks == 1000 and st.achieved_rate_hz == 20.0
     assert st.cpu_per_robot_tick_ms == {"robots": 1.0, "all": 1.0}
     assert st.robots_held == 80  # 2 * 0.8 / (0.001 * 20)
+
+
+def test_a_launch_that_failed_writes_prints_and_exits_1(tmp_path, monkeypatch, capsys):
+    # the command line's side of a launch that fell apart (run_launch, stood in for here):
+    # the summary is written with --json and printed, its verdict under the table, and
+    # the exit status is 1 even for a run that had converged before it failed
+    import json
+
+    import swarm.launch.launcher as launcher
+    from swarm.launch.cli import main
+
+    load = {**empty_summary(2), "overloaded": True,
+            "verdict": "OVERLOAD: robots tick at 6.1 Hz of 20 Hz asked (31 % late)"}
+    monkeypatch.setattr(launcher, "run_launch", lambda opts: {
+        "robots": 4, "converged": True, "collisions": 0, "crashed": [], "load": load,
+        "stopped_because": "failed: RuntimeError: boom"})
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "s.json"
+    assert main(["launch", "paper-4-robots", "--headless", "--no-record", "--json",
+                 str(out), "-q"]) == 1
+    s = json.loads(out.read_text())
+    assert s["stopped_because"] == "failed: RuntimeError: boom" and s["load"] == load
+    printed = capsys.readouterr().out
+    assert "failed: RuntimeError: boom" in printed
+    assert printed.count("OVERLOAD: robots tick at 6.1 Hz") == 1  # once: under the table
