@@ -208,8 +208,8 @@ def safety_rows(
             # direction (l omega_max), so that a row alone is always feasible and the
             # safety rows' shared slack is needed only when rows conflict
             b = min(alpha * (dist0 + margin - d), apart)
-            if d < two_rho + margin:
-                b = max(b, gain * (two_rho + margin - d))
+            if d < two_rho + margin:  # (no more than the push a row alone can have)
+                b = max(b, min(gain * (two_rho + margin - d), apart))
         else:
             b = gain * max(0.0, two_rho + margin - d)
             if paper and not static[k]:
@@ -347,6 +347,12 @@ def control_tick(
         u_qp, report = qp.solve(u_star, a_row, normals, bounds, box_rows, box_half, a_bound)
     if report.status == "fallback":
         mode = "fallback"
+    elif report.safety_relaxed and _closes_on_old(u_qp, normals, bounds, neighbours, sel,
+                                                  control.max_extrapolation_s):
+        # the rows conflict, and the least violation would close on a neighbour unheard
+        # for longer than it is dead-reckoned: a disc that may hold it anywhere.  Stop,
+        # which closes on none (docs/math.md section 6, "Under any load")
+        u_qp, mode = (0.0, 0.0), "fallback"
     v, omega = velocity_to_drive(u_qp, psi, robot.offset_m)
     v, omega = saturate(float(v), float(omega), robot.v_max_mps, robot.omega_max_radps)
     ux = cpsi * v - robot.offset_m * spsi * omega
@@ -421,6 +427,23 @@ def _nominal(q, abstract, n_group: int, goal, gains, neighbours: Neighbours,
         a_bound = abx * (f[0] + f11 * px + f12 * py) + aby * (f[1] + f12 * px + f22 * py)
     return _Law((c * nsx - s * nsy, s * nsx + c * nsy), (c * abx - s * aby, s * abx + c * aby),
                 c, s, own, a_bound)
+
+
+def _closes_on_old(u, normals, bounds, neighbours: Neighbours, sel: list[int],
+                   horizon_s: float) -> bool:
+    """True if u closes, faster than its row lets it (n . u < min(b, 0)), on a neighbour
+    whose state is older than ``horizon_s`` (the rows of ``sel`` are the last of
+    ``normals``: walls come first)."""
+    ux, uy = float(u[0]), float(u[1])
+    first = len(normals) - len(sel)
+    ages, static = neighbours.ages, neighbours.static
+    for k, j in enumerate(sel):
+        if static[j] or ages[j] <= horizon_s:
+            continue
+        (nx, ny), b = normals[first + k], bounds[first + k]
+        if nx * ux + ny * uy < min(b, 0.0) - 1e-9:
+            return True
+    return False
 
 
 def _seek_velocity(q, target, v_max: float) -> tuple[float, float]:
