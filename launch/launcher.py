@@ -366,23 +366,35 @@ class _Monitor:
         with self.lock:
             return self.load.latest
 
+    def on_start(self, m: dict) -> None:
+        """The supervisor's start event, heard on its own subscription (Zenoh's thread):
+        the summary begins there even when the monitor's drain lags behind the traffic of
+        an overloaded machine (its ring would drop the start first)."""
+        with self.lock:
+            self._begin(m)
+
+    def _begin(self, m: dict) -> None:
+        if self.builder is not None:
+            return
+        self.t0_ns = m["t_ns"]
+        self.builder = SummaryBuilder(self.sc.robot.rho, self.sc.tolerance,
+                                      self.sc.hold_s, self.t0_ns,
+                                      obstacle_edges(self.sc.obstacles),
+                                      truth_of(self.sc.estimator))
+        for k, pm in self.pending:
+            if pm["t_ns"] >= self.t0_ns:
+                self.builder.feed(k, pm)
+        self.pending.clear()
+        self.started.set()
+        self.load.mark_start()
+
     def on_message(self, key: str, m: dict, recv_ns: int) -> None:
         kind = kind_of_key(key)
         if kind is None:
             return
         with self.lock:
-            if kind == "event" and m["kind"] == "start" and self.builder is None:
-                self.t0_ns = m["t_ns"]
-                self.builder = SummaryBuilder(self.sc.robot.rho, self.sc.tolerance,
-                                              self.sc.hold_s, self.t0_ns,
-                                              obstacle_edges(self.sc.obstacles),
-                                              truth_of(self.sc.estimator))
-                for k, pm in self.pending:
-                    if pm["t_ns"] >= self.t0_ns:
-                        self.builder.feed(k, pm)
-                self.pending.clear()
-                self.started.set()
-                self.load.mark_start()
+            if kind == "event" and m["kind"] == "start":
+                self._begin(m)
             if kind == "robot_state":
                 self.robots[m["id"]] = m
                 if self.stop_ns is None or m["t_ns"] <= self.stop_ns:
@@ -474,8 +486,13 @@ def _inject(f: TimedFault, launcher: Launcher, bus: Bus, prefix: str, console) -
     logging.getLogger("swarm.launch").info("fault: %s", f.describe())
 
 
-#: How much lower the launcher's bookkeeping runs than the processes it starts.
-MONITOR_NICE = 10
+#: How much lower the launcher's bookkeeping runs than the launcher: not at all.  It is a
+#: shared part like the hub: the summary needs every state of the run, and below the
+#: robots (ROBOT_NICE) it fell so far behind on an overloaded machine that its ring
+#: dropped the start, and the summary came out empty.
+MONITOR_NICE = 0
+#: How long the end of a run may spend on the monitor's backlog.
+BACKLOG_S = 30.0
 
 
 #: The part of the key of a robot's estimate message (swarm.wire.keys.robot_estimate).
@@ -487,11 +504,9 @@ def _monitor(inbox, mon: _Monitor, halt: threading.Event,
     """Drain the launcher's subscription into the monitor a few times a second, and
     redraw the dashboard (``render``) after each drain, until ``halt``.
 
-    It runs on a thread of its own at a lower priority (:data:`MONITOR_NICE`): the
-    summary's bookkeeping, a thousand robot states a second at N = 100, and the
-    dashboard (a tenth of a core at N = 20) wait while a robot's control loop needs the
-    CPU.  The main thread, which starts, signals and restarts processes, keeps the
-    launcher's own priority, and so do they.
+    It runs on a thread of its own at :data:`MONITOR_NICE` (the launcher's priority,
+    above the robots': the summary's bookkeeping, a thousand robot states a second at
+    N = 100, must keep up with the run, as the hub must).
     """
     lower_priority(MONITOR_NICE)
     while True:
@@ -667,7 +682,7 @@ class _Run:
         # behind the traffic of a saturated machine, and the wait for the start must not
         self.start_seen = threading.Event()
         bus.subscribe(keys.event(opts.prefix, "start"),
-                      lambda _k, _m, _t: self.start_seen.set(), "event")
+                      lambda _k, m, _t: (mon.on_start(m), self.start_seen.set()), "event")
         bus.watch_alive("agent", mon.on_alive)
         self.halt = threading.Event()
         render = None
@@ -783,6 +798,12 @@ class _Run:
         each sender's messages come in order, so once every live robot's state, an
         abstract state and a goal sent after the stop are in, so is the run."""
         mon = self.mon
+        # first the backlog of a monitor that fell behind (an overloaded machine: the
+        # summary must see every state of the run), then what is still on its way
+        backlog_end = time.monotonic() + BACKLOG_S
+        while self.inbox.drain(mon.on_message, budget_s=2.0) and \
+                time.monotonic() < backlog_end:
+            pass
         end_wait = time.monotonic() + 1.0
         while True:
             self.inbox.drain(mon.on_message, budget_s=2.0)
