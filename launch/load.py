@@ -370,6 +370,8 @@ class LoadMeter:
         self.latest: LoadStats | None = None  # of the last WINDOW_S, after each sample
 
     def on_state(self, m: dict) -> None:
+        if m.get("idle"):
+            return  # waiting for its first goal, at a rate of its own: not the load's
         rid = m["id"]
         self.robots[rid] = (m["seq"], m["t_ns"], m["period_s"])
         if rid not in self.first_seen:

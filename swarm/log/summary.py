@@ -103,6 +103,16 @@ class _Group:
     error_trace: list = field(default_factory=list)
     # its trajectory (docs/math.md section 12): (the spline, t0 ns, lead-in s), or None
     traj: tuple[Trajectory, int, float] | None = None
+    n_max: int = 0  # the most robots any of its states counted
+    n_low: int = 0  # the fewest its states counted since one first counted n_max
+
+    def count(self, n: int) -> None:
+        """A state of ``n`` robots: after a state of all its robots, one of fewer says
+        that robots were counted gone (dropped, or, a bug under load, live ones)."""
+        if n > self.n_max:
+            self.n_max = self.n_low = n
+        elif n < self.n_low:
+            self.n_low = n
 
 
 def _stats(v: list[float], scale: float = 1.0, maximum: bool = True) -> dict | None:
@@ -416,6 +426,7 @@ class SummaryBuilder:
         g.x = x
         g.t_ns = t_ns
         g.n = n
+        g.count(n)
         g.members = members
         if g.traj is not None:
             self._track(g, x, t_ns)
@@ -536,7 +547,8 @@ class SummaryBuilder:
             "min_wall_clearance_m": None if math.isinf(self.min_wall) else round(
                 self.min_wall - self.rho, 4),
             "wall_contacts": len(self.wall_contacts),
-            "groups": {str(k): {"n": gr.n, "final": gr.final,
+            "groups": {str(k): {"n": gr.n, "n_max": gr.n_max, "n_low": gr.n_low,
+                                "final": gr.final,
                                 "converged": gr.converged_at_ns is not None}
                        for k, gr in sorted(self.groups.items())},
             "faults": list(self.faults),

@@ -56,6 +56,11 @@ KEEP_SILENT_S = 0.5
 #: ... until it has been silent this long with its token up: then it lives, elsewhere
 #: (a frozen robot loses its token when its lease of 2 s runs out).
 FORGET_SILENT_S = 4.0
+#: A robot that has heard no goal at all this long after its start (a launch still
+#: starting its other robots) ticks only every IDLE_PERIOD_S: a hundred robots waiting at full rate starve
+#: the imports of those still starting.  Its state still goes out, its token stands.
+IDLE_AFTER_S = 1.0
+IDLE_PERIOD_S = 0.25
 #: A robot's next tick comes at least this many periods of the swarm's fastest robot
 #: after it sent its state: so that every state's velocity is driven for at least that
 #: long, which bounds the error of dead reckoning it (docs/math.md section 6, "Under any
@@ -123,6 +128,8 @@ class RobotNode(Node):
         # the drive watchdog: the body drives a command this long at most, then stops
         self.drive_ns = max(1, round(drive_limit_s(cfg.control, cfg.period_s) * 1e9))
         self.cut = 0  # ticks that came after the watchdog had stopped the wheels
+        self._start_ns = start_ns
+        self.idle = False  # waiting for a goal, at IDLE_PERIOD_S
         # the least time from a state sent to the next tick: half the dead-reckoning horizon
         self.min_gap_ns = min(self.period_ns,
                               round(cfg.control.max_extrapolation_s * 0.5e9))
@@ -489,7 +496,12 @@ class RobotNode(Node):
         self.last_tick = res
         self.cmd = (res.v, res.omega)
         self.seq += 1
-        return self._publish(now_ns, clock, res, dt_actual, age_abs)
+        self.idle = gl is None and not self._first_goal_ns and \
+            now_ns - self._start_ns >= IDLE_AFTER_S * 1e9
+        out = self._publish(now_ns, clock, res, dt_actual, age_abs)
+        if self.idle:
+            self.next_ns = max(self.next_ns, now_ns + round(IDLE_PERIOD_S * 1e9))
+        return out
 
     def _reference(self, now_ns: int, gl) -> tuple[np.ndarray, np.ndarray | None]:
         """The goal of this tick and its velocity: the group's trajectory x_d, xdot_d at
@@ -622,6 +634,8 @@ class RobotNode(Node):
                  "lost": link.lost}
         if link.pid:
             extra["pid"] = link.pid
+        if self.idle:
+            extra["idle"] = True
         if self.est is not None:
             extra["est"] = self.est.wire()
         if link.clock_offset_ns is not None:

@@ -375,6 +375,8 @@ ROBOT_STATE = Kind("robot_state", "a robot's state after its control tick", {
     "pid": Int(desc="the robot process's id"),
     "lost": Int(desc="outgoing states dropped so far by an injected loss"),
     "stuck_s": Num(0.0, 1e9, "how long the robot has been stuck (0: it is not)"),
+    "idle": Bool(desc="waiting for its first goal: it ticks every 0.25 s "
+                      "(swarm.nodes.robot.IDLE_PERIOD_S), not at its rate"),
     "detours": Int(desc="detours this robot started since it began"),
     "clock_offset_ms": Num(-1e9, 1e9, "the robot process's clock: the swarm's time minus "
                                       "its own wall clock (docs/security.md, \"One clock\")"),
