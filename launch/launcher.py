@@ -96,13 +96,15 @@ BUSY_CODE = ("import os, sys  # swarm --cpu-load\n"
 #: the robots wait first (docs/architecture.md, "Priorities and load").
 ROBOT_NICE = 5
 #: How many nice levels below its control loop a launched robot runs its Zenoh threads
-#: (``swarm agent --io-nice``, relative to the loop: 5 when started alone).  Not 5 on top
-#: of ROBOT_NICE: those threads send the robot's states and its keep-alives, and need
-#: about 0.42 of the robot's CPU (0.70 of 1.65 ms a tick, docs/architecture.md, "Cost of
-#: a robot"); on a saturated machine a thread 5 levels below its loop gets about 0.25 of
-#: it, falls behind, and the robot's token can lapse.  One level below gets 0.45, and
-#: keeps the loop first when both wait (set from that arithmetic, not measured yet).
-ROBOT_IO_NICE = 1
+#: (``swarm agent --io-nice``, relative to the loop: 5 when started alone).  None: on a
+#: saturated machine Zenoh's threads behind the loop read the hub's socket late, and what
+#: the robot hears is seconds old (150 robots at 20 Hz on 2 cores: the observer's states
+#: reached the robots 20.9 s late at the median with them 1 level below, 0.47 s with
+#: them level with the loop, and the observer's group held 138 of the 150 robots against
+#: all 150; docs/architecture.md, "Priorities and load").  Under the safety rules of
+#: docs/math.md section 6 ("Under any load") old news makes every robot stop, while a
+#: late tick only drives less.
+ROBOT_IO_NICE = 0
 
 
 class Launcher:

@@ -84,9 +84,11 @@ class ControlParams:
     #: periods after the tick that chose it, then its wheels stop; the safety rows are
     #: built for a command that runs this long (docs/math.md section 6, "Under any load")
     drive_watchdog_periods: float = 1.25
-    #: a robot whose every live neighbour's newest state is older than this stops (it
-    #: hears nothing fresh: its own loop or its link was stalled)
-    deaf_s: float = 1.0
+    #: a robot whose live neighbours' states are older than this at the median stops (it
+    #: hears nothing fresh: its own loop or its link was stalled, or all news comes late;
+    #: below (cell - 2 rho) / (2 v_top) = 0.79 s, so that a robot entering its cells
+    #: unheard cannot reach it first, docs/math.md section 6, "Under any load")
+    deaf_s: float = 0.5
     # deadlock (docs/math.md section 5, "Deadlock"): a robot that wants to move
     # (|u*| >= stuck_min_speed) but moves at less than stuck_ratio |u*| with rows active
     # for stuck_after_s, while its group's L fell by less than stuck_progress of itself,

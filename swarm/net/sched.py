@@ -6,13 +6,13 @@ whole process, so nothing is done there.  Raising a nice value needs no privileg
 lowering it again does, so a thread that starts processes must not be lowered (they
 would inherit its value).
 
-Who runs lower, and why (docs/limitations.md, "Scale"): a robot's Zenoh threads run 5 below its
-control loop, the launcher's bookkeeping 10 below the processes it starts.  On a busy
-machine the control loops then get the CPU first; on an idle one nothing changes.  The
-launcher starts the robots themselves 5 below the hub, the observer, the supervisor and
-the recorder (``swarm.launch.launcher.ROBOT_NICE``), which serve them all, and with
-their Zenoh threads 1 below their loop instead (``ROBOT_IO_NICE``; docs/architecture.md,
-"Priorities and load").
+Who runs lower, and why (docs/architecture.md, "Priorities and load"): a robot started
+alone runs its Zenoh threads 5 below its control loop (on a busy machine the loop then
+gets the CPU first; on an idle one nothing changes).  The launcher starts the robots
+themselves 5 below the hub, the observer, the supervisor, the recorder and its own
+bookkeeping (``swarm.launch.launcher.ROBOT_NICE``), which serve them all, with their
+Zenoh threads level with their loop (``ROBOT_IO_NICE``): on a machine that cannot keep
+up, fresh news matters more than a punctual tick.
 """
 
 from __future__ import annotations

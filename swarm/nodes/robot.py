@@ -57,8 +57,9 @@ KEEP_SILENT_S = 0.5
 #: (a frozen robot loses its token when its lease of 2 s runs out).
 FORGET_SILENT_S = 4.0
 #: A robot that has heard no goal at all this long after its start (a launch still
-#: starting its other robots) ticks only every IDLE_PERIOD_S: a hundred robots waiting at full rate starve
-#: the imports of those still starting.  Its state still goes out, its token stands.
+#: starting its other robots) ticks only every IDLE_PERIOD_S: a hundred robots waiting at
+#: full rate starve the imports of those still starting.  Its state still goes out, its
+#: token stands.
 IDLE_AFTER_S = 1.0
 IDLE_PERIOD_S = 0.25
 #: A robot's next tick comes at least this many periods of the swarm's fastest robot
@@ -548,11 +549,13 @@ class RobotNode(Node):
         return dt_actual
 
     def _deaf(self, now_ns: int) -> bool:
-        """True when the robot holds live neighbours and the newest state of any of them is
-        older than ``deaf_s``: its own loop or its link was stalled, and what it knows of
-        the robots around is old news (docs/math.md section 6, "Under any load")."""
-        newest = self.table.newest_live_ns()
-        return newest is not None and now_ns - newest > self.cfg.control.deaf_s * 1e9
+        """True when the robot holds live neighbours and their states are, at the median,
+        older than ``deaf_s``: its own loop or its link was stalled, or every message
+        comes late, and what it knows of the robots around is old news; a robot entering
+        its cells unheard may be closer than its cells promise (docs/math.md section 6,
+        "Under any load")."""
+        median = self.table.median_live_ns()
+        return median is not None and now_ns - median > self.cfg.control.deaf_s * 1e9
 
     def _due_asks(self, now_ns: int) -> tuple[str, ...]:
         """The silent neighbours to ask about now (each :data:`ASK_AGAIN_S` apart)."""

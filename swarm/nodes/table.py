@@ -157,6 +157,12 @@ class NeighbourTable:
                 best = r[4]
         return best
 
+    def median_live_ns(self) -> int | None:
+        """The median ``t_ns`` of the live rows (None: no live row): how old the news of the
+        robots around is, as a rule."""
+        ts = sorted(r[4] for r in self._rows.values() if r[5] == self.LIVE)
+        return ts[(len(ts) - 1) // 2] if ts else None
+
     def snapshot(self, now_ns: int) -> Neighbours:
         """The neighbours (as lists, what the tick reads one by one).  Only a robot whose
         token went is static; a live robot, however long silent, is a moving body whose
