@@ -18,7 +18,8 @@ Each row: converged and when, the ticks on time and the median rate the robots h
 median age of the neighbour states, the closest approach of two reference points and the
 collisions (pairs closer than 2 rho), whether a live robot was ever counted gone (the
 group's states counted fewer than all its robots after they had counted all:
-``groups.*.n_low`` < ``n_max``, with no robot dropped), whether the summary names the
+``groups.*.n_low`` < ``n_max``, with no robot dropped; a robot stalled past its lease is
+not running, and may be left out while it is stopped), whether the summary names the
 overload (``load.overloaded`` and its verdict), whether the summary is whole (it has the
 run's states), and the wall time.  Targets: 0 collisions, no live robot counted gone,
 the overload said where there is one, a whole summary.
@@ -71,7 +72,10 @@ def figures(s: dict) -> dict:
         return {"failed": s["failed"]}
     groups = s.get("groups") or {}
     dropped = bool(s.get("dropped") or s.get("frozen"))
-    gone = any(g.get("n_low", g.get("n", 0)) < g.get("n_max", g.get("n", 0))
+    # a robot stalled past its 2 s lease loses its token while its process is stopped:
+    # that one may leave its group for the while (it is not running)
+    stalled = sum(str(f).startswith("stall robot") for f in s.get("faults") or [])
+    gone = any(g.get("n_max", g.get("n", 0)) - g.get("n_low", g.get("n", 0)) > stalled
                for g in groups.values()) and not dropped
     load = s.get("load") or {}
     return {

@@ -411,8 +411,10 @@ class _Monitor:
                     self.stalled.add(m.get("group", -1))
                 elif k == "stall-end":
                     self.stalled.discard(m.get("group", -1))
-                elif k in ("drop", "freeze") and m.get("robot") is not None:
+                elif k in ("drop", "freeze", "stall-robot") and m.get("robot") is not None:
                     self.gone[m["robot"]] = fault_status(k)
+                elif k == "resume-robot" and m.get("robot") is not None:
+                    self.gone.pop(m["robot"], None)  # it runs again
             if self.stop_ns is not None and m["t_ns"] > self.stop_ns:
                 # (sent after the stop: the run's messages of that sender are all in)
                 self.after_stop.add(m["id"] if kind == "robot_state" else kind)
