@@ -202,14 +202,14 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
         assert wait_until(lambda: len(children_of(proc.pid)) >= 7, 60.0), children_of(proc.pid)
         kids = children_of(proc.pid)
         assert all(pid_running(k) for k in kids)
-        # the launcher's bookkeeping runs on a thread 10 nice levels down; the shared
-        # processes it started, and the thread that starts them, keep the launcher's
-        # priority; the robots run ROBOT_NICE below them
-        from swarm.launch.launcher import ROBOT_IO_NICE, ROBOT_NICE
+        # the launcher's bookkeeping (its monitor thread) and the shared processes it
+        # started keep the launcher's priority; the robots run ROBOT_NICE below them
+        from swarm.launch.launcher import MONITOR_NICE, ROBOT_IO_NICE, ROBOT_NICE
 
         base = _nice(proc.pid)
         if base <= 9:
-            assert wait_until(lambda: base + 10 in _thread_nices(proc.pid), 30.0), \
+            assert MONITOR_NICE == 0
+            assert wait_until(lambda: set(_thread_nices(proc.pid)) == {base}, 30.0), \
                 _thread_nices(proc.pid)
             agents = [k for k in kids if b"agent" in Path(f"/proc/{k}/cmdline").read_bytes()]
             assert len(agents) == 4
