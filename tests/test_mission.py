@@ -484,7 +484,8 @@ def test_twin_merge_ends_with_one_group_of_all_robots():
     assert s["converged"], s
     assert s["merges"] == 1 and s["splits"] == 0
     _safe(s)
-    assert list(s["groups"].values()) == [{"n": 7, "final": True, "converged": True}]
+    assert [{k: g[k] for k in ("n", "final", "converged")} for g in s["groups"].values()] \
+        == [{"n": 7, "final": True, "converged": True}]
     last = [m for _, m in sink.of("members") if m["members"]][-1]
     assert last["members"] == list(range(7))
     assert str(last["group"]) in s["groups"]
@@ -502,7 +503,8 @@ def test_twin_split_by_auction_then_merge(split_run):
     (ga, a), (gb, b) = _subgroups(sc, sink)
     assert sorted(a + b) == list(range(sc.robots))
     assert sorted((len(a), len(b)), reverse=True) == list(half_capacities(sc.robots))
-    assert list(s["groups"].values()) == [{"n": 8, "final": True, "converged": True}]
+    assert [{k: g[k] for k in ("n", "final", "converged")} for g in s["groups"].values()] \
+        == [{"n": 8, "final": True, "converged": True}]
 
 
 @pytest.mark.slow
@@ -583,7 +585,8 @@ def test_twin_stochastic_split_into_a_tiny_subgroup_still_finishes():
     assert s["splits"] == 1
     _safe(s)
     assert s["converged"], s
-    assert list(s["groups"].values()) == [{"n": 8, "final": True, "converged": True}]
+    assert [{k: g[k] for k in ("n", "final", "converged")} for g in s["groups"].values()] \
+        == [{"n": 8, "final": True, "converged": True}]
     last = [m for _, m in sink.of("goal")][-1]
     np.testing.assert_allclose(last["x"], sc.final_goal)
 

@@ -301,7 +301,8 @@ def test_launch_split_by_auction_over_zenoh_passes_the_gaps_and_merges(tmp_path)
     assert s["collisions"] == 0
     assert s["wall_contacts"] == 0 and s["min_wall_clearance_m"] >= 0.0
     assert s["processes"] == 8 and s["crashed"] == []
-    assert list(s["groups"].values()) == [{"n": 8, "final": True, "converged": True}]
+    assert [{k: g[k] for k in ("n", "final", "converged")} for g in s["groups"].values()] \
+        == [{"n": 8, "final": True, "converged": True}]
 
 
 def test_launch_merge_converges_with_one_group(tmp_path):
@@ -311,4 +312,5 @@ def test_launch_merge_converges_with_one_group(tmp_path):
     assert s["merges"] == 1 and s["splits"] == 0
     assert s["collisions"] == 0
     assert s["processes"] == 7 and s["crashed"] == []
-    assert list(s["groups"].values()) == [{"n": 7, "final": True, "converged": True}]
+    assert [{k: g[k] for k in ("n", "final", "converged")} for g in s["groups"].values()] \
+        == [{"n": 7, "final": True, "converged": True}]

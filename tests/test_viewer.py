@@ -353,7 +353,10 @@ def test_events_faults_and_watchdog_stops_are_logged(run):
     assert names[0] == "event/start"
     assert "event/kill-observer" in names and "event/drop" in names
     watchdog = [s for s in said if "watchdog" in s[2]]
-    assert len(watchdog) == 7 and all(lvl == 3 for lvl, _n, _t in watchdog)
+    # every robot stopped by its watchdog while the observer was down (one may stop once
+    # more, hearing nothing fresh from its neighbours: docs/math.md section 6)
+    assert {n for _lvl, n, _t in watchdog} == {f"robot/{i}" for i in range(7)}
+    assert len(watchdog) >= 7 and all(lvl == 3 for lvl, _n, _t in watchdog)
     resumed = {n for _lvl, n, t in said if "resumed" in t}
     assert resumed == {f"robot/{i}" for i in range(7) if i != 3}
     assert any(n == "robot/3" and "silent" in t for _lvl, n, t in said)
