@@ -96,15 +96,13 @@ BUSY_CODE = ("import os, sys  # swarm --cpu-load\n"
 #: the robots wait first (docs/architecture.md, "Priorities and load").
 ROBOT_NICE = 5
 #: How many nice levels below its control loop a launched robot runs its Zenoh threads
-#: (``swarm agent --io-nice``, relative to the loop: 5 when started alone).  None: on a
-#: saturated machine Zenoh's threads behind the loop read the hub's socket late, and what
-#: the robot hears is seconds old (150 robots at 20 Hz on 2 cores: the observer's states
-#: reached the robots 20.9 s late at the median with them 1 level below, 0.47 s with
-#: them level with the loop, and the observer's group held 138 of the 150 robots against
-#: all 150; docs/architecture.md, "Priorities and load").  Under the safety rules of
-#: docs/math.md section 6 ("Under any load") old news makes every robot stop, while a
-#: late tick only drives less.
-ROBOT_IO_NICE = 0
+#: (``swarm agent --io-nice``, relative to the loop), as a robot started alone does.
+#: Measured past the machine's load (bench/bench_overload.py, docs/architecture.md,
+#: "Priorities and load"): with 100 robots at 10 Hz on 2 cores, seeds 1-3, 5 below kept
+#: 60-75 % of ticks on time and no pair closer than 0.512 m; level with the loop, 39-45 %,
+#: and pairs 0.46-0.49 m apart in 2 of 4 launches.  Level with it, what the robots hear is
+#: fresher at 150 robots and 20 Hz, but ticks on time matter more here.
+ROBOT_IO_NICE = 5
 
 
 class Launcher:

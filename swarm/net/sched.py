@@ -11,8 +11,7 @@ alone runs its Zenoh threads 5 below its control loop (on a busy machine the loo
 gets the CPU first; on an idle one nothing changes).  The launcher starts the robots
 themselves 5 below the hub, the observer, the supervisor, the recorder and its own
 bookkeeping (``swarm.launch.launcher.ROBOT_NICE``), which serve them all, with their
-Zenoh threads level with their loop (``ROBOT_IO_NICE``): on a machine that cannot keep
-up, fresh news matters more than a punctual tick.
+Zenoh threads 5 below their loop there too (``ROBOT_IO_NICE``).
 """
 
 from __future__ import annotations
