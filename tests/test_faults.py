@@ -83,8 +83,9 @@ def test_frozen_robot_lost_observer_and_hub_restart(tmp_path):
     assert s["qp"]["watchdog_stops"] > 0
     # the frozen robot is left out of the abstract state once its token has gone (a late
     # robot is never counted gone: only its lease, 2 s, tells a frozen one from a late
-    # one; here the observer and then the hub restart on top of it)
-    assert "3" in s["drop_detected_s"] and s["drop_detected_s"]["3"] >= 2.0
+    # one, counted from what it last sent, up to a keep-alive, 0.5 s, before the freeze;
+    # here the observer and then the hub may restart on top of it)
+    assert "3" in s["drop_detected_s"] and s["drop_detected_s"]["3"] >= 1.5
     assert s["groups"]["0"]["n"] == 19
     assert s["crashed"] == []
 
