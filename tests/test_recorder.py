@@ -23,6 +23,7 @@ from swarm.log.mcaplog import is_truncated, read_messages, read_raw, recover
 from swarm.mission.scenario import EXAMPLES_DIR
 from swarm.net.ports import free_port, wait_for_port
 from swarm.net.zenoh_bus import Bus
+from swarm.nodes.robot import LEAVE_REPEATS
 from swarm.wire import kind_of_key
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -200,8 +201,9 @@ def test_launch_records_and_analyze_agrees(tmp_path):
         assert summary[k] == live[k], k
     assert summary["time_to_converge_s"] == pytest.approx(live["time_to_converge_s"], abs=0.5)
     # per robot: every state the robot published reached the log (seq without gaps).  A
-    # robot that moved to another cell sent that tick's state to its old cell too: the
-    # same message under two cell keys, which the analysis counts once.
+    # robot that moved to another cell sends that tick's state and the next ones to the
+    # cells it left within its last LEAVE_REPEATS ticks too: the same message under
+    # several cell keys, which the analysis counts once.
     seqs: dict[int, dict[int, list[tuple[str, int]]]] = {}
     for key, _kind, m, _lt, _pt in read_messages(log, kinds=("robot_state",)):
         seqs.setdefault(m["id"], {}).setdefault(m["seq"], []).append((key, m["t_ns"]))
@@ -210,11 +212,12 @@ def test_launch_records_and_analyze_agrees(tmp_path):
     for rid, by_seq in seqs.items():
         assert sorted(by_seq) == list(range(min(by_seq), max(by_seq) + 1)), rid
         for copies in by_seq.values():
-            assert len(copies) <= 2
-            if len(copies) == 2:
+            assert len(copies) <= 1 + LEAVE_REPEATS
+            if len(copies) >= 2:
                 moves += 1
-                (k1, t1), (k2, t2) = copies
-                assert t1 == t2 and k1 != k2 and "/cell/" in k1 and "/cell/" in k2
+                assert len({t for _k, t in copies}) == 1
+                assert len({k for k, _t in copies}) == len(copies)
+                assert all("/cell/" in k for k, _t in copies)
         assert traces.robots[rid].seq.size <= len(by_seq)
         assert len(set(traces.robots[rid].seq.tolist())) == traces.robots[rid].seq.size
     assert moves > 0  # the four robots cross cells on their way to the goal
