@@ -36,7 +36,7 @@ from swarm.net.clock import WallClock
 from swarm.net.errors import ZenohConfigError
 from swarm.net.host import open_clocked
 from swarm.net.ports import free_port, wait_for_port
-from swarm.net.sched import lower_priority
+from swarm.net.sched import lower_priority, nice_at_least, nice_of
 from swarm.net.security import KeyDir, SecurityError
 from swarm.net.signals import install_stop_handlers
 from swarm.net.zenoh_bus import Bus, load_zenoh_config
@@ -187,6 +187,12 @@ class Launcher:
                                          *o.faults.net_for(i).agent_args(), *probe,
                                          *(["--clock-skew", str(skew)] if skew else []),
                                          *o.extra_agent_args])
+        # once more, now that every robot has started: one set just after its exec was
+        # seen at the launcher's priority (1 launch in 4 of the SIGINT test)
+        base = nice_of(threading.get_native_id()) if sys.platform.startswith("linux") else 0
+        for c in self.children:
+            if c.role == "agent" and c.proc is not None and c.proc.poll() is None:
+                nice_at_least(base + ROBOT_NICE, c.proc.pid)
 
     def find(self, role: str, ident: str) -> Child | None:
         """The newest child of that role and id."""

@@ -215,8 +215,8 @@ def test_sigint_to_the_launcher_leaves_no_process_behind(tmp_path):
             assert len(agents) == 4
             assert all(_nice(k) == base for k in kids if k not in agents), \
                 [_nice(k) for k in kids]
-            assert all(_nice(a) == base + ROBOT_NICE for a in agents), \
-                [_nice(a) for a in agents]
+            assert wait_until(lambda: all(_nice(a) == base + ROBOT_NICE for a in agents),
+                              10.0), [_nice(a) for a in agents]
             base += ROBOT_NICE  # (a robot's control loop)
             # in each robot, Zenoh's workers (rx-0, tx-0, ...) run ROBOT_IO_NICE below its
             # control loop (its blocking threads come and go, and are lowered every 2 s)
